@@ -1,0 +1,92 @@
+"""Environment options, validated once, shared by every facade (PettingZoo, gymnasium, options level)."""
+
+from __future__ import annotations
+
+import numbers
+from dataclasses import dataclass
+
+from .instances import TABLE_I, Instance, as_shape
+
+REWARD_MODES = ("team", "individual")
+
+
+@dataclass
+class EnvConfig:
+    """Every option of the environment. `None` means "the paper's value for this map" (Table I).
+
+    map_size: side or (height, width); taken from `instance` when one is given.
+    num_agents: None -> Table I's count (robot density 0.005 off the table).
+    max_episode_steps: None -> Table I's limit (6.4 x the longer side off the table).
+    region_size: side or (H_r, W_r) of the regions; the last row/column of regions may be smaller.
+    reward_mode: "team" (paper: mean reward, -5 for all on any collision) or "individual".
+    subgoal_reward_once: pay the subgoal reward at most once per agent and target per episode, which
+        closes the "step off and back onto the goal" loop; False pays every accomplishment.
+    heuristic_margin: extra cells around each windowed BFS (speed only; results are exact).
+    heuristic_cache_mb: bound on the memory of cached heuristic maps.
+    """
+
+    map_size: int | tuple[int, int] | None = None
+    num_agents: int | None = None
+    obstacle_density: float = 0.2
+    fov: int = 11
+    region_size: int | tuple[int, int] = 10
+    max_episode_steps: int | None = None
+    reward_mode: str = "team"
+    step_penalty: float = -0.025
+    subgoal_reward: float = 5.0
+    collision_penalty: float = -5.0
+    subgoal_reward_once: bool = True
+    heuristic_margin: int = 10
+    heuristic_cache_mb: float = 256.0
+
+    def resolve(self, instance: Instance | None) -> EnvConfig:
+        """Check every field and fill the `None` defaults; returns a new config."""
+        _check_int("fov", self.fov, minimum=1)  # also rejects 0 and negatives
+        if self.fov % 2 == 0:
+            raise ValueError(f"fov must be odd so the agent sits at the centre, got {self.fov}")
+        region = as_shape(self.region_size, "region_size")
+        if not (isinstance(self.obstacle_density, (int, float)) and 0.0 <= self.obstacle_density < 1.0):
+            raise ValueError(f"obstacle_density must be in [0, 1), got {self.obstacle_density!r}")
+        if self.reward_mode not in REWARD_MODES:
+            raise ValueError(f"reward_mode must be one of {REWARD_MODES}, got {self.reward_mode!r}")
+        _check_int("heuristic_margin", self.heuristic_margin, minimum=0)
+        if not self.heuristic_cache_mb > 0:
+            raise ValueError(f"heuristic_cache_mb must be positive, got {self.heuristic_cache_mb!r}")
+        if instance is not None:
+            if not isinstance(instance, Instance):
+                raise ValueError(f"instance must be an Instance, got {type(instance).__name__}")
+            shape = instance.shape
+            if self.map_size is not None and as_shape(self.map_size, "map_size") != shape:
+                raise ValueError(f"map_size {self.map_size!r} does not match the instance's map {shape}")
+            if self.num_agents is not None and self.num_agents != instance.num_agents:
+                raise ValueError(
+                    f"num_agents {self.num_agents} does not match the instance's {instance.num_agents} agents"
+                )
+            agents = instance.num_agents
+        else:
+            shape = as_shape(40 if self.map_size is None else self.map_size, "map_size")
+            table = TABLE_I.get(shape[0]) if shape[0] == shape[1] else None
+            if self.num_agents is None:
+                agents = table[0] if table else max(1, round(0.005 * shape[0] * shape[1]))
+            else:
+                agents = _check_int("num_agents", self.num_agents, minimum=1)
+            free = shape[0] * shape[1] - round(self.obstacle_density * shape[0] * shape[1])
+            if agents > free:
+                raise ValueError(
+                    f"num_agents = {agents} exceeds the {free} free cells of a {shape[0]}x{shape[1]} map "
+                    f"at obstacle_density {self.obstacle_density}"
+                )
+        if self.max_episode_steps is None:
+            table = TABLE_I.get(shape[0]) if shape[0] == shape[1] else None
+            steps = table[2] if table else round(6.4 * max(shape))
+        else:
+            steps = _check_int("max_episode_steps", self.max_episode_steps, minimum=1)
+        fields = dict(self.__dict__)
+        fields.update(map_size=shape, num_agents=agents, region_size=region, max_episode_steps=steps)
+        return EnvConfig(**fields)
+
+
+def _check_int(name: str, value: object, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
+    return int(value)

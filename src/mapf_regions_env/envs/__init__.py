@@ -1,0 +1,7 @@
+"""Environment facades over `MAPFCore`: PettingZoo (primitive level) and the gymnasium joint view."""
+
+from .core import MAPFCore
+from .joint import PrimitiveJointEnv
+from .primitive import PrimitiveParallelEnv
+
+__all__ = ["MAPFCore", "PrimitiveJointEnv", "PrimitiveParallelEnv"]

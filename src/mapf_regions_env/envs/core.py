@@ -1,0 +1,249 @@
+"""The primitive level as whole arrays: simulator + regions + subgoals + observations + rewards.
+
+Every facade (PettingZoo ParallelEnv, gymnasium joint view, options level, the evaluation harness)
+drives this one object; it never builds per-agent dicts.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from ..config import EnvConfig
+from ..controllers import shortest_route
+from ..heuristics import HeuristicCache
+from ..instances import Instance, generate_instance
+from ..observations import FovObserver
+from ..regions import RegionRoutes, Regions
+from ..simulator import Simulator, StepEvents
+
+MetaControllerFn = Callable[["MAPFCore", np.ndarray], np.ndarray]
+
+
+class MAPFCore:
+    """One MAPF episode at the primitive level, vectorised over agents.
+
+    Each agent always has a subgoal: its goal vertex (direction 0) inside its goal region, otherwise
+    the neighbouring region in direction 1..4 picked by `meta_controller` when it entered its region.
+    With `auto_subgoals=False` (the options level) the caller sets subgoals with `set_subgoals`.
+    """
+
+    def __init__(
+        self,
+        config: EnvConfig,
+        instance: Instance | None = None,
+        meta_controller: MetaControllerFn | None = None,
+        auto_subgoals: bool = True,
+    ):
+        self.config = config.resolve(instance)
+        self.fixed_instance = instance
+        self.meta_controller = meta_controller or shortest_route
+        self.auto_subgoals = auto_subgoals
+        self.num_agents = self.config.num_agents
+        self.np_random = np.random.default_rng()
+        self.instance: Instance | None = None
+
+    # ------------------------------------------------------------------ setup
+    def _build(self, instance: Instance) -> None:
+        """Per-map structures; kept across resets while the instance stays the same."""
+        if instance is not self.instance:
+            cfg = self.config
+            self.instance = instance
+            self.sim = Simulator(instance)
+            self.regions = Regions(instance.obstacles, cfg.region_size, instance.components)
+            self.cache = HeuristicCache(
+                instance.obstacles,
+                instance.components,
+                self.regions,
+                cfg.fov,
+                margin=cfg.heuristic_margin,
+                max_bytes=int(cfg.heuristic_cache_mb * 2**20),
+            )
+            self.observer = FovObserver(
+                instance.obstacles, self.regions, self.cache, cfg.fov, self.sim.blocked
+            )
+            self.routes = RegionRoutes(self.regions, self.sim.goal, instance.components)
+            # Paper III-B.1: every subgoal is known once the map is partitioned, so compute all the
+            # heuristic maps now when they fit the cache budget (otherwise lazily, as agents need them).
+            keys = np.concatenate(
+                [np.flatnonzero(self.regions.edges.ravel()), self.cache.goal_key(self.sim.goal)]
+            )
+            if keys.size <= self.cache.max_slots:
+                self.cache.slots(keys)
+        self.sim.reset()
+        self.observer.place(self.sim.pos)
+
+    def reset(self, seed: int | None = None) -> dict[str, np.ndarray]:
+        """Start an episode; a new instance is drawn from the seeded generator unless one is fixed."""
+        if seed is not None:
+            self.np_random = np.random.default_rng(seed)
+        cfg = self.config
+        instance = self.fixed_instance or generate_instance(
+            cfg.map_size, cfg.num_agents, cfg.obstacle_density, seed=self.np_random
+        )
+        self._build(instance)
+        m = self.num_agents
+        self.region = self.regions.cell_region_flat[self.sim.pos].astype(np.int64)
+        self.sub_dir = np.zeros(m, dtype=np.int64)
+        self.sub_target = self.region.copy()
+        self.sub_key = np.zeros(m, dtype=np.int64)
+        self.needs_subgoal = np.zeros(m, dtype=bool)
+        self.last_events: StepEvents | None = None
+        self.rewards = np.zeros(m, dtype=np.float64)
+        if cfg.subgoal_reward_once:
+            self._paid_region = np.zeros((m, self.regions.num_regions), dtype=bool)
+            self._paid_goal = np.zeros(m, dtype=bool)
+        everyone = np.arange(m)
+        if self.auto_subgoals:
+            self.set_subgoals(everyone, self._meta_directions(everyone))
+        else:  # the options level decides; until then agents head for the shortest-route region
+            self.set_subgoals(everyone, self._meta_directions(everyone, shortest_route))
+            self.needs_subgoal[:] = True
+        return self.observe()
+
+    # --------------------------------------------------------------- subgoals
+    def _meta_directions(self, agents: np.ndarray, controller: MetaControllerFn | None = None) -> np.ndarray:
+        """Directions for `agents`: 0 in the goal region, else what the meta controller says."""
+        dirs = np.zeros(agents.size, dtype=np.int64)
+        away = self.region[agents] != self.routes.goal_region[agents]
+        if away.any():
+            dirs[away] = (controller or self.meta_controller)(self, agents[away])
+        return dirs
+
+    def valid_directions(self, agents: np.ndarray) -> np.ndarray:
+        """(k, 5) bool: 0 valid only in the goal region, 1..4 where the region graph has an edge."""
+        region = self.region[agents]
+        mask = self.routes.edge_mask(agents, region).copy()
+        mask[:, 0] = region == self.routes.goal_region[agents]
+        return mask
+
+    def set_subgoals(self, agents: np.ndarray, directions: np.ndarray) -> None:
+        """Give `agents` new subgoals (0 = goal vertex, 1..4 = neighbouring region)."""
+        agents = np.asarray(agents, dtype=np.int64)
+        d = np.asarray(directions)
+        if d.shape != agents.shape or (d.size and not np.issubdtype(d.dtype, np.integer)):
+            raise ValueError(f"subgoal directions must be {agents.shape} integers, got {d.dtype} {d.shape}")
+        d = d.astype(np.int64)
+        in_range = (d >= 0) & (d <= 4)
+        ok = in_range.copy()
+        ok[in_range] = self.valid_directions(agents[in_range])[np.arange(in_range.sum()), d[in_range]]
+        if not ok.all():
+            i = int(np.flatnonzero(~ok)[0])
+            raise ValueError(
+                f"subgoal direction {int(d[i])} for agent {int(agents[i])} in region {int(self.region[agents[i]])} "
+                f"is not allowed (valid: {np.flatnonzero(self.valid_directions(agents[i : i + 1])[0]).tolist()})"
+            )
+        region = self.region[agents]
+        self.sub_dir[agents] = d
+        self.sub_target[agents] = np.where(d == 0, region, self.regions.neighbor[region, d])
+        self.sub_key[agents] = np.where(d == 0, self.cache.goal_key(self.sim.goal[agents]), region * 5 + d)
+        self.needs_subgoal[agents] = False
+        self.slots = self.cache.slots(self.sub_key)
+
+    # ------------------------------------------------------------------- step
+    def step(self, actions: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """Advance one primitive step with a validated (M,) action array; returns (obs, rewards)."""
+        cfg = self.config
+        sim = self.sim
+        old = sim.pos
+        ev = sim.step(actions)
+        self.observer.move(old, sim.pos)
+        region = self.regions.cell_region_flat[sim.pos]
+        changed = region != self.region
+        any_changed = bool(changed.any())
+        any_arrived = bool(ev.arrived.any())
+
+        # Intrinsic reward (II-B.3): step penalty off the goal, bonus per accomplished subgoal.
+        bonus = None
+        if any_changed or any_arrived:
+            reached = changed & (region == self.sub_target)
+            if cfg.subgoal_reward_once:
+                ids = np.flatnonzero(reached)
+                reached[ids] = ~self._paid_region[ids, region[ids]]
+                self._paid_region[ids, region[ids]] = True
+                arrived = ev.arrived & ~self._paid_goal
+                self._paid_goal |= ev.arrived
+            else:
+                arrived = ev.arrived
+            bonus = cfg.subgoal_reward * (reached.astype(np.float64) + arrived)
+        hit = ev.collisions_agents + ev.collisions_obstacles > 0
+        m = self.num_agents
+        if cfg.reward_mode == "team":
+            if hit:
+                value = cfg.collision_penalty
+            else:
+                value = cfg.step_penalty * (m - np.count_nonzero(sim.on_goal)) / m
+                if bonus is not None:
+                    value += bonus.sum() / m
+            rewards = np.full(m, value)
+        else:
+            rewards = cfg.step_penalty * ~sim.on_goal
+            if bonus is not None:
+                rewards += bonus
+            if hit:
+                rewards[ev.collided] = cfg.collision_penalty
+        self.rewards = rewards
+        self.last_events = ev
+
+        # An option ends on entering another region, or on arriving at the goal vertex.
+        if any_changed:
+            self.region = region.astype(np.int64)
+            moved_on = np.flatnonzero(changed)
+            controller = self.meta_controller if self.auto_subgoals else shortest_route
+            self.set_subgoals(moved_on, self._meta_directions(moved_on, controller))
+        if not self.auto_subgoals and (any_changed or any_arrived):
+            self.needs_subgoal |= changed | (ev.arrived & (self.sub_dir == 0))
+        return self.observe(), rewards
+
+    @property
+    def terminated(self) -> bool:
+        return self.sim.all_on_goal
+
+    @property
+    def truncated(self) -> bool:
+        return self.sim.t >= self.config.max_episode_steps and not self.sim.all_on_goal
+
+    # ---------------------------------------------------------------- reading
+    def observe(self) -> dict[str, np.ndarray]:
+        sim = self.sim
+        return self.observer.observe(sim.row, sim.col, sim.pos, self.slots)
+
+    def check_actions(self, actions: object) -> np.ndarray:
+        """(M,) int64 actions, or a ValueError naming the bad value."""
+        a = np.asarray(actions)
+        if a.shape != (self.num_agents,):
+            raise ValueError(f"actions must have shape ({self.num_agents},), got {a.shape}")
+        if a.size and not np.issubdtype(a.dtype, np.integer):
+            raise ValueError(f"actions must be integers in [0, 5), got dtype {a.dtype}")
+        bad = (a < 0) | (a > 4)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"action {a[i]!r} for agent {i} is outside the action space [0, 5)")
+        return a.astype(np.int64, copy=False)
+
+    def metrics(self) -> dict[str, float]:
+        return self.sim.metrics()
+
+    def positions(self) -> np.ndarray:
+        return self.sim.positions()
+
+    def state(self) -> np.ndarray:
+        """Global state (3, H, W) uint8: obstacles, agents, goals."""
+        h, w = self.instance.shape
+        out = np.zeros((3, h * w), dtype=np.uint8)
+        out[0] = self.instance.obstacles.ravel()
+        out[1, self.sim.pos] = 1
+        out[2, self.sim.goal] = 1
+        return out.reshape(3, h, w)
+
+    def agent_info(self) -> dict[str, np.ndarray]:
+        """Per-agent arrays: region, subgoal region and direction, collided this step."""
+        ev = self.last_events
+        collided = ev.collided if ev is not None else np.zeros(self.num_agents, dtype=bool)
+        return {
+            "region": self.region,
+            "subgoal_region": self.sub_target,
+            "subgoal_direction": self.sub_dir,
+            "collided": collided,
+        }

@@ -1,0 +1,89 @@
+"""The gymnasium joint view: one Env whose observation stacks every agent's arrays (no dicts per agent).
+
+Reward: the team reward (the mean of the per-agent rewards, which in team mode are all equal); the
+per-agent rewards are in `info["rewards"]`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+
+from ..instances import Instance
+from ..render import render_ansi, render_rgb
+from .core import MetaControllerFn
+from .primitive import RENDER_MODES, make_core
+
+
+def joint_observation_space(m: int, fov: int) -> spaces.Dict:
+    """Stacked observations of all M agents, in `agent_0..agent_{M-1}` order."""
+    return spaces.Dict(
+        {
+            "agents": spaces.Box(0, 1, (m, fov, fov), np.uint8),
+            "obstacles": spaces.Box(0, 1, (m, fov, fov), np.uint8),
+            "heuristic": spaces.Box(0, 1, (m, 4, fov, fov), np.uint8),
+            "action_mask": spaces.Box(0, 1, (m, 5), np.int8),
+        }
+    )
+
+
+class PrimitiveJointEnv(gymnasium.Env):
+    """All agents as one gymnasium Env: Dict of stacked arrays in, `MultiDiscrete([5] * M)` out."""
+
+    metadata = {"render_modes": RENDER_MODES, "render_fps": 4}
+
+    def __init__(
+        self,
+        instance: Instance | None = None,
+        meta_controller: MetaControllerFn | None = None,
+        render_mode: str | None = None,
+        max_cycles: int | None = None,
+        **options: Any,
+    ):
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}")
+        self.render_mode = render_mode
+        self.core = make_core(instance, meta_controller, max_cycles, options)
+        self.config = self.core.config
+        m = self.core.num_agents
+        self.observation_space = joint_observation_space(m, self.config.fov)
+        self.action_space = spaces.MultiDiscrete([5] * m)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.action_space.seed(seed)
+        obs = self.core.reset(seed)
+        return obs, self._info(final=False)
+
+    def step(self, action):
+        if self.core.instance is None:
+            raise RuntimeError("call reset() before step()")
+        obs, rewards = self.core.step(self.core.check_actions(action))
+        terminated, truncated = self.core.terminated, self.core.truncated
+        info = self._info(final=terminated or truncated)
+        info["rewards"] = rewards
+        return obs, float(rewards.mean()), terminated, truncated, info
+
+    def _info(self, final: bool) -> dict[str, Any]:
+        info: dict[str, Any] = dict(self.core.agent_info())
+        if final:
+            info["metrics"] = self.core.metrics()
+        return info
+
+    def metrics(self) -> dict[str, float]:
+        return self.core.metrics()
+
+    def positions(self) -> np.ndarray:
+        return self.core.positions()
+
+    def state(self) -> np.ndarray:
+        return self.core.state()
+
+    def render(self):
+        if self.render_mode is None or self.core.instance is None:
+            return None
+        return render_rgb(self.core) if self.render_mode == "rgb_array" else render_ansi(self.core)

@@ -1,0 +1,179 @@
+"""The primitive-level PettingZoo ParallelEnv: a thin dict facade over `MAPFCore`."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from ..config import EnvConfig
+from ..instances import Instance
+from ..render import render_ansi, render_rgb
+from .core import MAPFCore, MetaControllerFn
+
+RENDER_MODES = ["rgb_array", "ansi"]
+
+
+def primitive_observation_space(fov: int) -> spaces.Dict:
+    """One agent's observation: the triad <A, O, H> over its l x l FoV, plus the action mask."""
+    cell = spaces.Box(0, 1, (fov, fov), np.uint8)
+    return spaces.Dict(
+        {
+            "agents": cell,
+            "obstacles": spaces.Box(0, 1, (fov, fov), np.uint8),
+            "heuristic": spaces.Box(0, 1, (4, fov, fov), np.uint8),
+            "action_mask": spaces.Box(0, 1, (5,), np.int8),
+        }
+    )
+
+
+def make_core(
+    instance: Instance | None,
+    meta_controller: MetaControllerFn | None,
+    max_cycles: int | None,
+    options: dict[str, Any],
+    auto_subgoals: bool = True,
+) -> MAPFCore:
+    """Build the core from keyword options; `max_cycles` is PettingZoo's name for the step limit."""
+    if max_cycles is not None:
+        if options.get("max_episode_steps") not in (None, max_cycles):
+            raise ValueError("give max_episode_steps or max_cycles, not both")
+        options = {**options, "max_episode_steps": max_cycles}
+    known = EnvConfig.__dataclass_fields__
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise ValueError(f"unknown option(s) {unknown}; valid options: {sorted(known)}")
+    return MAPFCore(EnvConfig(**options), instance, meta_controller, auto_subgoals=auto_subgoals)
+
+
+class PrimitiveParallelEnv(ParallelEnv):
+    """MAPF with region subgoals, one primitive action per agent per step (PettingZoo Parallel API).
+
+    Actions: 0 stay, 1 up, 2 down, 3 left, 4 right. Agents missing from the action dict stay.
+    """
+
+    metadata = {
+        "name": "mapf_regions_env_v0",
+        "render_modes": RENDER_MODES,
+        "render_fps": 4,
+        "is_parallelizable": True,
+    }
+
+    def __init__(
+        self,
+        instance: Instance | None = None,
+        meta_controller: MetaControllerFn | None = None,
+        render_mode: str | None = None,
+        max_cycles: int | None = None,
+        **options: Any,
+    ):
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}")
+        self.render_mode = render_mode
+        self.core = make_core(instance, meta_controller, max_cycles, options)
+        self.config = self.core.config
+        self.possible_agents = [f"agent_{i}" for i in range(self.core.num_agents)]
+        self.agents: list[str] = []
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        obs_space = primitive_observation_space(self.config.fov)
+        self.observation_spaces = {a: obs_space for a in self.possible_agents}
+        act_space = spaces.Discrete(5)
+        self.action_spaces = {a: act_space for a in self.possible_agents}
+        h, w = self.config.map_size
+        self.state_space = spaces.Box(0, 1, (3, h, w), np.uint8)
+
+    def observation_space(self, agent: str) -> spaces.Space:
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Space:
+        return self.action_spaces[agent]
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        obs = self.core.reset(seed)
+        self.agents = self.possible_agents[:]
+        if seed is not None:
+            for i, a in enumerate(self.possible_agents):
+                self.action_spaces[a].seed(seed + i)
+        return self._per_agent(obs), self._infos(final=False)
+
+    def step(self, actions: dict[str, Any]):
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode; call reset() first")
+        joint = np.zeros(self.core.num_agents, dtype=np.int64)
+        if actions:
+            try:
+                idx = [self._index[a] for a in actions]
+            except KeyError as err:
+                raise ValueError(f"action for unknown agent {err.args[0]!r}") from None
+            values = np.array(list(actions.values()))
+            if values.ndim != 1 or not np.issubdtype(values.dtype, np.integer):
+                bad = next(v for v in actions.values() if not _is_int(v))
+                raise ValueError(f"actions must be integers in [0, 5), got {bad!r}")
+            out = (values < 0) | (values > 4)
+            if out.any():
+                i = int(np.flatnonzero(out)[0])
+                raise ValueError(
+                    f"action {values[i]!r} for {list(actions)[i]} is outside the action space [0, 5)"
+                )
+            joint[idx] = values
+        obs, rewards = self.core.step(joint)
+        done = self.core.terminated or self.core.truncated
+        agents = self.agents
+        obs_d = self._per_agent(obs)
+        rew_d = dict(zip(agents, rewards.tolist()))
+        term_d = dict.fromkeys(agents, self.core.terminated)
+        trunc_d = dict.fromkeys(agents, self.core.truncated)
+        info_d = self._infos(final=done)
+        if done:
+            self.agents = []
+        return obs_d, rew_d, term_d, trunc_d, info_d
+
+    def _per_agent(self, obs: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
+        a, o, h, m = obs["agents"], obs["obstacles"], obs["heuristic"], obs["action_mask"]
+        return {
+            name: {"agents": a[i], "obstacles": o[i], "heuristic": h[i], "action_mask": m[i]}
+            for i, name in enumerate(self.possible_agents)
+        }
+
+    def _infos(self, final: bool) -> dict[str, dict[str, Any]]:
+        arrays = self.core.agent_info()
+        keys = list(arrays)
+        cols = [arrays[k].tolist() for k in keys]
+        infos = {name: dict(zip(keys, vals)) for name, vals in zip(self.possible_agents, zip(*cols))}
+        if final:
+            metrics = self.core.metrics()
+            for info in infos.values():
+                info["metrics"] = metrics
+        return infos
+
+    # ---------------------------------------------------------------- extras
+    def state(self) -> np.ndarray:
+        return self.core.state()
+
+    def metrics(self) -> dict[str, float]:
+        """The paper's metrics (IV-A) for the episode so far; see `Simulator.metrics`."""
+        return self.core.metrics()
+
+    def positions(self) -> np.ndarray:
+        """(M, 2) int array of (row, col) in `possible_agents` order."""
+        return self.core.positions()
+
+    @property
+    def instance(self) -> Instance | None:
+        return self.core.instance
+
+    def render(self):
+        if self.render_mode is None or self.core.instance is None:
+            return None
+        if self.render_mode == "rgb_array":
+            return render_rgb(self.core)
+        return render_ansi(self.core)
+
+    def close(self) -> None:
+        pass
+
+
+def _is_int(v: Any) -> bool:
+    return np.ndim(v) == 0 and np.issubdtype(np.asarray(v).dtype, np.integer)
