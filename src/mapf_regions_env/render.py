@@ -84,3 +84,14 @@ def render_ansi(core: MAPFCore) -> str:
         f"{core.num_agents}  CA {sim.collisions_agents}  CO {sim.collisions_obstacles}"
     )
     return "\n".join([head, *("".join(row) for row in grid)]) + "\n"
+
+
+def render(core: MAPFCore, mode: str) -> np.ndarray | str | None:
+    """A frame in `mode`: "rgb_array" (array), "ansi" (string) or "human" (printed, returns None)."""
+    if mode == "rgb_array":
+        return render_rgb(core)
+    text = render_ansi(core)
+    if mode == "human":
+        print(text, end="")
+        return None
+    return text

@@ -95,6 +95,7 @@ class Simulator:
                 ca += int(swap.sum()) // 2
                 target[swap] = pos[swap]
                 hit_agent |= swap
+                moved &= ~swap
         # Vertex conflicts, undone round after round until none is left. The claim array detects
         # them in O(M): with repeated indices the last write wins, so losers read another id.
         claim = self._claim

@@ -219,7 +219,7 @@ class MAPFCore:
         bad = (a < 0) | (a > 4)
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"action {a[i]!r} for agent {i} is outside the action space [0, 5)")
+            raise ValueError(f"action {a[i].item()!r} for agent {i} is outside the action space [0, 5)")
         return a.astype(np.int64, copy=False)
 
     def metrics(self) -> dict[str, float]:
@@ -238,12 +238,12 @@ class MAPFCore:
         return out.reshape(3, h, w)
 
     def agent_info(self) -> dict[str, np.ndarray]:
-        """Per-agent arrays: region, subgoal region and direction, collided this step."""
+        """Per-agent arrays (fresh copies): region, subgoal region and direction, collided this step."""
         ev = self.last_events
         collided = ev.collided if ev is not None else np.zeros(self.num_agents, dtype=bool)
         return {
-            "region": self.region,
-            "subgoal_region": self.sub_target,
-            "subgoal_direction": self.sub_dir,
+            "region": self.region.copy(),
+            "subgoal_region": self.sub_target.copy(),
+            "subgoal_direction": self.sub_dir.copy(),
             "collided": collided,
         }

@@ -13,7 +13,7 @@ import numpy as np
 from gymnasium import spaces
 
 from ..instances import Instance
-from ..render import render_ansi, render_rgb
+from ..render import render
 from .core import MetaControllerFn
 from .primitive import RENDER_MODES, make_core
 
@@ -86,4 +86,4 @@ class PrimitiveJointEnv(gymnasium.Env):
     def render(self):
         if self.render_mode is None or self.core.instance is None:
             return None
-        return render_rgb(self.core) if self.render_mode == "rgb_array" else render_ansi(self.core)
+        return render(self.core, self.render_mode)

@@ -10,10 +10,10 @@ from pettingzoo import ParallelEnv
 
 from ..config import EnvConfig
 from ..instances import Instance
-from ..render import render_ansi, render_rgb
+from ..render import render
 from .core import MAPFCore, MetaControllerFn
 
-RENDER_MODES = ["rgb_array", "ansi"]
+RENDER_MODES = ["rgb_array", "ansi", "human"]  # human: print the ANSI frame
 
 
 def primitive_observation_space(fov: int) -> spaces.Dict:
@@ -115,7 +115,7 @@ class PrimitiveParallelEnv(ParallelEnv):
             if out.any():
                 i = int(np.flatnonzero(out)[0])
                 raise ValueError(
-                    f"action {values[i]!r} for {list(actions)[i]} is outside the action space [0, 5)"
+                    f"action {values[i].item()!r} for {list(actions)[i]} is outside the action space [0, 5)"
                 )
             joint[idx] = values
         obs, rewards = self.core.step(joint)
@@ -167,9 +167,7 @@ class PrimitiveParallelEnv(ParallelEnv):
     def render(self):
         if self.render_mode is None or self.core.instance is None:
             return None
-        if self.render_mode == "rgb_array":
-            return render_rgb(self.core)
-        return render_ansi(self.core)
+        return render(self.core, self.render_mode)
 
     def close(self) -> None:
         pass

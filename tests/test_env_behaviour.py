@@ -1,0 +1,219 @@
+"""Observations against brute force, subgoal bookkeeping, rewards, meta controllers, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import make_instance, plain_bfs, plain_channels
+
+import mapf_regions_env
+from mapf_regions_env import PrimitiveJointEnv
+
+STAY, UP, DOWN, LEFT, RIGHT = range(5)
+
+
+def brute_goal_set(inst, regions, agent_region, direction, goal):
+    """Independent subgoal set: the goal vertex, or the target region's cells across the border."""
+    h, w = inst.shape
+    if direction == 0:
+        return [tuple(goal)]
+    target = regions.neighbor[agent_region, direction]
+    dr, dc = [(0, 0), (-1, 0), (1, 0), (0, -1), (0, 1)][direction]
+    cells = []
+    for r in range(h):
+        for c in range(w):
+            pr, pc = r - dr, c - dc
+            if (
+                regions.cell_region[r, c] == target
+                and 0 <= pr < h and 0 <= pc < w
+                and regions.cell_region[pr, pc] == agent_region
+                and not inst.obstacles[r, c] and not inst.obstacles[pr, pc]
+            ):
+                cells.append((r, c))
+    return cells
+
+
+@pytest.mark.parametrize("fov, region", [(11, 10), (5, 4), (7, (3, 8))])
+def test_observations_match_brute_force_along_an_episode(fov, region):
+    env = mapf_regions_env.parallel_env(map_size=(24, 30), num_agents=10, fov=fov, region_size=region)
+    obs, infos = env.reset(seed=11)
+    core = env.core
+    inst = env.instance
+    rng = np.random.default_rng(1)
+    h, w = inst.shape
+    rad = fov // 2
+    for _ in range(25):
+        pos = env.positions()
+        occupied = {tuple(p) for p in pos.tolist()}
+        for i, name in enumerate(env.possible_agents):
+            o, info = obs[name], infos[name]
+            r, c = pos[i]
+            exp_obst = np.ones((fov, fov), np.uint8)
+            exp_agents = np.zeros((fov, fov), np.uint8)
+            for a in range(fov):
+                for b in range(fov):
+                    rr, cc = r - rad + a, c - rad + b
+                    if 0 <= rr < h and 0 <= cc < w:
+                        exp_obst[a, b] = inst.obstacles[rr, cc]
+                        exp_agents[a, b] = (rr, cc) in occupied and (rr, cc) != (r, c)
+            np.testing.assert_array_equal(o["obstacles"], exp_obst)
+            np.testing.assert_array_equal(o["agents"], exp_agents)
+            assert info["region"] == core.regions.cell_region[r, c]
+            cells = brute_goal_set(inst, core.regions, info["region"], info["subgoal_direction"], inst.goals[i])
+            assert cells, "every subgoal has a non-empty goal set"
+            dist = plain_bfs(inst.obstacles, cells)
+            np.testing.assert_array_equal(o["heuristic"], plain_channels(dist, (r, c), fov))
+            mask = [1] + [
+                int(0 <= r + dr < h and 0 <= c + dc < w and not inst.obstacles[r + dr, c + dc])
+                for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1))
+            ]
+            assert o["action_mask"].tolist() == mask
+            assert env.observation_space(name).contains(o)
+        obs, _, _, _, infos = env.step({a: int(rng.integers(5)) for a in env.agents})
+
+
+def test_subgoals_follow_the_shortest_region_route():
+    env = mapf_regions_env.parallel_env(map_size=40, num_agents=8)
+    obs, infos = env.reset(seed=2)
+    core = env.core
+    for i, name in enumerate(env.possible_agents):
+        info = infos[name]
+        goal_region = core.routes.goal_region[i]
+        if info["region"] == goal_region:
+            assert info["subgoal_direction"] == 0 and info["subgoal_region"] == goal_region
+        else:
+            here = core.routes.distance(np.array([i]), np.array([info["region"]]))[0]
+            there = core.routes.distance(np.array([i]), np.array([info["subgoal_region"]]))[0]
+            assert there == here - 1
+            assert core.regions.neighbor[info["region"], info["subgoal_direction"]] == info["subgoal_region"]
+
+
+# A 1 x 6 corridor cut into two regions of 3 cells: [0, 1, 2] [3, 4, 5].
+CORRIDOR = "......"
+
+
+def corridor_env(**kwargs):
+    inst = make_instance(CORRIDOR, [(0, 1), (0, 5)], [(0, 4), (0, 5)])
+    return mapf_regions_env.parallel_env(instance=inst, region_size=3, **kwargs)
+
+
+def test_team_reward_step_penalty_subgoal_and_goal_bonus():
+    env = corridor_env()
+    _, infos = env.reset()
+    assert infos["agent_0"]["subgoal_direction"] == RIGHT and infos["agent_1"]["subgoal_direction"] == 0
+    _, rew, *_ = env.step({"agent_0": RIGHT})  # (0,2): only agent 0 off its goal
+    assert rew == {"agent_0": pytest.approx(-0.0125), "agent_1": pytest.approx(-0.0125)}
+    _, rew, _, _, infos = env.step({"agent_0": RIGHT})  # (0,3): enters its target region
+    assert rew["agent_0"] == pytest.approx((5 - 0.025) / 2)
+    assert infos["agent_0"]["region"] == 1 and infos["agent_0"]["subgoal_direction"] == 0
+    _, rew, term, *_ = env.step({"agent_0": RIGHT})  # (0,4): its goal vertex
+    assert rew["agent_0"] == pytest.approx(2.5) and all(term.values())
+
+
+def test_team_collision_penalty_and_individual_mode():
+    env = corridor_env()
+    env.reset()
+    env.step({"agent_0": RIGHT})
+    env.step({"agent_0": RIGHT})  # agent 0 at (0,3), agent 1 at (0,5)
+    _, rew, _, _, infos = env.step({"agent_0": RIGHT, "agent_1": LEFT})  # both into (0,4)
+    assert rew == {"agent_0": -5.0, "agent_1": -5.0}
+    assert infos["agent_0"]["collided"] and infos["agent_1"]["collided"]
+    env = corridor_env(reward_mode="individual")
+    env.reset()
+    _, rew, _, _, infos = env.step({"agent_0": RIGHT, "agent_1": RIGHT})  # agent 1 walks off the map
+    assert rew["agent_1"] == -5.0 and rew["agent_0"] == pytest.approx(-0.025)
+    assert infos["agent_1"]["collided"] and not infos["agent_0"]["collided"]
+
+
+@pytest.mark.parametrize("once, expected", [(True, [5, 0]), (False, [5, 5])])
+def test_subgoal_reward_once_per_target(once, expected):
+    env = corridor_env(reward_mode="individual", subgoal_reward_once=once)
+    env.reset()
+    bonuses = []
+    for action in (RIGHT, RIGHT, LEFT, RIGHT):  # enter region 1, step back, enter again
+        _, rew, *_ = env.step({"agent_0": action})
+        if action == RIGHT and env.positions()[0, 1] == 3:
+            bonuses.append(round(rew["agent_0"] + 0.025))
+    assert bonuses == expected
+
+
+def test_pluggable_meta_controller_is_called_and_checked():
+    calls = []
+
+    def always_first_valid(core, agents):
+        calls.append(agents.copy())
+        return np.argmax(core.valid_directions(agents)[:, 1:], axis=1) + 1
+
+    env = mapf_regions_env.parallel_env(map_size=40, num_agents=8, meta_controller=always_first_valid)
+    env.reset(seed=0)
+    assert calls and all(np.isin(a, np.arange(8)).all() for a in calls)
+
+    def bad(core, agents):
+        return np.zeros(agents.size, dtype=int)  # "goal" outside the goal region
+
+    env = mapf_regions_env.parallel_env(map_size=40, num_agents=8, meta_controller=bad)
+    with pytest.raises(ValueError, match="subgoal direction 0 for agent"):
+        env.reset(seed=0)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(fov=10), "fov must be odd"),
+        (dict(fov=0), "fov must be an int >= 1"),
+        (dict(fov=-3), "fov must be an int >= 1"),
+        (dict(region_size=0), "region_size must be at least 1"),
+        (dict(region_size=(3, 0)), "region_size"),
+        (dict(obstacle_density=1.0), "obstacle_density"),
+        (dict(map_size=10, num_agents=81), "num_agents = 81 exceeds the 80 free cells"),
+        (dict(max_episode_steps=0), "max_episode_steps"),
+        (dict(reward_mode="selfish"), "reward_mode"),
+        (dict(region="10"), r"unknown option\(s\) \['region'\]"),
+        (dict(level="macro"), "level must be one of"),
+        (dict(render_mode="video"), "render_mode"),
+        (dict(instance="map.txt"), "instance must be an Instance"),
+    ],
+)
+def test_bad_options(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        mapf_regions_env.parallel_env(**kwargs)
+
+
+def test_instance_mismatch_is_an_error():
+    inst = mapf_regions_env.generate_instance(20, 4, seed=0)
+    with pytest.raises(ValueError, match="num_agents 5 does not match"):
+        mapf_regions_env.parallel_env(instance=inst, num_agents=5)
+    with pytest.raises(ValueError, match="map_size 30 does not match"):
+        mapf_regions_env.parallel_env(instance=inst, map_size=30)
+
+
+@pytest.mark.parametrize(
+    "actions, match",
+    [
+        ({"agent_0": 5}, r"action 5 for agent_0 is outside the action space \[0, 5\)"),
+        ({"agent_1": -1}, "outside the action space"),
+        ({"agent_0": 1.5}, "actions must be integers"),
+        ({"agent_9": 0}, "unknown agent 'agent_9'"),
+    ],
+)
+def test_bad_actions_parallel(actions, match):
+    env = mapf_regions_env.parallel_env(map_size=20, num_agents=4)
+    env.reset(seed=0)
+    before = env.positions().copy()
+    with pytest.raises(ValueError, match=match):
+        env.step(actions)
+    np.testing.assert_array_equal(env.positions(), before)  # nothing happened
+    assert env.core.sim.t == 0
+
+
+@pytest.mark.parametrize(
+    "action, match",
+    [(np.array([0, 1, 2]), r"shape \(4,\)"), (np.array([0, 1, 2, 7]), "action 7 for agent 3"),
+     (np.array([0.0, 1, 2, 3]), "integers")],
+)
+def test_bad_actions_joint(action, match):
+    env = PrimitiveJointEnv(map_size=20, num_agents=4)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=match):
+        env.step(action)
+    assert env.core.sim.t == 0

@@ -1,0 +1,129 @@
+"""Regions and heuristic maps, checked against an independent plain-Python BFS."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import grid, plain_bfs, plain_channels
+
+from mapf_regions_env.heuristics import HeuristicCache
+from mapf_regions_env.instances import connected_components, generate_instance
+from mapf_regions_env.regions import UNREACHABLE, RegionRoutes, Regions
+
+DETOUR_MAP = """
+......
+@@@...
+...@..
+......
+......
+......
+"""
+
+
+def test_partition_with_uneven_last_row_and_column():
+    obstacles = np.zeros((7, 10), dtype=bool)
+    reg = Regions(obstacles, (3, 4), connected_components(obstacles))
+    assert reg.grid_shape == (3, 3) and reg.num_regions == 9
+    assert reg.extent.tolist() == [[3, 4], [3, 4], [3, 2], [3, 4], [3, 4], [3, 2], [1, 4], [1, 4], [1, 2]]
+    assert reg.cell_region[6, 9] == 8 and reg.cell_region[2, 3] == 0 and reg.cell_region[3, 4] == 4
+    assert reg.neighbor[4].tolist() == [4, 1, 7, 3, 5]
+    assert reg.neighbor[0].tolist() == [0, -1, 3, -1, 1]
+
+
+def test_edges_only_where_an_agent_can_cross():
+    obstacles = grid(DETOUR_MAP)
+    reg = Regions(obstacles, 3, connected_components(obstacles))
+    # region 0 -> 1 (right): only row 0 crosses, onto cell (0, 3)
+    assert reg.edges[0, 4] and reg.edges[1, 3]
+    assert reg.crossing_cells(0, 4).tolist() == [3]
+    assert sorted(reg.crossing_cells(1, 3).tolist()) == [2]
+    # a border blocked on one side has no edge in either direction
+    blocked = np.zeros((4, 4), dtype=bool)
+    blocked[1, :] = True  # bottom row of the top regions
+    reg2 = Regions(blocked, 2, connected_components(blocked))
+    assert not reg2.edges[0, 2] and not reg2.edges[2, 1]
+    assert reg2.edges[0, 4] and reg2.edges[2, 4]
+
+
+def test_region_routes_use_only_the_goal_component():
+    # Two components: the left column pocket and the rest. The pocket's agent routes only along
+    # the pocket's own crossings.
+    obstacles = grid(
+        """
+        .@....
+        .@....
+        .@....
+        .@....
+        """
+    )
+    comps = connected_components(obstacles)
+    reg = Regions(obstacles, 2, comps)
+    goals = np.array([3 * 6 + 0, 3 * 6 + 5])  # (3,0) pocket, (3,5) main
+    routes = RegionRoutes(reg, goals, comps)
+    # region 0 holds (0,0) of the pocket: its only edge is down
+    assert routes.edge_mask(np.array([0]), np.array([0]))[0].tolist() == [False, False, True, False, False]
+    # the main-component agent can cross region 0 -> 1 at row 0/1? region 0 cols 0-1: col 1 blocked
+    assert not routes.edge_mask(np.array([1]), np.array([0]))[0, 4]
+    assert routes.distance(np.array([0]), np.array([0])).tolist() == [1]
+    # regions: 0 1 2 / 3 4 5; the main goal (3, 5) is in region 5
+    assert routes.distance(np.array([1, 1, 1]), np.array([1, 2, 5])).tolist() == [2, 1, 0]
+    assert routes.distance(np.array([1]), np.array([3])).tolist() == [UNREACHABLE]  # no main cell in 3
+
+
+def test_subgoal_reachable_only_by_leaving_the_region():
+    obstacles = grid(DETOUR_MAP)
+    comps = connected_components(obstacles)
+    reg = Regions(obstacles, 3, comps)
+    for margin in (0, 10):
+        cache = HeuristicCache(obstacles, comps, reg, fov=3, margin=margin)
+        key = 0 * 5 + 4  # region 0 -> right
+        slot = cache.slots(np.array([key]))[0]
+        dist = plain_bfs(obstacles, [(0, 3)])
+        assert dist[2, 2] == 7  # down, right, right, up, up, left, up
+        view = cache.window_view(3)
+        for r, c in [(2, 0), (2, 1), (2, 2), (0, 0)]:
+            got = view[slot, r - 0, c - 0]
+            assert np.array_equal(got, plain_channels(dist, (r, c), 3)), (margin, r, c)
+        # at (2, 2) only "down" lowers the distance (the path leaves region 0)
+        assert view[slot, 2, 2][:, 1, 1].tolist() == [0, 1, 0, 0]
+
+
+@pytest.mark.parametrize(
+    "shape, density, region, fov",
+    [((40, 40), 0.2, 10, 11), ((33, 47), 0.3, (6, 9), 7), ((25, 25), 0.35, 5, 9), ((30, 20), 0.1, 7, 5)],
+)
+def test_every_subgoal_matches_plain_bfs(shape, density, region, fov):
+    inst = generate_instance(shape, num_agents=5, obstacle_density=density, seed=sum(shape))
+    reg = Regions(inst.obstacles, region, inst.components)
+    cache = HeuristicCache(inst.obstacles, inst.components, reg, fov=fov, margin=2)
+    free = np.flatnonzero(~inst.obstacles.ravel())
+    keys = np.concatenate([np.flatnonzero(reg.edges.ravel()), cache.goal_key(free[::37])])
+    slots = cache.slots(keys)
+    view = cache.window_view(fov)
+    rng = np.random.default_rng(0)
+    h, w = shape
+    for key, slot in zip(keys, slots):
+        _, cells = cache.goal_sets(np.array([key]))
+        dist = plain_bfs(inst.obstacles, [divmod(int(c), w) for c in cells])
+        origin_region = cache.origin_region(np.array([key]))[0]
+        r0, c0 = reg.origin[origin_region]
+        eh, ew = reg.extent[origin_region]
+        for _ in range(3):  # a few agent cells in the origin region
+            r, c = r0 + rng.integers(eh), c0 + rng.integers(ew)
+            assert np.array_equal(view[slot, r - r0, c - c0], plain_channels(dist, (r, c), fov)), (key, r, c)
+    assert cache.stats["computed"] == keys.size
+
+
+def test_cache_eviction_keeps_maps_right():
+    inst = generate_instance(30, num_agents=3, seed=3)
+    reg = Regions(inst.obstacles, 10, inst.components)
+    slot_bytes = 4 * 20 * 20
+    cache = HeuristicCache(inst.obstacles, inst.components, reg, fov=11, max_bytes=3 * slot_bytes)
+    keys = np.flatnonzero(reg.edges.ravel())
+    reference = HeuristicCache(inst.obstacles, inst.components, reg, fov=11).compute(keys)
+    for i in range(0, keys.size, 2):
+        use = keys[i : i + 2]
+        slots = cache.slots(use)
+        assert cache.num_used <= 3
+        assert np.array_equal(cache.store[slots], reference[i : i + 2])
+    assert cache.stats["evictions"] > 0
