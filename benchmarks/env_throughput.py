@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import hashlib
 import json
 import os
 import platform
@@ -240,6 +241,40 @@ def _cpu_model() -> str:
     return platform.processor()
 
 
+def src_fingerprint() -> str | None:
+    """sha256 over the package's sources as imported by the workers (to catch edits mid-run)."""
+    import mapf_regions_env
+
+    root = os.path.dirname(os.path.abspath(mapf_regions_env.__file__))
+    h = hashlib.sha256()
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames.sort()
+        for name in sorted(filenames):
+            if name.endswith(".py"):
+                path = os.path.join(dirpath, name)
+                h.update(os.path.relpath(path, root).encode())
+                with open(path, "rb") as f:
+                    h.update(f.read())
+    return h.hexdigest()
+
+
+def git_state() -> dict:
+    import mapf_regions_env
+
+    where = os.path.dirname(os.path.abspath(mapf_regions_env.__file__))
+
+    def git(*cmd: str) -> str | None:
+        proc = subprocess.run(["git", "-C", where, *cmd], capture_output=True, text=True)
+        return proc.stdout.strip() if proc.returncode == 0 else None
+
+    status = git("status", "--porcelain")
+    return {
+        "package_dir": where,
+        "commit": git("rev-parse", "HEAD"),
+        "dirty": None if status is None else [line[3:] for line in status.splitlines()],
+    }
+
+
 def machine_facts(pogema_python: str | None) -> dict:
     from importlib.metadata import PackageNotFoundError, version
 
@@ -317,6 +352,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help=f"python of the POGEMA venv (default: {DEFAULT_POGEMA_PYTHON} if it exists)",
     )
     p.add_argument("--no-pogema", action="store_true", help="do not measure POGEMA")
+    p.add_argument(
+        "--src",
+        default=None,
+        help="import mapf_regions_env from this directory (e.g. a `git archive` export of a commit) "
+        "instead of the installed package, so edits to the checkout during the run cannot leak in",
+    )
     p.add_argument("--json", dest="json_path", default=DEFAULT_JSON, help="write results here")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--api", default="joint", help=argparse.SUPPRESS)
@@ -328,6 +369,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args.apis = [a for a in args.apis.split(",") if a]
     if any(a not in APIS for a in args.apis):
         p.error(f"--apis must be a subset of {APIS}")
+    if args.src is not None:
+        args.src = os.path.abspath(args.src)
+        if not os.path.isdir(os.path.join(args.src, "mapf_regions_env")):
+            p.error(f"--src {args.src} has no mapf_regions_env package")
+        # Workers inherit PYTHONPATH, which precedes the editable install's .pth entry.
+        os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [args.src, os.environ.get("PYTHONPATH")]))
+        sys.path.insert(0, args.src)
     if args.no_pogema:
         args.pogema_python = None
     elif args.pogema_python is None:
@@ -345,6 +393,7 @@ def main(argv: list[str] | None = None) -> None:
 
     date = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     machine = machine_facts(args.pogema_python)
+    source = {"git": git_state(), "src_sha256_start": src_fingerprint()}
     rows: list[dict] = []
     for map_size in args.scales:
         ours = []
@@ -362,16 +411,22 @@ def main(argv: list[str] | None = None) -> None:
             ours.append(aggregate(runs, args.steps))
         pogema = []
         if args.pogema_python:
+            print(f"{map_size}: POGEMA (benchmarks/pogema_throughput.py)", file=sys.stderr, flush=True)
             pogema = run_pogema(args.pogema_python, map_size, args.repeats, args.steps, args.seed) or []
         add_ratios(ours, pogema)
         rows.extend(ours)
         rows.extend(pogema)
 
+    source["src_sha256_end"] = src_fingerprint()
+    source["src_changed_during_run"] = source["src_sha256_end"] != source["src_sha256_start"]
+    if source["src_changed_during_run"]:
+        print("WARNING: package sources changed during the run; rerun for clean numbers", file=sys.stderr)
+
     print(markdown_table(rows))
     if args.json_path:
         os.makedirs(os.path.dirname(os.path.abspath(args.json_path)), exist_ok=True)
         with open(args.json_path, "w") as f:
-            json.dump({"date": date, "machine": machine, "results": rows}, f, indent=2)
+            json.dump({"date": date, "machine": machine, "source": source, "results": rows}, f, indent=2)
             f.write("\n")
         print(f"wrote {args.json_path}", file=sys.stderr)
 

@@ -125,8 +125,13 @@ def test_final_step_carries_metrics_and_clears_agents():
     assert env.agents == []
     m = infos["agent_1"]["metrics"]
     assert set(m) >= {
-        "success", "average_steps", "makespan", "collisions_agents", "collisions_obstacles",
-        "average_steps_lb", "makespan_lb",
+        "success",
+        "average_steps",
+        "makespan",
+        "collisions_agents",
+        "collisions_obstacles",
+        "average_steps_lb",
+        "makespan_lb",
     }
     assert m == env.metrics() and m["success"] == 0.0 and m["steps"] == 5.0
     with pytest.raises(RuntimeError, match="reset"):

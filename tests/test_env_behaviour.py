@@ -4,16 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import make_instance, plain_bfs, plain_channels
 
 import mapf_regions_env
+from conftest import make_instance, plain_bfs, plain_channels
 from mapf_regions_env import PrimitiveJointEnv
 
 STAY, UP, DOWN, LEFT, RIGHT = range(5)
 
 
 def brute_goal_set(inst, regions, agent_region, direction, goal):
-    """Independent subgoal set: the goal vertex, or the target region's cells across the border."""
+    """Independent subgoal set: the goal vertex, or the target region's cells across the border
+    that have a free neighbour outside the agent's region (all crossing cells if none has)."""
     h, w = inst.shape
     if direction == 0:
         return [tuple(goal)]
@@ -25,17 +26,35 @@ def brute_goal_set(inst, regions, agent_region, direction, goal):
             pr, pc = r - dr, c - dc
             if (
                 regions.cell_region[r, c] == target
-                and 0 <= pr < h and 0 <= pc < w
+                and 0 <= pr < h
+                and 0 <= pc < w
                 and regions.cell_region[pr, pc] == agent_region
-                and not inst.obstacles[r, c] and not inst.obstacles[pr, pc]
+                and not inst.obstacles[r, c]
+                and not inst.obstacles[pr, pc]
             ):
                 cells.append((r, c))
-    return cells
+    onward = []
+    for r, c in cells:
+        for nr, nc in ((r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1)):
+            if (
+                0 <= nr < h
+                and 0 <= nc < w
+                and not inst.obstacles[nr, nc]
+                and regions.cell_region[nr, nc] != agent_region
+            ):
+                onward.append((r, c))
+                break
+    return onward or cells
 
 
-@pytest.mark.parametrize("fov, region", [(11, 10), (5, 4), (7, (3, 8))])
-def test_observations_match_brute_force_along_an_episode(fov, region):
-    env = mapf_regions_env.parallel_env(map_size=(24, 30), num_agents=10, fov=fov, region_size=region)
+@pytest.mark.parametrize(
+    "fov, region, goal_approach",
+    [(11, 10, True), (5, 4, True), (7, (3, 8), True), (11, 10, False), (5, 4, False)],
+)
+def test_observations_match_brute_force_along_an_episode(fov, region, goal_approach):
+    env = mapf_regions_env.parallel_env(
+        map_size=(24, 30), num_agents=10, fov=fov, region_size=region, goal_approach=goal_approach
+    )
     obs, infos = env.reset(seed=11)
     core = env.core
     inst = env.instance
@@ -59,7 +78,11 @@ def test_observations_match_brute_force_along_an_episode(fov, region):
             np.testing.assert_array_equal(o["obstacles"], exp_obst)
             np.testing.assert_array_equal(o["agents"], exp_agents)
             assert info["region"] == core.regions.cell_region[r, c]
-            cells = brute_goal_set(inst, core.regions, info["region"], info["subgoal_direction"], inst.goals[i])
+            heading_home = (
+                goal_approach and info["subgoal_region"] == core.regions.cell_region[tuple(inst.goals[i])]
+            )
+            direction = 0 if heading_home else info["subgoal_direction"]  # goal_approach
+            cells = brute_goal_set(inst, core.regions, info["region"], direction, inst.goals[i])
             assert cells, "every subgoal has a non-empty goal set"
             dist = plain_bfs(inst.obstacles, cells)
             np.testing.assert_array_equal(o["heuristic"], plain_channels(dist, (r, c), fov))
@@ -208,8 +231,11 @@ def test_bad_actions_parallel(actions, match):
 
 @pytest.mark.parametrize(
     "action, match",
-    [(np.array([0, 1, 2]), r"shape \(4,\)"), (np.array([0, 1, 2, 7]), "action 7 for agent 3"),
-     (np.array([0.0, 1, 2, 3]), "integers")],
+    [
+        (np.array([0, 1, 2]), r"shape \(4,\)"),
+        (np.array([0, 1, 2, 7]), "action 7 for agent 3"),
+        (np.array([0.0, 1, 2, 3]), "integers"),
+    ],
 )
 def test_bad_actions_joint(action, match):
     env = PrimitiveJointEnv(map_size=20, num_agents=4)

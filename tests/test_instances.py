@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import grid, plain_bfs
 
+from conftest import grid, plain_bfs
 from mapf_regions_env.instances import TABLE_I, Instance, generate_instance
 
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import grid, plain_bfs, plain_channels
 
+from conftest import grid, plain_bfs, plain_channels
 from mapf_regions_env.heuristics import HeuristicCache
 from mapf_regions_env.instances import connected_components, generate_instance
 from mapf_regions_env.regions import UNREACHABLE, RegionRoutes, Regions

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import make_instance
 
+from conftest import make_instance
 from mapf_regions_env.simulator import Simulator
 
 STAY, UP, DOWN, LEFT, RIGHT = range(5)
@@ -69,7 +69,9 @@ def test_following_into_a_vacated_cell_is_allowed():
 
 
 def test_rotation_of_four_is_allowed():
-    sim, ev = run("..\n..", [(0, 0), (0, 1), (1, 1), (1, 0)], [(1, 1), (1, 0), (0, 0), (0, 1)], [RIGHT, DOWN, LEFT, UP])
+    sim, ev = run(
+        "..\n..", [(0, 0), (0, 1), (1, 1), (1, 0)], [(1, 1), (1, 0), (0, 0), (0, 1)], [RIGHT, DOWN, LEFT, UP]
+    )
     assert sim.positions().tolist() == [[0, 1], [1, 1], [1, 0], [0, 0]]
     assert ev.collisions_agents == 0
 

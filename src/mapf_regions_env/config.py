@@ -21,6 +21,10 @@ class EnvConfig:
     reward_mode: "team" (paper: mean reward, -5 for all on any collision) or "individual".
     subgoal_reward_once: pay the subgoal reward at most once per agent and target per episode, which
         closes the "step off and back onto the goal" loop; False pays every accomplishment.
+    goal_approach: when the next region is the agent's goal region, the heuristic channels already
+        point at the goal vertex (the option still ends on entering that region); this stops the
+        border oscillation where the shortest path into the goal region leaves it again. False gives
+        the literal reading: channels toward the border until the agent is inside its goal region.
     heuristic_margin: extra cells around each windowed BFS (speed only; results are exact).
     heuristic_cache_mb: bound on the memory of cached heuristic maps.
     """
@@ -36,6 +40,7 @@ class EnvConfig:
     subgoal_reward: float = 5.0
     collision_penalty: float = -5.0
     subgoal_reward_once: bool = True
+    goal_approach: bool = True
     heuristic_margin: int = 10
     heuristic_cache_mb: float = 256.0
 

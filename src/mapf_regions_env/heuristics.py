@@ -3,11 +3,13 @@ the BFS distance to the subgoal set", computed on the real grid (paths may leave
 
 A subgoal is identified by an integer key:
 - `region * 5 + d` (d = 1..4): the region subgoal region -> its neighbour in direction d; the goal set
-  is the neighbour's cells that an agent can step onto from `region` (the border crossings);
+  is the neighbour's cells that an agent can step onto from `region` (the border crossings), less
+  dead ends (see `Regions.subgoal_cells`);
 - `5 * num_regions + cell`: the goal vertex `cell` (flat index), used inside the goal region.
 
-An agent only reads a subgoal's channels while it is inside the subgoal's origin region, so each
-subgoal stores its channels over that region grown by the FoV radius (the "interior"). Distances are
+An agent only reads a subgoal's channels while it is inside the subgoal's origin region (or, with
+`reach` > 0, within `reach` cells of it), so each subgoal stores its channels over that region grown
+by the FoV radius plus `reach` (the "interior"). Distances are
 found by one BFS batched over many subgoals at once, each in a window = interior grown by one cell plus
 `margin`. A windowed distance is provably exact where it is no longer than the shortest possible
 detour outside the window (the L1 distance from the cell to outside plus from outside to the goal
@@ -28,6 +30,12 @@ _ONE, _ZERO, _ALL = np.uint64(1), np.uint64(0), np.uint64(2**64 - 1)
 _LOW = np.array([(1 << n) - 1 for n in range(65)], dtype=np.uint64)  # _LOW[n]: the n lowest bits set
 
 
+def _interval(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """uint64 masks with bits lo..hi set (clipped to 0..63; empty where hi < lo)."""
+    lo, hi = np.clip(lo, 0, 64), np.clip(hi + 1, 0, 64)
+    return np.where(hi > lo, _LOW[hi] & ~_LOW[lo], _ZERO)
+
+
 def _unpack(words: np.ndarray, width: int) -> np.ndarray:
     """(..., width) uint8 bits of uint64 words, bit 0 first."""
     bits = np.unpackbits(
@@ -46,15 +54,16 @@ class HeuristicCache:
         regions: Regions,
         fov: int,
         margin: int = 10,
+        reach: int = 0,
         max_bytes: int = 256 * 2**20,
     ):
         self.obstacles = obstacles
         self.components = components
         self.regions = regions
-        self.radius = fov // 2
+        self.grow = fov // 2 + reach  # how far the stored interior extends past the region
         self.margin = margin
         hr, wr = regions.region_shape
-        self.interior_shape = (hr + 2 * self.radius, wr + 2 * self.radius)
+        self.interior_shape = (hr + 2 * self.grow, wr + 2 * self.grow)
         h, w = obstacles.shape
         self.goal_key_base = 5 * regions.num_regions
         self.key_slot = np.full(self.goal_key_base + h * w, -1, dtype=np.int32)
@@ -131,13 +140,11 @@ class HeuristicCache:
         keys = np.asarray(keys, dtype=np.int64)
         is_goal = keys >= self.goal_key_base
         rk = np.where(is_goal, 0, keys)
-        lo, hi = self.regions.crossing_ptr[rk], self.regions.crossing_ptr[rk + 1]
+        lo, hi = self.regions.goal_ptr[rk], self.regions.goal_ptr[rk + 1]
         counts = np.where(is_goal, 1, hi - lo)
         owner = np.repeat(np.arange(keys.size), counts)
         pos = np.arange(owner.size) - np.repeat(np.cumsum(counts) - counts, counts)
-        crossing = self.regions.crossing_target[
-            np.minimum(lo[owner] + pos, len(self.regions.crossing_target) - 1)
-        ]
+        crossing = self.regions.goal_target[np.minimum(lo[owner] + pos, len(self.regions.goal_target) - 1)]
         cells = np.where(is_goal[owner], keys[owner] - self.goal_key_base, crossing)
         return owner, cells
 
@@ -162,7 +169,7 @@ class HeuristicCache:
 
     def _margins(self) -> list[int]:
         """Window margins to try; a window row must fit one 64-bit word."""
-        widest = 64 - max(self.regions.region_shape) - 2 * (self.radius + 1)
+        widest = 64 - max(self.regions.region_shape) - 2 * (self.grow + 1)
         if widest < 0:
             return []
         return sorted({min(self.margin, widest // 2), widest // 2})
@@ -176,7 +183,7 @@ class HeuristicCache:
         """
         h, w = self.obstacles.shape
         hr, wr = self.regions.region_shape
-        ext = self.radius + 1 + margin
+        ext = self.grow + 1 + margin
         hw, ww = hr + 2 * ext, wr + 2 * ext
         top = self.regions.origin[self.origin_region(keys)] - ext  # window top-left, map coords
         owner, cells = self.goal_sets(keys)
@@ -190,9 +197,10 @@ class HeuristicCache:
         front &= free
         unseen = free & ~front
 
-        # A path leaving the window through side s is at least the L1 distance from the cell past
-        # side s plus from past side s back to the goal set: cells reached later than that bound
-        # might have a shorter path outside, so their window fails the certificate.
+        # A path from v leaving the window through side s is at least as long as the L1 distance from
+        # v past side s and back to the nearest goal cell: side_d_s(v) + side_d_s(g) + the offset
+        # along the side, bounded below with the goal set's row/column span. Cells reached later
+        # than that bound might have a shorter path outside, so their window fails the certificate.
         open_side = np.stack([top[:, 0] > 0, top[:, 0] + hw < h, top[:, 1] > 0, top[:, 1] + ww < w], 1)
         side_d = np.stack([gr + 1, hw - gr, gc + 1, ww - gc], axis=1)
         goal_side = np.full((keys.size, 4), 1 << 30, dtype=np.int64)
@@ -203,6 +211,13 @@ class HeuristicCache:
         inner = np.where(inner_rows, _LOW[ww - a] & ~_LOW[a], _ZERO)[None, :]
         t_safe = a + 1 + int(goal_side.min())  # no cell can fail before this level
         row_idx = np.arange(hw)[None, :]
+        span = np.full((keys.size, 4), 0, dtype=np.int64)  # goal rows [min, max], cols [min, max]
+        span[:, 0] = span[:, 2] = 1 << 20
+        np.minimum.at(span[:, 0], owner, gr)
+        np.maximum.at(span[:, 1], owner, gr)
+        np.minimum.at(span[:, 2], owner, gc)
+        np.maximum.at(span[:, 3], owner, gc)
+        off_rows = np.maximum(np.maximum(span[:, 0, None] - row_idx, row_idx - span[:, 1, None]), 0)
         bad = np.zeros(keys.size, dtype=bool)
 
         up, down, left, right = (np.zeros_like(free) for _ in range(4))
@@ -222,19 +237,26 @@ class HeuristicCache:
             right |= new & s_right
             unseen &= ~new
             if t > t_safe:
-                thr = t - goal_side  # cells with side distance < thr fail on that side
-                band_rows = (row_idx < thr[:, 0, None] - 1) | (row_idx > hw - thr[:, 1, None])
-                band_cols = _LOW[np.clip(thr[:, 2] - 1, 0, 64)] | ~_LOW[np.clip(ww - thr[:, 3] + 1, 0, 64)]
-                band = np.where(band_rows, _ALL, band_cols[:, None])
+                # per row: how far (along the row) from the goal columns a cell may be and still fail
+                up_th = t - 1 - goal_side[:, 0, None] - row_idx
+                down_th = t - goal_side[:, 1, None] - (hw - row_idx)
+                band = _interval(span[:, 2, None] - up_th + 1, span[:, 3, None] + up_th - 1)
+                band |= _interval(span[:, 2, None] - down_th + 1, span[:, 3, None] + down_th - 1)
+                band |= _LOW[np.clip(t - 1 - goal_side[:, 2, None] - off_rows, 0, 64)]
+                band |= ~_LOW[np.clip(ww - t + goal_side[:, 3, None] + off_rows + 1, 0, 64)]
                 bad |= (new & inner & band).any(axis=1)
             front = new
 
         # Free cells never reached are exact only if no goal cell shares their component.
         lost = unseen & inner
-        for k in np.flatnonzero(lost.any(axis=1) & ~bad):
-            lr, lc = np.nonzero(_unpack(lost[k], 64))
+        check = np.flatnonzero(lost.any(axis=1) & ~bad)
+        if check.size:
+            kk, lr, lc = np.nonzero(_unpack(lost[check], 64))
+            k = check[kk]
+            n_lab = np.int64(self.components.max()) + 1
             lab = self.components[top[k, 0] + lr, top[k, 1] + lc]
-            bad[k] = np.isin(lab, self.components.ravel()[cells[owner == k]]).any()
+            shared = np.isin(k * n_lab + lab, owner * n_lab + self.components.ravel()[cells])
+            bad[k[shared]] = True
 
         hi, wi = self.interior_shape
         sl = slice(a + 1, a + 1 + hi)
@@ -257,8 +279,8 @@ class HeuristicCache:
         if self._graph is None:
             self._graph = grid_graph(self.obstacles)
         owner, cells = self.goal_sets(keys)
-        top = self.regions.origin[self.origin_region(keys)] - self.radius - 1
-        pad = self.radius + 1 + max(self.regions.region_shape)
+        top = self.regions.origin[self.origin_region(keys)] - self.grow - 1
+        pad = self.grow + 1 + max(self.regions.region_shape)
         field = np.full((h + 2 * pad, w + 2 * pad), INF, dtype=np.int32)
         out = np.empty((keys.size, hi + 2, wi + 2), dtype=np.int32)
         for k in range(keys.size):

@@ -83,9 +83,8 @@ class Instance:
         bad = np.flatnonzero(s_lab != g_lab)
         if bad.size:
             i = int(bad[0])
-            raise ValueError(
-                f"goals[{i}] = {tuple(self.goals[i].tolist())} is unreachable from starts[{i}] = {tuple(self.starts[i].tolist())}"
-            )
+            goal, start = tuple(self.goals[i].tolist()), tuple(self.starts[i].tolist())
+            raise ValueError(f"goals[{i}] = {goal} is unreachable from starts[{i}] = {start}")
 
     def _check_cells(self, name: str, cells: np.ndarray) -> np.ndarray:
         """Check an (M, 2) array of cells: integer, on the map, free, unique."""

@@ -158,9 +158,8 @@ def read_scen(path: PathLike) -> ScenEntries:
         try:
             length = float(fields["optimal_length"])
         except ValueError:
-            raise ValueError(
-                f"{path}: line {lineno}: field optimal_length must be a number, got {fields['optimal_length']!r}"
-            ) from None
+            bad = fields["optimal_length"]
+            raise ValueError(f"{path}: line {lineno}: field optimal_length must be a number, got {bad!r}") from None
         ints.append(row)
         names.append(fields["map"])
         lengths.append(length)

@@ -18,11 +18,19 @@ class FovObserver:
     """Builds the stacked (M, ...) observation arrays of the primitive level."""
 
     def __init__(
-        self, obstacles: np.ndarray, regions: Regions, cache: HeuristicCache, fov: int, blocked: np.ndarray
+        self,
+        obstacles: np.ndarray,
+        regions: Regions,
+        cache: HeuristicCache,
+        goal_cache: HeuristicCache,
+        fov: int,
+        blocked: np.ndarray,
     ):
         self.fov = fov
         self.radius = r = fov // 2
         self.cache = cache
+        self.goal_cache = goal_cache
+        self._reach = goal_cache.grow - r
         h, w = obstacles.shape
         self._obstacle_view = sliding_window_view(
             np.pad(obstacles.astype(np.uint8), r, constant_values=1), (fov, fov)
@@ -48,17 +56,41 @@ class FovObserver:
         flat[self._grid_index[new]] = 1
 
     def observe(
-        self, row: np.ndarray, col: np.ndarray, cells: np.ndarray, slots: np.ndarray
+        self,
+        row: np.ndarray,
+        col: np.ndarray,
+        cells: np.ndarray,
+        slots: np.ndarray,
+        goal_mode: np.ndarray,
+        goal_origin: np.ndarray,
     ) -> dict[str, np.ndarray]:
-        """Stacked observations: agents/obstacles (M, l, l), heuristic (M, 4, l, l), action_mask (M, 5)."""
+        """Stacked observations: agents/obstacles (M, l, l), heuristic (M, 4, l, l), action_mask (M, 5).
+
+        `slots` index the region cache, or the goal cache where `goal_mode`; `goal_origin` (M, 2) is
+        the top-left cell of each agent's goal region.
+        """
         agents = self._agent_view[row, col]  # a block's top-left in padded coords is the agent's cell
         agents[:, self.radius, self.radius] = 0  # "other agents": the centre is the observer itself
-        heuristic = self.cache.window_view(self.fov)[
-            slots, self._in_region[0][cells], self._in_region[1][cells]
-        ]
+        n_goal = np.count_nonzero(goal_mode)
+        if n_goal == 0:
+            heuristic = self._region_blocks(slots, cells)
+        elif n_goal == len(goal_mode):
+            heuristic = self._goal_blocks(slots, row, col, goal_origin)
+        else:
+            g, r = np.flatnonzero(goal_mode), np.flatnonzero(~goal_mode)
+            heuristic = np.empty((len(row), 4, self.fov, self.fov), dtype=np.uint8)
+            heuristic[r] = self._region_blocks(slots[r], cells[r])
+            heuristic[g] = self._goal_blocks(slots[g], row[g], col[g], goal_origin[g])
         return {
             "agents": agents,
             "obstacles": self._obstacle_view[row, col],
             "heuristic": heuristic,
             "action_mask": self.mask_table[cells],
         }
+
+    def _region_blocks(self, slots: np.ndarray, cells: np.ndarray) -> np.ndarray:
+        return self.cache.window_view(self.fov)[slots, self._in_region[0][cells], self._in_region[1][cells]]
+
+    def _goal_blocks(self, slots, row, col, goal_origin) -> np.ndarray:
+        view = self.goal_cache.window_view(self.fov)
+        return view[slots, row - goal_origin[:, 0] + self._reach, col - goal_origin[:, 1] + self._reach]

@@ -79,10 +79,33 @@ class Regions:
         self.edges = np.zeros((self.num_regions, 5), dtype=bool)
         self.edges.ravel()[self.crossing_key] = True
 
+        # Subgoal goal sets: the crossing cells, less the dead ends (a cell whose only free
+        # neighbours lie back in the origin region; stepping there only leads back), unless every
+        # crossing of that border is one.
+        src_region = self.crossing_key // 5
+        r, c = np.divmod(self.crossing_target, w)
+        onward = np.zeros(r.size, dtype=bool)
+        for dr, dc in DELTAS[1:]:
+            nr, nc_ = r + dr, c + dc
+            inside = (nr >= 0) & (nr < h) & (nc_ >= 0) & (nc_ < w)
+            nr, nc_ = np.where(inside, nr, 0), np.where(inside, nc_, 0)
+            onward |= inside & free[nr, nc_] & (self.cell_region[nr, nc_] != src_region)
+        any_onward = np.zeros(self.num_regions * 5, dtype=bool)
+        any_onward[self.crossing_key[onward]] = True
+        keep = onward | ~any_onward[self.crossing_key]
+        self.goal_target = self.crossing_target[keep]
+        self.goal_ptr = np.searchsorted(self.crossing_key[keep], np.arange(self.num_regions * 5 + 1))
+
     def crossing_cells(self, region: int, direction: int) -> np.ndarray:
         """Flat cells of the neighbour in `direction` that an agent in `region` can step onto."""
         k = region * 5 + direction
         return self.crossing_target[self.crossing_ptr[k] : self.crossing_ptr[k + 1]]
+
+    def subgoal_cells(self, region: int, direction: int) -> np.ndarray:
+        """The goal set of the subgoal region -> its neighbour in `direction`: crossing cells that
+        lead on into the neighbour (all crossing cells if none does)."""
+        k = region * 5 + direction
+        return self.goal_target[self.goal_ptr[k] : self.goal_ptr[k + 1]]
 
     def edges_for(self, label: int) -> np.ndarray:
         """(num_regions, 5) bool: edges whose crossings lie in component `label`."""

@@ -60,17 +60,29 @@ class MAPFCore:
                 margin=cfg.heuristic_margin,
                 max_bytes=int(cfg.heuristic_cache_mb * 2**20),
             )
+            # Goal-vertex maps reach one region further, so that an agent heading into its goal region
+            # can already follow the true shortest path to its goal (see EnvConfig.goal_approach).
+            self.goal_cache = HeuristicCache(
+                instance.obstacles,
+                instance.components,
+                self.regions,
+                cfg.fov,
+                margin=cfg.heuristic_margin,
+                reach=max(self.regions.region_shape) if cfg.goal_approach else 0,
+                max_bytes=int(cfg.heuristic_cache_mb * 2**20),
+            )
             self.observer = FovObserver(
-                instance.obstacles, self.regions, self.cache, cfg.fov, self.sim.blocked
+                instance.obstacles, self.regions, self.cache, self.goal_cache, cfg.fov, self.sim.blocked
             )
             self.routes = RegionRoutes(self.regions, self.sim.goal, instance.components)
+            self.goal_origin = self.regions.origin[self.routes.goal_region]
             # Paper III-B.1: every subgoal is known once the map is partitioned, so compute all the
             # heuristic maps now when they fit the cache budget (otherwise lazily, as agents need them).
-            keys = np.concatenate(
-                [np.flatnonzero(self.regions.edges.ravel()), self.cache.goal_key(self.sim.goal)]
-            )
-            if keys.size <= self.cache.max_slots:
-                self.cache.slots(keys)
+            region_keys = np.flatnonzero(self.regions.edges.ravel())
+            if region_keys.size <= self.cache.max_slots:
+                self.cache.slots(region_keys)
+            if self.num_agents <= self.goal_cache.max_slots:
+                self.goal_cache.slots(self.goal_cache.goal_key(self.sim.goal))
         self.sim.reset()
         self.observer.place(self.sim.pos)
 
@@ -87,7 +99,6 @@ class MAPFCore:
         self.region = self.regions.cell_region_flat[self.sim.pos].astype(np.int64)
         self.sub_dir = np.zeros(m, dtype=np.int64)
         self.sub_target = self.region.copy()
-        self.sub_key = np.zeros(m, dtype=np.int64)
         self.needs_subgoal = np.zeros(m, dtype=bool)
         self.last_events: StepEvents | None = None
         self.rewards = np.zeros(m, dtype=np.float64)
@@ -130,16 +141,27 @@ class MAPFCore:
         ok[in_range] = self.valid_directions(agents[in_range])[np.arange(in_range.sum()), d[in_range]]
         if not ok.all():
             i = int(np.flatnonzero(~ok)[0])
+            agent = int(agents[i])
+            valid = np.flatnonzero(self.valid_directions(agents[i : i + 1])[0]).tolist()
             raise ValueError(
-                f"subgoal direction {int(d[i])} for agent {int(agents[i])} in region {int(self.region[agents[i]])} "
-                f"is not allowed (valid: {np.flatnonzero(self.valid_directions(agents[i : i + 1])[0]).tolist()})"
+                f"subgoal direction {int(d[i])} for agent {agent} in region {int(self.region[agent])} "
+                f"is not allowed (valid: {valid})"
             )
         region = self.region[agents]
         self.sub_dir[agents] = d
         self.sub_target[agents] = np.where(d == 0, region, self.regions.neighbor[region, d])
-        self.sub_key[agents] = np.where(d == 0, self.cache.goal_key(self.sim.goal[agents]), region * 5 + d)
         self.needs_subgoal[agents] = False
-        self.slots = self.cache.slots(self.sub_key)
+        # Heuristic maps: the goal vertex's in the goal region (and, with goal_approach, when the next
+        # region is the goal region), otherwise the border crossing's of region -> next region.
+        if self.config.goal_approach:
+            self.goal_mode = self.sub_target == self.routes.goal_region
+        else:
+            self.goal_mode = self.sub_dir == 0
+        gm = self.goal_mode
+        keys = np.where(gm, self.goal_cache.goal_key(self.sim.goal), self.region * 5 + self.sub_dir)
+        self.slots = np.empty(self.num_agents, dtype=np.int64)
+        self.slots[~gm] = self.cache.slots(keys[~gm])
+        self.slots[gm] = self.goal_cache.slots(keys[gm])
 
     # ------------------------------------------------------------------- step
     def step(self, actions: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
@@ -207,7 +229,7 @@ class MAPFCore:
     # ---------------------------------------------------------------- reading
     def observe(self) -> dict[str, np.ndarray]:
         sim = self.sim
-        return self.observer.observe(sim.row, sim.col, sim.pos, self.slots)
+        return self.observer.observe(sim.row, sim.col, sim.pos, self.slots, self.goal_mode, self.goal_origin)
 
     def check_actions(self, actions: object) -> np.ndarray:
         """(M,) int64 actions, or a ValueError naming the bad value."""
