@@ -159,7 +159,8 @@ def read_scen(path: PathLike) -> ScenEntries:
             length = float(fields["optimal_length"])
         except ValueError:
             bad = fields["optimal_length"]
-            raise ValueError(f"{path}: line {lineno}: field optimal_length must be a number, got {bad!r}") from None
+            msg = f"{path}: line {lineno}: field optimal_length must be a number, got {bad!r}"
+            raise ValueError(msg) from None
         ints.append(row)
         names.append(fields["map"])
         lengths.append(length)
