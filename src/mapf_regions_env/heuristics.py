@@ -18,6 +18,8 @@ set); cells that fail that check send the whole subgoal to an exact full-map BFS
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 from scipy.sparse.csgraph import dijkstra
@@ -60,7 +62,9 @@ class HeuristicCache:
         self.obstacles = obstacles
         self.components = components
         self.regions = regions
-        self.grow = fov // 2 + reach  # how far the stored interior extends past the region
+        self.radius = fov // 2
+        self.reach = reach
+        self.grow = self.radius + reach  # how far the stored interior extends past the region
         self.margin = margin
         hr, wr = regions.region_shape
         self.interior_shape = (hr + 2 * self.grow, wr + 2 * self.grow)
@@ -82,14 +86,17 @@ class HeuristicCache:
     def goal_key(self, cells: np.ndarray) -> np.ndarray:
         return self.goal_key_base + np.asarray(cells, dtype=np.int64)
 
-    def slots(self, keys: np.ndarray) -> np.ndarray:
-        """Slots holding the maps of `keys` (all keys in use now), computing the missing ones."""
+    def slots(self, keys: np.ndarray, in_use: Callable[[], np.ndarray] | None = None) -> np.ndarray:
+        """Slots holding the maps of `keys`, computing the missing ones. When the budget is full, every
+        slot whose key is neither in `keys` nor in `in_use()` (the keys other agents still read) is freed."""
         keys = np.asarray(keys, dtype=np.int64)
         slots = self.key_slot[keys]
         if (slots < 0).any():
             missing = np.unique(keys[slots < 0])
             if self.num_used + missing.size > self.max_slots:
-                self._evict(keep=np.unique(keys[slots >= 0]))
+                live = keys[slots >= 0] if in_use is None else np.concatenate([keys[slots >= 0], in_use()])
+                live = np.unique(live)
+                self._evict(keep=live[self.key_slot[live] >= 0])
             self._reserve(self.num_used + missing.size)
             new = np.arange(self.num_used, self.num_used + missing.size, dtype=np.int32)
             self.store[new] = self.compute(missing)
@@ -149,14 +156,29 @@ class HeuristicCache:
         return owner, cells
 
     def compute(self, keys: np.ndarray) -> np.ndarray:
-        """(len(keys), Hi, Wi, 4) uint8 channels, exact: a bit-parallel BFS in windows, a larger window
-        for the keys it cannot certify, and a full-map BFS for whatever is left."""
+        """(len(keys), Hi, Wi, 4) uint8 channels, exact. Region subgoals are only read inside their
+        region, so they cover the region grown by the FoV radius (centred in the slot, zeros around);
+        goal vertices cover `reach` cells more."""
         keys = np.asarray(keys, dtype=np.int64)
         self.stats["computed"] += keys.size
-        out = np.empty((keys.size, *self.interior_shape, 4), dtype=np.uint8)
+        out = np.zeros((keys.size, *self.interior_shape, 4), dtype=np.uint8)
+        is_goal = keys >= self.goal_key_base
+        for sel, grow in ((~is_goal, self.radius), (is_goal, self.grow)):
+            if sel.any():
+                ch = self._compute_grown(keys[sel], grow)
+                o = self.grow - grow
+                out[sel, o : o + ch.shape[1], o : o + ch.shape[2]] = ch
+        return out
+
+    def _compute_grown(self, keys: np.ndarray, grow: int) -> np.ndarray:
+        """Channels over the origin region grown by `grow`: a bit-parallel BFS in windows, a larger
+        window for the keys it cannot certify, and a full-map BFS for whatever is left."""
+        hr, wr = self.regions.region_shape
+        shape = (hr + 2 * grow, wr + 2 * grow)
+        out = np.empty((keys.size, *shape, 4), dtype=np.uint8)
         todo = np.arange(keys.size)
-        for margin in self._margins():
-            ch, ok = self._window_channels(keys[todo], margin)
+        for margin in self._margins(grow):
+            ch, ok = self._window_channels(keys[todo], margin, grow)
             out[todo[ok]] = ch[ok]
             self.stats["windowed"] += int(ok.sum())
             todo = todo[~ok]
@@ -164,17 +186,17 @@ class HeuristicCache:
                 break
         if todo.size:
             self.stats["full_bfs"] += todo.size
-            out[todo] = channels(self._full_bfs(keys[todo]), 1, self.interior_shape)
+            out[todo] = channels(self._full_bfs(keys[todo], grow), 1, shape)
         return out
 
-    def _margins(self) -> list[int]:
+    def _margins(self, grow: int) -> list[int]:
         """Window margins to try; a window row must fit one 64-bit word."""
-        widest = 64 - max(self.regions.region_shape) - 2 * (self.grow + 1)
+        widest = 64 - max(self.regions.region_shape) - 2 * (grow + 1)
         if widest < 0:
             return []
         return sorted({min(self.margin, widest // 2), widest // 2})
 
-    def _window_channels(self, keys: np.ndarray, margin: int) -> tuple[np.ndarray, np.ndarray]:
+    def _window_channels(self, keys: np.ndarray, margin: int, grow: int) -> tuple[np.ndarray, np.ndarray]:
         """Bit-parallel BFS in windows grown by `margin`: channels on the interior, and which are exact.
 
         Each window row is one uint64 word (bit j = column j), so one BFS level over all K windows is
@@ -183,7 +205,7 @@ class HeuristicCache:
         """
         h, w = self.obstacles.shape
         hr, wr = self.regions.region_shape
-        ext = self.grow + 1 + margin
+        ext = grow + 1 + margin
         hw, ww = hr + 2 * ext, wr + 2 * ext
         top = self.regions.origin[self.origin_region(keys)] - ext  # window top-left, map coords
         owner, cells = self.goal_sets(keys)
@@ -258,7 +280,7 @@ class HeuristicCache:
             shared = np.isin(k * n_lab + lab, owner * n_lab + self.components.ravel()[cells])
             bad[k[shared]] = True
 
-        hi, wi = self.interior_shape
+        hi, wi = hr + 2 * grow, wr + 2 * grow
         sl = slice(a + 1, a + 1 + hi)
         ch = np.stack([_unpack(x[:, sl] >> np.uint64(a + 1), wi) for x in (up, down, left, right)], axis=-1)
         return ch, ~bad
@@ -272,15 +294,15 @@ class HeuristicCache:
             self._pad = pad
         return self._words, self._pad
 
-    def _full_bfs(self, keys: np.ndarray) -> np.ndarray:
+    def _full_bfs(self, keys: np.ndarray, grow: int) -> np.ndarray:
         """Exact distances on interior + 1 from one full-map multi-source BFS per key."""
         h, w = self.obstacles.shape
-        hi, wi = self.interior_shape
+        hi, wi = (n + 2 * grow for n in self.regions.region_shape)
         if self._graph is None:
             self._graph = grid_graph(self.obstacles)
         owner, cells = self.goal_sets(keys)
-        top = self.regions.origin[self.origin_region(keys)] - self.grow - 1
-        pad = self.grow + 1 + max(self.regions.region_shape)
+        top = self.regions.origin[self.origin_region(keys)] - grow - 1
+        pad = grow + 1 + max(self.regions.region_shape)
         field = np.full((h + 2 * pad, w + 2 * pad), INF, dtype=np.int32)
         out = np.empty((keys.size, hi + 2, wi + 2), dtype=np.int32)
         for k in range(keys.size):

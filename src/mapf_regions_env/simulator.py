@@ -69,6 +69,7 @@ class Simulator:
         self.occ[self.pos] = self._ids
         self.t = 0
         self.on_goal = self.pos == self.goal
+        self.num_on_goal = int(np.count_nonzero(self.on_goal))
         self.arrival = np.zeros(self.num_agents, dtype=np.int64)  # valid where on_goal
         self.collisions_agents = 0
         self.collisions_obstacles = 0
@@ -89,10 +90,11 @@ class Simulator:
         # Edge conflicts: i moves onto j's cell while j moves onto i's.
         other = self.occ[target]
         swap = moved & (other >= 0)
-        if swap.any():
+        if np.count_nonzero(swap):
             swap[swap] = target[other[swap]] == pos[swap]
-            if swap.any():
-                ca += int(swap.sum()) // 2
+            n_swap = np.count_nonzero(swap)
+            if n_swap:
+                ca += n_swap // 2
                 target[swap] = pos[swap]
                 hit_agent |= swap
                 moved &= ~swap
@@ -101,7 +103,7 @@ class Simulator:
         claim = self._claim
         ids = self._ids
         claim[target] = ids
-        if (claim[target] != ids).any():
+        if np.count_nonzero(claim[target] != ids):
             ca += self._undo_vertex_conflicts(target, pos, hit_agent)
             moved = target != pos
         self.occ[pos] = -1
@@ -113,6 +115,7 @@ class Simulator:
         arrived = on_goal > self.on_goal
         self.arrival[arrived] = self.t
         self.on_goal = on_goal
+        self.num_on_goal = int(np.count_nonzero(on_goal))
         co = int(np.count_nonzero(hit_obstacle))
         self.collisions_agents += ca
         self.collisions_obstacles += co
@@ -139,7 +142,7 @@ class Simulator:
 
     @property
     def all_on_goal(self) -> bool:
-        return bool(self.on_goal.all())
+        return self.num_on_goal == self.num_agents
 
     # ------------------------------------------------------------------ metrics
     def arrival_times(self) -> np.ndarray:

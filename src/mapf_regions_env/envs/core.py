@@ -52,17 +52,9 @@ class MAPFCore:
             self.instance = instance
             self.sim = Simulator(instance)
             self.regions = Regions(instance.obstacles, cfg.region_size, instance.components)
-            self.cache = HeuristicCache(
-                instance.obstacles,
-                instance.components,
-                self.regions,
-                cfg.fov,
-                margin=cfg.heuristic_margin,
-                max_bytes=int(cfg.heuristic_cache_mb * 2**20),
-            )
             # Goal-vertex maps reach one region further, so that an agent heading into its goal region
             # can already follow the true shortest path to its goal (see EnvConfig.goal_approach).
-            self.goal_cache = HeuristicCache(
+            self.cache = HeuristicCache(
                 instance.obstacles,
                 instance.components,
                 self.regions,
@@ -71,18 +63,16 @@ class MAPFCore:
                 reach=max(self.regions.region_shape) if cfg.goal_approach else 0,
                 max_bytes=int(cfg.heuristic_cache_mb * 2**20),
             )
-            self.observer = FovObserver(
-                instance.obstacles, self.regions, self.cache, self.goal_cache, cfg.fov, self.sim.blocked
-            )
+            self.observer = FovObserver(instance.obstacles, self.cache, cfg.fov, self.sim.blocked)
             self.routes = RegionRoutes(self.regions, self.sim.goal, instance.components)
             self.goal_origin = self.regions.origin[self.routes.goal_region]
             # Paper III-B.1: every subgoal is known once the map is partitioned, so compute all the
             # heuristic maps now when they fit the cache budget (otherwise lazily, as agents need them).
-            region_keys = np.flatnonzero(self.regions.edges.ravel())
-            if region_keys.size <= self.cache.max_slots:
-                self.cache.slots(region_keys)
-            if self.num_agents <= self.goal_cache.max_slots:
-                self.goal_cache.slots(self.goal_cache.goal_key(self.sim.goal))
+            keys = np.concatenate(
+                [np.flatnonzero(self.regions.edges.ravel()), self.cache.goal_key(self.sim.goal)]
+            )
+            if keys.size <= self.cache.max_slots:
+                self.cache.slots(keys)
         self.sim.reset()
         self.observer.place(self.sim.pos)
 
@@ -100,6 +90,9 @@ class MAPFCore:
         self.sub_dir = np.zeros(m, dtype=np.int64)
         self.sub_target = self.region.copy()
         self.needs_subgoal = np.zeros(m, dtype=bool)
+        self.keys = np.zeros(m, dtype=np.int64)  # each agent's heuristic map: key, cache slot, and
+        self.slots = np.zeros(m, dtype=np.int64)  # the top-left cell of the region it is centred on
+        self.anchor = np.zeros((m, 2), dtype=np.int64)
         self.last_events: StepEvents | None = None
         self.rewards = np.zeros(m, dtype=np.float64)
         if cfg.subgoal_reward_once:
@@ -148,20 +141,20 @@ class MAPFCore:
                 f"is not allowed (valid: {valid})"
             )
         region = self.region[agents]
+        target = np.where(d == 0, region, self.regions.neighbor[region, d])
         self.sub_dir[agents] = d
-        self.sub_target[agents] = np.where(d == 0, region, self.regions.neighbor[region, d])
+        self.sub_target[agents] = target
         self.needs_subgoal[agents] = False
         # Heuristic maps: the goal vertex's in the goal region (and, with goal_approach, when the next
-        # region is the goal region), otherwise the border crossing's of region -> next region.
+        # region is the goal region), otherwise the border crossings' of region -> next region.
         if self.config.goal_approach:
-            self.goal_mode = self.sub_target == self.routes.goal_region
+            gm = target == self.routes.goal_region[agents]
         else:
-            self.goal_mode = self.sub_dir == 0
-        gm = self.goal_mode
-        keys = np.where(gm, self.goal_cache.goal_key(self.sim.goal), self.region * 5 + self.sub_dir)
-        self.slots = np.empty(self.num_agents, dtype=np.int64)
-        self.slots[~gm] = self.cache.slots(keys[~gm])
-        self.slots[gm] = self.goal_cache.slots(keys[gm])
+            gm = d == 0
+        keys = np.where(gm, self.cache.goal_key(self.sim.goal[agents]), region * 5 + d)
+        self.keys[agents] = keys
+        self.anchor[agents] = np.where(gm[:, None], self.goal_origin[agents], self.regions.origin[region])
+        self.slots[agents] = self.cache.slots(keys, in_use=lambda: self.keys)
 
     # ------------------------------------------------------------------- step
     def step(self, actions: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
@@ -173,8 +166,8 @@ class MAPFCore:
         self.observer.move(old, sim.pos)
         region = self.regions.cell_region_flat[sim.pos]
         changed = region != self.region
-        any_changed = bool(changed.any())
-        any_arrived = bool(ev.arrived.any())
+        any_changed = np.count_nonzero(changed) > 0  # count_nonzero: the cheapest "any" on small arrays
+        any_arrived = np.count_nonzero(ev.arrived) > 0
 
         # Intrinsic reward (II-B.3): step penalty off the goal, bonus per accomplished subgoal.
         bonus = None
@@ -195,7 +188,7 @@ class MAPFCore:
             if hit:
                 value = cfg.collision_penalty
             else:
-                value = cfg.step_penalty * (m - np.count_nonzero(sim.on_goal)) / m
+                value = cfg.step_penalty * (m - sim.num_on_goal) / m
                 if bonus is not None:
                     value += bonus.sum() / m
             rewards = np.full(m, value)
@@ -220,27 +213,26 @@ class MAPFCore:
 
     @property
     def terminated(self) -> bool:
-        return self.sim.all_on_goal
+        return self.sim.num_on_goal == self.num_agents
 
     @property
     def truncated(self) -> bool:
-        return self.sim.t >= self.config.max_episode_steps and not self.sim.all_on_goal
+        return self.sim.t >= self.config.max_episode_steps and self.sim.num_on_goal < self.num_agents
 
     # ---------------------------------------------------------------- reading
     def observe(self) -> dict[str, np.ndarray]:
         sim = self.sim
-        return self.observer.observe(sim.row, sim.col, sim.pos, self.slots, self.goal_mode, self.goal_origin)
+        return self.observer.observe(sim.row, sim.col, sim.pos, self.slots, self.anchor)
 
     def check_actions(self, actions: object) -> np.ndarray:
         """(M,) int64 actions, or a ValueError naming the bad value."""
         a = np.asarray(actions)
         if a.shape != (self.num_agents,):
             raise ValueError(f"actions must have shape ({self.num_agents},), got {a.shape}")
-        if a.size and not np.issubdtype(a.dtype, np.integer):
+        if a.dtype.kind not in "iu":
             raise ValueError(f"actions must be integers in [0, 5), got dtype {a.dtype}")
-        bad = (a < 0) | (a > 4)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
+        if a.min() < 0 or a.max() > 4:
+            i = int(np.flatnonzero((a < 0) | (a > 4))[0])
             raise ValueError(f"action {a[i].item()!r} for agent {i} is outside the action space [0, 5)")
         return a.astype(np.int64, copy=False)
 
