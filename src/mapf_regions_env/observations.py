@@ -42,19 +42,16 @@ class FovObserver:
         flat[self._grid_index[new]] = 1
 
     def observe(
-        self, row: np.ndarray, col: np.ndarray, cells: np.ndarray, slots: np.ndarray, anchor: np.ndarray
+        self, row: np.ndarray, col: np.ndarray, cells: np.ndarray, slots: np.ndarray, offset: np.ndarray
     ) -> dict[str, np.ndarray]:
         """Stacked observations: agents/obstacles (M, l, l), heuristic (M, 4, l, l), action_mask (M, 5).
 
-        `slots` index each agent's heuristic map in the cache; `anchor` (M, 2) is the top-left cell of
-        the region that map is centred on.
+        `slots` index each agent's heuristic map in the cache; `offset` (M, 2) added to the agent's
+        cell gives its FoV block's top-left inside that map.
         """
         agents = self._agent_view[row, col]  # a block's top-left in padded coords is the agent's cell
         agents[:, self.radius, self.radius] = 0  # "other agents": the centre is the observer itself
-        reach = self.cache.reach
-        heuristic = self.cache.window_view(self.fov)[
-            slots, row - anchor[:, 0] + reach, col - anchor[:, 1] + reach
-        ]
+        heuristic = self.cache.window_view(self.fov)[slots, row + offset[:, 0], col + offset[:, 1]]
         return {
             "agents": agents,
             "obstacles": self._obstacle_view[row, col],

@@ -59,6 +59,8 @@ class Simulator:
         self.next_cell = nxt.ravel()
         self.blocked = blocked.ravel()
         self._claim = np.empty(h * w, dtype=np.int64)  # scratch for vertex-conflict detection
+        self._none = np.zeros(self.num_agents, dtype=bool)
+        self._none.setflags(write=False)
         self.reset()
 
     def reset(self) -> None:
@@ -85,7 +87,7 @@ class Simulator:
         target = self.next_cell[move]
         hit_obstacle = self.blocked[move]
         moved = target != pos
-        hit_agent = np.zeros(self.num_agents, dtype=bool)
+        hit_agent = self._none  # replaced by a fresh array only when an agent conflict happens
         ca = 0
         # Edge conflicts: i moves onto j's cell while j moves onto i's.
         other = self.occ[target]
@@ -96,7 +98,7 @@ class Simulator:
             if n_swap:
                 ca += n_swap // 2
                 target[swap] = pos[swap]
-                hit_agent |= swap
+                hit_agent = swap
                 moved &= ~swap
         # Vertex conflicts, undone round after round until none is left. The claim array detects
         # them in O(M): with repeated indices the last write wins, so losers read another id.
@@ -104,6 +106,7 @@ class Simulator:
         ids = self._ids
         claim[target] = ids
         if np.count_nonzero(claim[target] != ids):
+            hit_agent = hit_agent.copy()
             ca += self._undo_vertex_conflicts(target, pos, hit_agent)
             moved = target != pos
         self.occ[pos] = -1

@@ -90,9 +90,11 @@ class MAPFCore:
         self.sub_dir = np.zeros(m, dtype=np.int64)
         self.sub_target = self.region.copy()
         self.needs_subgoal = np.zeros(m, dtype=bool)
-        self.keys = np.zeros(m, dtype=np.int64)  # each agent's heuristic map: key, cache slot, and
-        self.slots = np.zeros(m, dtype=np.int64)  # the top-left cell of the region it is centred on
-        self.anchor = np.zeros((m, 2), dtype=np.int64)
+        # each agent's heuristic map: its key, its cache slot, and the offset from the agent's cell to
+        # its FoV block inside that slot (the slot is centred on the agent's or the goal's region)
+        self.keys = np.zeros(m, dtype=np.int64)
+        self.slots = np.zeros(m, dtype=np.int64)
+        self.heuristic_offset = np.zeros((m, 2), dtype=np.int64)
         self.last_events: StepEvents | None = None
         self.rewards = np.zeros(m, dtype=np.float64)
         if cfg.subgoal_reward_once:
@@ -100,9 +102,11 @@ class MAPFCore:
             self._paid_goal = np.zeros(m, dtype=bool)
         everyone = np.arange(m)
         if self.auto_subgoals:
-            self.set_subgoals(everyone, self._meta_directions(everyone))
+            self.set_subgoals(
+                everyone, self._meta_directions(everyone), check=self.meta_controller is not shortest_route
+            )
         else:  # the options level decides; until then agents head for the shortest-route region
-            self.set_subgoals(everyone, self._meta_directions(everyone, shortest_route))
+            self.set_subgoals(everyone, self._meta_directions(everyone, shortest_route), check=False)
             self.needs_subgoal[:] = True
         return self.observe()
 
@@ -122,24 +126,14 @@ class MAPFCore:
         mask[:, 0] = region == self.routes.goal_region[agents]
         return mask
 
-    def set_subgoals(self, agents: np.ndarray, directions: np.ndarray) -> None:
-        """Give `agents` new subgoals (0 = goal vertex, 1..4 = neighbouring region)."""
+    def set_subgoals(self, agents: np.ndarray, directions: np.ndarray, check: bool = True) -> None:
+        """Give `agents` new subgoals (0 = goal vertex, 1..4 = neighbouring region); `check=False`
+        skips validation, for directions from the built-in meta controller."""
         agents = np.asarray(agents, dtype=np.int64)
         d = np.asarray(directions)
-        if d.shape != agents.shape or (d.size and not np.issubdtype(d.dtype, np.integer)):
-            raise ValueError(f"subgoal directions must be {agents.shape} integers, got {d.dtype} {d.shape}")
-        d = d.astype(np.int64)
-        in_range = (d >= 0) & (d <= 4)
-        ok = in_range.copy()
-        ok[in_range] = self.valid_directions(agents[in_range])[np.arange(in_range.sum()), d[in_range]]
-        if not ok.all():
-            i = int(np.flatnonzero(~ok)[0])
-            agent = int(agents[i])
-            valid = np.flatnonzero(self.valid_directions(agents[i : i + 1])[0]).tolist()
-            raise ValueError(
-                f"subgoal direction {int(d[i])} for agent {agent} in region {int(self.region[agent])} "
-                f"is not allowed (valid: {valid})"
-            )
+        if check:
+            self._check_directions(agents, d)
+        d = d.astype(np.int64, copy=False)
         region = self.region[agents]
         target = np.where(d == 0, region, self.regions.neighbor[region, d])
         self.sub_dir[agents] = d
@@ -153,8 +147,24 @@ class MAPFCore:
             gm = d == 0
         keys = np.where(gm, self.cache.goal_key(self.sim.goal[agents]), region * 5 + d)
         self.keys[agents] = keys
-        self.anchor[agents] = np.where(gm[:, None], self.goal_origin[agents], self.regions.origin[region])
+        anchor = np.where(gm[:, None], self.goal_origin[agents], self.regions.origin[region])
+        self.heuristic_offset[agents] = self.cache.reach - anchor
         self.slots[agents] = self.cache.slots(keys, in_use=lambda: self.keys)
+
+    def _check_directions(self, agents: np.ndarray, d: np.ndarray) -> None:
+        if d.shape != agents.shape or (d.size and d.dtype.kind not in "iu"):
+            raise ValueError(f"subgoal directions must be {agents.shape} integers, got {d.dtype} {d.shape}")
+        in_range = (d >= 0) & (d <= 4)
+        ok = in_range.copy()
+        ok[in_range] = self.valid_directions(agents[in_range])[np.arange(in_range.sum()), d[in_range]]
+        if not ok.all():
+            i = int(np.flatnonzero(~ok)[0])
+            agent = int(agents[i])
+            valid = np.flatnonzero(self.valid_directions(agents[i : i + 1])[0]).tolist()
+            raise ValueError(
+                f"subgoal direction {int(d[i])} for agent {agent} in region {int(self.region[agent])} "
+                f"is not allowed (valid: {valid})"
+            )
 
     # ------------------------------------------------------------------- step
     def step(self, actions: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
@@ -206,7 +216,9 @@ class MAPFCore:
             self.region = region.astype(np.int64)
             moved_on = np.flatnonzero(changed)
             controller = self.meta_controller if self.auto_subgoals else shortest_route
-            self.set_subgoals(moved_on, self._meta_directions(moved_on, controller))
+            self.set_subgoals(
+                moved_on, self._meta_directions(moved_on, controller), check=controller is not shortest_route
+            )
         if not self.auto_subgoals and (any_changed or any_arrived):
             self.needs_subgoal |= changed | (ev.arrived & (self.sub_dir == 0))
         return self.observe(), rewards
@@ -222,7 +234,7 @@ class MAPFCore:
     # ---------------------------------------------------------------- reading
     def observe(self) -> dict[str, np.ndarray]:
         sim = self.sim
-        return self.observer.observe(sim.row, sim.col, sim.pos, self.slots, self.anchor)
+        return self.observer.observe(sim.row, sim.col, sim.pos, self.slots, self.heuristic_offset)
 
     def check_actions(self, actions: object) -> np.ndarray:
         """(M,) int64 actions, or a ValueError naming the bad value."""

@@ -101,24 +101,7 @@ class PrimitiveParallelEnv(ParallelEnv):
     def step(self, actions: dict[str, Any]):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset() first")
-        joint = np.zeros(self.core.num_agents, dtype=np.int64)
-        if actions:
-            try:
-                idx = [self._index[a] for a in actions]
-            except KeyError as err:
-                raise ValueError(f"action for unknown agent {err.args[0]!r}") from None
-            values = np.array(list(actions.values()))
-            if values.ndim != 1 or not np.issubdtype(values.dtype, np.integer):
-                bad = next(v for v in actions.values() if not _is_int(v))
-                raise ValueError(f"actions must be integers in [0, 5), got {bad!r}")
-            out = (values < 0) | (values > 4)
-            if out.any():
-                i = int(np.flatnonzero(out)[0])
-                raise ValueError(
-                    f"action {values[i].item()!r} for {list(actions)[i]} is outside the action space [0, 5)"
-                )
-            joint[idx] = values
-        obs, rewards = self.core.step(joint)
+        obs, rewards = self.core.step(self._joint_actions(actions))
         done = self.core.terminated or self.core.truncated
         agents = self.agents
         obs_d = self._per_agent(obs)
@@ -130,11 +113,37 @@ class PrimitiveParallelEnv(ParallelEnv):
             self.agents = []
         return obs_d, rew_d, term_d, trunc_d, info_d
 
+    def _joint_actions(self, actions: dict[str, Any]) -> np.ndarray:
+        """(M,) int64 array from the action dict (missing agents stay), or a ValueError."""
+        names = list(actions)
+        values = np.array(list(actions.values()))
+        if names == self.possible_agents:  # the usual case: every agent, in order
+            joint = values
+        else:
+            joint = np.zeros(self.core.num_agents, dtype=np.int64)
+            try:
+                idx = [self._index[a] for a in names]
+            except KeyError as err:
+                raise ValueError(f"action for unknown agent {err.args[0]!r}") from None
+        if values.size:
+            if values.ndim != 1 or values.dtype.kind not in "iu":
+                bad = next(v for v in actions.values() if not _is_int(v))
+                raise ValueError(f"actions must be integers in [0, 5), got {bad!r}")
+            if values.min() < 0 or values.max() > 4:
+                i = int(np.flatnonzero((values < 0) | (values > 4))[0])
+                raise ValueError(
+                    f"action {values[i].item()!r} for {names[i]} is outside the action space [0, 5)"
+                )
+            if joint is not values:
+                joint[idx] = values
+        return joint.astype(np.int64, copy=False)
+
     def _per_agent(self, obs: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
-        a, o, h, m = obs["agents"], obs["obstacles"], obs["heuristic"], obs["action_mask"]
+        # iterating an array yields its rows as views: cheaper than indexing agent by agent
+        rows = zip(obs["agents"], obs["obstacles"], obs["heuristic"], obs["action_mask"])
         return {
-            name: {"agents": a[i], "obstacles": o[i], "heuristic": h[i], "action_mask": m[i]}
-            for i, name in enumerate(self.possible_agents)
+            name: {"agents": a, "obstacles": o, "heuristic": h, "action_mask": m}
+            for name, (a, o, h, m) in zip(self.possible_agents, rows)
         }
 
     def _infos(self, final: bool) -> dict[str, dict[str, Any]]:
