@@ -13,20 +13,32 @@ from typing import Any
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from .config import EnvConfig
-from .envs import MAPFCore, PrimitiveJointEnv, PrimitiveParallelEnv
+from .envs import MAPFCore, OptionsJointEnv, OptionsParallelEnv, PrimitiveJointEnv, PrimitiveParallelEnv
 from .instances import TABLE_I, Instance, generate_instance
 from .movingai import load_movingai, save_movingai
 
 __version__ = "0.1.0"
-LEVELS = ("primitive",)
+LEVELS = {"primitive": PrimitiveParallelEnv, "options": OptionsParallelEnv}
 
 
-def parallel_env(level: str = "primitive", **kwargs: Any) -> PrimitiveParallelEnv:
-    """The PettingZoo ParallelEnv of `level`; keyword options as in `EnvConfig`, plus `instance`,
-    `meta_controller` and `render_mode`."""
+def parallel_env(level: str = "primitive", **kwargs: Any) -> PrimitiveParallelEnv | OptionsParallelEnv:
+    """The PettingZoo ParallelEnv of `level` ("primitive": one move per agent per step; "options": one
+    region subgoal per decision). Keyword options as in `EnvConfig`, plus `instance`, `render_mode`,
+    and `meta_controller` (primitive) or `low_level`, `region_view`, `extrinsic_reward`,
+    `invalid_subgoal` (options)."""
     if level not in LEVELS:
-        raise ValueError(f"level must be one of {LEVELS}, got {level!r}")
-    return PrimitiveParallelEnv(**kwargs)
+        raise ValueError(f"level must be one of {tuple(LEVELS)}, got {level!r}")
+    return LEVELS[level](**kwargs)
+
+
+def options_env(**kwargs: Any):
+    """The options level as a PettingZoo AECEnv."""
+    return env(level="options", **kwargs)
+
+
+def options_parallel_env(**kwargs: Any) -> OptionsParallelEnv:
+    """The options level as a PettingZoo ParallelEnv (same as `parallel_env(level="options")`)."""
+    return OptionsParallelEnv(**kwargs)
 
 
 def env(level: str = "primitive", **kwargs: Any):
@@ -38,12 +50,20 @@ def _register() -> None:
     import gymnasium
     import pettingzoo
 
-    gym_id = "mapf_regions_env/MAPF-v0"
-    if gym_id not in gymnasium.registry:
-        gymnasium.register(id=gym_id, entry_point="mapf_regions_env.envs.joint:PrimitiveJointEnv")
-    if gym_id not in pettingzoo.parallel_registry:
-        pettingzoo.register("parallel", gym_id, entry_point="mapf_regions_env:parallel_env")
-        pettingzoo.register("aec", gym_id, entry_point="mapf_regions_env:env")
+    for env_id, joint, parallel, aec in (
+        ("mapf_regions_env/MAPF-v0", "envs.joint:PrimitiveJointEnv", "parallel_env", "env"),
+        (
+            "mapf_regions_env/MAPFOptions-v0",
+            "envs.options:OptionsJointEnv",
+            "options_parallel_env",
+            "options_env",
+        ),
+    ):
+        if env_id not in gymnasium.registry:
+            gymnasium.register(id=env_id, entry_point=f"mapf_regions_env.{joint}")
+        if env_id not in pettingzoo.parallel_registry:
+            pettingzoo.register("parallel", env_id, entry_point=f"mapf_regions_env:{parallel}")
+            pettingzoo.register("aec", env_id, entry_point=f"mapf_regions_env:{aec}")
 
 
 _register()
@@ -53,10 +73,14 @@ __all__ = [
     "EnvConfig",
     "Instance",
     "MAPFCore",
+    "OptionsJointEnv",
+    "OptionsParallelEnv",
     "PrimitiveJointEnv",
     "PrimitiveParallelEnv",
     "env",
     "generate_instance",
+    "options_env",
+    "options_parallel_env",
     "load_movingai",
     "parallel_env",
     "save_movingai",

@@ -11,6 +11,7 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 from .heuristics import HeuristicCache
+from .regions import RegionRoutes, Regions
 
 
 class FovObserver:
@@ -57,4 +58,44 @@ class FovObserver:
             "obstacles": self._obstacle_view[row, col],
             "heuristic": heuristic,
             "action_mask": self.mask_table[cells],
+        }
+
+
+class RegionObserver:
+    """The upper level's triad <N, T, H~> over the k x k regions centred on each agent's region (II-A.1)."""
+
+    def __init__(self, regions: Regions, view: int = 5):
+        self.regions = regions
+        self.view = view
+        self.half = view // 2
+        nr, nc = regions.grid_shape
+        ids = np.pad(np.arange(regions.num_regions).reshape(nr, nc), self.half, constant_values=-1)
+        self._ids_view = sliding_window_view(ids, (view, view))  # [gr, gc] -> region ids around
+
+    def observe(
+        self, region: np.ndarray, target: np.ndarray, heading_out: np.ndarray, routes: RegionRoutes
+    ) -> dict[str, np.ndarray]:
+        """agents (M, k, k): agents now in each region; targets (M, k, k): agents heading into it
+        (next region != own region); heuristic (M, 4, k, k): moving up/down/left/right from that region
+        lowers the region-graph distance to the agent's goal region (over its component's edges);
+        off_map (M, k, k): 1 outside the region grid."""
+        n = self.regions.num_regions
+        m = region.size
+        counts = np.bincount(region, minlength=n)
+        incoming = np.bincount(target[heading_out], minlength=n)
+        gr, gc = np.divmod(region, self.regions.grid_shape[1])
+        ids = self._ids_view[gr, gc]  # (M, k, k)
+        off = ids < 0
+        safe = np.where(off, 0, ids)
+        agents_ = np.arange(m)[:, None, None]
+        dist = routes.distance(agents_, safe).astype(np.int64)  # (M, k, k)
+        nbr = self.regions.neighbor[safe, 1:]  # (M, k, k, 4)
+        edges = routes.edges[routes.label_index[agents_], safe][..., 1:]  # (M, k, k, 4)
+        nbr_dist = routes.distance(agents_[..., None], np.maximum(nbr, 0))
+        lower = edges & (nbr >= 0) & (nbr_dist < dist[..., None]) & ~off[..., None]
+        return {
+            "agents": np.where(off, 0, counts[safe]).astype(np.int32),
+            "targets": np.where(off, 0, incoming[safe]).astype(np.int32),
+            "heuristic": np.moveaxis(lower, -1, 1).astype(np.uint8),
+            "off_map": off.astype(np.uint8),
         }

@@ -2,6 +2,7 @@
 
 from .core import MAPFCore
 from .joint import PrimitiveJointEnv
+from .options import OptionsJointEnv, OptionsParallelEnv
 from .primitive import PrimitiveParallelEnv
 
-__all__ = ["MAPFCore", "PrimitiveJointEnv", "PrimitiveParallelEnv"]
+__all__ = ["MAPFCore", "OptionsJointEnv", "OptionsParallelEnv", "PrimitiveJointEnv", "PrimitiveParallelEnv"]

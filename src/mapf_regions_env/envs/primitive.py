@@ -101,7 +101,7 @@ class PrimitiveParallelEnv(ParallelEnv):
     def step(self, actions: dict[str, Any]):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset() first")
-        obs, rewards = self.core.step(self._joint_actions(actions))
+        obs, rewards = self.core.step(joint_actions(actions, self.possible_agents, self._index)[0])
         done = self.core.terminated or self.core.truncated
         agents = self.agents
         obs_d = self._per_agent(obs)
@@ -112,31 +112,6 @@ class PrimitiveParallelEnv(ParallelEnv):
         if done:
             self.agents = []
         return obs_d, rew_d, term_d, trunc_d, info_d
-
-    def _joint_actions(self, actions: dict[str, Any]) -> np.ndarray:
-        """(M,) int64 array from the action dict (missing agents stay), or a ValueError."""
-        names = list(actions)
-        values = np.array(list(actions.values()))
-        if names == self.possible_agents:  # the usual case: every agent, in order
-            joint = values
-        else:
-            joint = np.zeros(self.core.num_agents, dtype=np.int64)
-            try:
-                idx = [self._index[a] for a in names]
-            except KeyError as err:
-                raise ValueError(f"action for unknown agent {err.args[0]!r}") from None
-        if values.size:
-            if values.ndim != 1 or values.dtype.kind not in "iu":
-                bad = next(v for v in actions.values() if not _is_int(v))
-                raise ValueError(f"actions must be integers in [0, 5), got {bad!r}")
-            if values.min() < 0 or values.max() > 4:
-                i = int(np.flatnonzero((values < 0) | (values > 4))[0])
-                raise ValueError(
-                    f"action {values[i].item()!r} for {names[i]} is outside the action space [0, 5)"
-                )
-            if joint is not values:
-                joint[idx] = values
-        return joint.astype(np.int64, copy=False)
 
     def _per_agent(self, obs: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
         # iterating an array yields its rows as views: cheaper than indexing agent by agent
@@ -180,6 +155,34 @@ class PrimitiveParallelEnv(ParallelEnv):
 
     def close(self) -> None:
         pass
+
+
+def joint_actions(
+    actions: dict[str, Any], agents: list[str], index: dict[str, int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """(M,) int64 actions from a PettingZoo action dict (missing agents get 0), and which agents
+    were given one; a ValueError names an unknown agent or a value outside [0, 5)."""
+    names = list(actions)
+    values = np.array(list(actions.values()))
+    if names == agents:  # the usual case: every agent, in order
+        joint, given = values, np.ones(len(agents), dtype=bool)
+    else:
+        try:
+            idx = [index[a] for a in names]
+        except KeyError as err:
+            raise ValueError(f"action for unknown agent {err.args[0]!r}") from None
+        joint, given = np.zeros(len(agents), dtype=np.int64), np.zeros(len(agents), dtype=bool)
+        given[idx] = True
+    if values.size:
+        if values.ndim != 1 or values.dtype.kind not in "iu":
+            bad = next(v for v in actions.values() if not _is_int(v))
+            raise ValueError(f"actions must be integers in [0, 5), got {bad!r}")
+        if values.min() < 0 or values.max() > 4:
+            i = int(np.flatnonzero((values < 0) | (values > 4))[0])
+            raise ValueError(f"action {values[i].item()!r} for {names[i]} is outside the action space [0, 5)")
+        if joint is not values:
+            joint[idx] = values
+    return joint.astype(np.int64, copy=False), given
 
 
 def _is_int(v: Any) -> bool:

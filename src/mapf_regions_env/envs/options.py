@@ -1,0 +1,299 @@
+"""The options level (paper II-A): each decision picks an agent's next region; a low-level controller
+then moves the agents at the primitive level until some agent's option ends.
+
+Option life cycle, per agent:
+1. The agent needs a subgoal (at reset, or when its previous option ended): `needs_subgoal` is set.
+2. `step(actions)` applies its action: 0 = head for the goal vertex (only in its goal region),
+   1..4 = the neighbouring region up/down/left/right (only along region-graph edges).
+   Actions of agents whose option is still running are ignored.
+3. The low-level controller drives everyone, one primitive step at a time, until at least one agent's
+   option ends — it enters another region (normally the target), or it arrives on its goal vertex
+   while heading for it — or the episode ends.
+4. Its reward is the extrinsic reward F (`extrinsic_reward` per arrival on its goal vertex) summed
+   over the primitive steps since its last decision; `info["duration"]` is that number of steps, so
+   an SMDP learner discounts the next value by gamma ** duration.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from ..controllers import GreedyController, shortest_route
+from ..instances import Instance
+from ..observations import RegionObserver
+from ..render import render
+from .core import MAPFCore
+from .primitive import RENDER_MODES, joint_actions, make_core
+
+LowLevelFn = Callable[[dict[str, np.ndarray]], np.ndarray]
+INVALID_SUBGOAL = ("raise", "shortest_route")
+
+
+def options_observation_space(m: int, view: int, stacked: int | None = None) -> spaces.Dict:
+    """One agent's region triad <N, T, H~> over view x view regions (stacked: M agents at once)."""
+    lead = () if stacked is None else (stacked,)
+    grid = (*lead, view, view)
+    return spaces.Dict(
+        {
+            "agents": spaces.Box(0, m, grid, np.int32),
+            "targets": spaces.Box(0, m, grid, np.int32),
+            "heuristic": spaces.Box(0, 1, (*lead, 4, view, view), np.uint8),
+            "off_map": spaces.Box(0, 1, grid, np.uint8),
+            "action_mask": spaces.Box(0, 1, (*lead, 5), np.int8),
+        }
+    )
+
+
+class OptionsCore:
+    """Array-level options loop shared by the PettingZoo and gymnasium facades."""
+
+    def __init__(
+        self,
+        core: MAPFCore,
+        low_level: LowLevelFn | None,
+        region_view: int,
+        extrinsic_reward: float,
+        invalid_subgoal: str,
+    ):
+        if region_view < 1 or region_view % 2 == 0:
+            raise ValueError(f"region_view must be a positive odd int, got {region_view!r}")
+        if invalid_subgoal not in INVALID_SUBGOAL:
+            raise ValueError(f"invalid_subgoal must be one of {INVALID_SUBGOAL}, got {invalid_subgoal!r}")
+        if low_level is not None and not callable(low_level):
+            raise ValueError(f"low_level must be a callable from observations to actions, got {low_level!r}")
+        self.core = core
+        self.low_level = low_level
+        self._default_low_level = low_level is None  # the built-in greedy controller, reseeded by reset
+        self.region_view = region_view
+        self.extrinsic_reward = extrinsic_reward
+        self.invalid_subgoal = invalid_subgoal
+        self._observer: RegionObserver | None = None
+
+    def reset(self, seed: int | None) -> dict[str, np.ndarray]:
+        core = self.core
+        self.primitive_obs = core.reset(seed)
+        if self._default_low_level and (self.low_level is None or seed is not None):
+            self.low_level = GreedyController(seed=seed)
+        if self._observer is None or self._observer.regions is not core.regions:
+            self._observer = RegionObserver(core.regions, self.region_view)
+        m = core.num_agents
+        self.pending_reward = np.zeros(m)
+        self.duration = np.zeros(m, dtype=np.int64)  # primitive steps since the last decision
+        self.invalid = np.zeros(m, dtype=bool)
+        return self.observe()
+
+    def step(self, actions: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+        """Apply subgoals, run the low level until an option ends; returns (obs, rewards, durations)."""
+        core = self.core
+        deciding = np.flatnonzero(core.needs_subgoal)
+        self.invalid[:] = False
+        if deciding.size:
+            chosen = np.asarray(actions)[deciding]
+            if self.invalid_subgoal == "shortest_route":
+                ok = core.valid_directions(deciding)[np.arange(deciding.size), np.clip(chosen, 0, 4)]
+                ok &= (chosen >= 0) & (chosen <= 4)
+                if not ok.all():
+                    self.invalid[deciding[~ok]] = True
+                    chosen = chosen.copy()
+                    chosen[~ok] = core._meta_directions(deciding[~ok], shortest_route)
+            core.set_subgoals(deciding, chosen)
+            self.duration[deciding] = 0
+            self.pending_reward[deciding] = 0.0
+        while True:
+            low = np.asarray(self.low_level(self.primitive_obs))
+            self.primitive_obs, _ = core.step(core.check_actions(low))
+            self.duration += 1
+            self.pending_reward += self.extrinsic_reward * core.last_events.arrived
+            if core.needs_subgoal.any() or core.terminated or core.truncated:
+                break
+        ended = core.needs_subgoal | core.terminated | core.truncated
+        rewards = np.where(ended, self.pending_reward, 0.0)
+        self.pending_reward[ended] = 0.0
+        return self.observe(), rewards, self.duration.copy()
+
+    def observe(self) -> dict[str, np.ndarray]:
+        core = self.core
+        heading_out = core.sub_target != core.region
+        obs = self._observer.observe(core.region, core.sub_target, heading_out, core.routes)
+        obs["action_mask"] = core.valid_directions(np.arange(core.num_agents)).astype(np.int8)
+        return obs
+
+    def agent_info(self) -> dict[str, np.ndarray]:
+        info = self.core.agent_info()
+        info["needs_subgoal"] = self.core.needs_subgoal.copy()
+        info["duration"] = self.duration.copy()
+        info["invalid_subgoal"] = self.invalid.copy()
+        return info
+
+
+class OptionsParallelEnv(ParallelEnv):
+    """Region subgoals as PettingZoo actions, with a low-level controller underneath (see module doc)."""
+
+    metadata = {"name": "mapf_regions_env_options_v0", "render_modes": RENDER_MODES, "render_fps": 4}
+
+    def __init__(
+        self,
+        instance: Instance | None = None,
+        low_level: LowLevelFn | None = None,
+        region_view: int = 5,
+        extrinsic_reward: float = 1.0,
+        invalid_subgoal: str = "raise",
+        render_mode: str | None = None,
+        max_cycles: int | None = None,
+        **options: Any,
+    ):
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}")
+        self.render_mode = render_mode
+        core = make_core(instance, None, max_cycles, options, auto_subgoals=False)
+        self.options = OptionsCore(core, low_level, region_view, extrinsic_reward, invalid_subgoal)
+        self.core = core
+        self.config = core.config
+        self.possible_agents = [f"agent_{i}" for i in range(core.num_agents)]
+        self.agents: list[str] = []
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        space = options_observation_space(core.num_agents, region_view)
+        self.observation_spaces = dict.fromkeys(self.possible_agents, space)
+        act = spaces.Discrete(5)
+        self.action_spaces = dict.fromkeys(self.possible_agents, act)
+
+    def observation_space(self, agent: str) -> spaces.Space:
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Space:
+        return self.action_spaces[agent]
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        obs = self.options.reset(seed)
+        self.agents = self.possible_agents[:]
+        if seed is not None:
+            self.action_spaces[self.possible_agents[0]].seed(seed)
+        return self._per_agent(obs), self._infos(final=False)
+
+    def step(self, actions: dict[str, Any]):
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode; call reset() first")
+        joint, given = joint_actions(actions, self.possible_agents, self._index)
+        missing = np.flatnonzero(self.core.needs_subgoal & ~given)
+        if missing.size:
+            names = [self.possible_agents[i] for i in missing[:5]]
+            raise ValueError(f"agents {names} need a subgoal but got no action")
+        obs, rewards, _ = self.options.step(joint)
+        term, trunc = self.core.terminated, self.core.truncated
+        agents = self.agents
+        out = (
+            self._per_agent(obs),
+            dict(zip(agents, rewards.tolist())),
+            dict.fromkeys(agents, term),
+            dict.fromkeys(agents, trunc),
+            self._infos(final=term or trunc),
+        )
+        if term or trunc:
+            self.agents = []
+        return out
+
+    def _per_agent(self, obs: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
+        keys = list(obs)
+        return {name: dict(zip(keys, rows)) for name, rows in zip(self.possible_agents, zip(*obs.values()))}
+
+    def _infos(self, final: bool) -> dict[str, dict[str, Any]]:
+        arrays = self.options.agent_info()
+        keys = list(arrays)
+        cols = [arrays[k].tolist() for k in keys]
+        infos = {name: dict(zip(keys, vals)) for name, vals in zip(self.possible_agents, zip(*cols))}
+        if final:
+            metrics = self.core.metrics()
+            for info in infos.values():
+                info["metrics"] = metrics
+        return infos
+
+    def state(self) -> np.ndarray:
+        return self.core.state()
+
+    def metrics(self) -> dict[str, float]:
+        return self.core.metrics()
+
+    def positions(self) -> np.ndarray:
+        return self.core.positions()
+
+    @property
+    def instance(self) -> Instance | None:
+        return self.core.instance
+
+    def render(self):
+        if self.render_mode is None or self.core.instance is None:
+            return None
+        return render(self.core, self.render_mode)
+
+    def close(self) -> None:
+        pass
+
+
+class OptionsJointEnv(gymnasium.Env):
+    """The options level as one gymnasium Env: stacked region triads, `MultiDiscrete([5] * M)` actions
+    (entries of agents whose option is running are ignored); reward = the sum of the agents' F."""
+
+    metadata = {"render_modes": RENDER_MODES, "render_fps": 4}
+
+    def __init__(
+        self,
+        instance: Instance | None = None,
+        low_level: LowLevelFn | None = None,
+        region_view: int = 5,
+        extrinsic_reward: float = 1.0,
+        invalid_subgoal: str = "raise",
+        render_mode: str | None = None,
+        max_cycles: int | None = None,
+        **options: Any,
+    ):
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}")
+        self.render_mode = render_mode
+        core = make_core(instance, None, max_cycles, options, auto_subgoals=False)
+        self.options = OptionsCore(core, low_level, region_view, extrinsic_reward, invalid_subgoal)
+        self.core = core
+        m = core.num_agents
+        self.observation_space = options_observation_space(m, region_view, stacked=m)
+        self.action_space = spaces.MultiDiscrete([5] * m)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.action_space.seed(seed)
+        obs = self.options.reset(seed)
+        return obs, self.options.agent_info()
+
+    def step(self, action):
+        if self.core.instance is None:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(action)
+        if a.shape != (self.core.num_agents,) or a.dtype.kind not in "iu":
+            raise ValueError(
+                f"action must be an integer array of shape ({self.core.num_agents},), got {a.shape}"
+            )
+        if (a < 0).any() or (a > 4).any():
+            raise ValueError("actions must be in [0, 5)")
+        obs, rewards, _ = self.options.step(a)
+        term, trunc = self.core.terminated, self.core.truncated
+        info = self.options.agent_info()
+        info["rewards"] = rewards
+        if term or trunc:
+            info["metrics"] = self.core.metrics()
+        return obs, float(rewards.sum()), term, trunc, info
+
+    def metrics(self) -> dict[str, float]:
+        return self.core.metrics()
+
+    def positions(self) -> np.ndarray:
+        return self.core.positions()
+
+    def render(self):
+        if self.render_mode is None or self.core.instance is None:
+            return None
+        return render(self.core, self.render_mode)
