@@ -90,6 +90,7 @@ class MAPFCore:
         self.sub_dir = np.zeros(m, dtype=np.int64)
         self.sub_target = self.region.copy()
         self.needs_subgoal = np.zeros(m, dtype=bool)
+        self.came_from = np.full(m, -1, dtype=np.int64)  # the region each agent was in before this one
         # each agent's heuristic map: its key, its cache slot, and the offset from the agent's cell to
         # its FoV block inside that slot (the slot is centred on the agent's or the goal's region)
         self.keys = np.zeros(m, dtype=np.int64)
@@ -213,6 +214,7 @@ class MAPFCore:
 
         # An option ends on entering another region, or on arriving at the goal vertex.
         if any_changed:
+            self.came_from[changed] = self.region[changed]
             self.region = region.astype(np.int64)
             moved_on = np.flatnonzero(changed)
             controller = self.meta_controller if self.auto_subgoals else shortest_route

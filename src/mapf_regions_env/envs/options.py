@@ -46,6 +46,7 @@ def options_observation_space(m: int, view: int, stacked: int | None = None) -> 
             "heuristic": spaces.Box(0, 1, (*lead, 4, view, view), np.uint8),
             "off_map": spaces.Box(0, 1, grid, np.uint8),
             "action_mask": spaces.Box(0, 1, (*lead, 5), np.int8),
+            "came_from": spaces.Box(0, 1, (*lead, 5), np.int8),
         }
     )
 
@@ -121,7 +122,10 @@ class OptionsCore:
         core = self.core
         heading_out = core.sub_target != core.region
         obs = self._observer.observe(core.region, core.sub_target, heading_out, core.routes)
-        obs["action_mask"] = core.valid_directions(np.arange(core.num_agents)).astype(np.int8)
+        everyone = np.arange(core.num_agents)
+        obs["action_mask"] = core.valid_directions(everyone).astype(np.int8)
+        came = core.regions.neighbor[core.region, 1:] == core.came_from[:, None]
+        obs["came_from"] = np.concatenate([~came.any(axis=1, keepdims=True), came], axis=1).astype(np.int8)
         return obs
 
     def agent_info(self) -> dict[str, np.ndarray]:
