@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .animation import save_png
 from .controllers import GreedyController
 from .envs.joint import PrimitiveJointEnv
 
@@ -38,15 +39,6 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     print(json.dumps({k: round(v, 3) for k, v in metrics.items()}, indent=2))
     print(f"first and last frame: {path}")
     return metrics
-
-
-def save_png(image: np.ndarray, path: Path) -> None:
-    """Write an (H, W, 3) uint8 image as PNG (needs Pillow: pip install 'helsa-mapf[render]')."""
-    try:
-        from PIL import Image
-    except ImportError as err:  # pragma: no cover - depends on the install
-        raise ImportError("writing PNG needs Pillow: pip install 'helsa-mapf[render]'") from err
-    Image.fromarray(image).save(path)
 
 
 if __name__ == "__main__":

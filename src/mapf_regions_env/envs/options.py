@@ -75,6 +75,7 @@ class OptionsCore:
         self.extrinsic_reward = extrinsic_reward
         self.invalid_subgoal = invalid_subgoal
         self._observer: RegionObserver | None = None
+        self.on_primitive_step: Callable[[MAPFCore], None] | None = None  # e.g. an EpisodeRecorder
 
     def reset(self, seed: int | None) -> dict[str, np.ndarray]:
         core = self.core
@@ -110,6 +111,8 @@ class OptionsCore:
             low = np.asarray(self.low_level(self.primitive_obs))
             self.primitive_obs, _ = core.step(core.check_actions(low))
             self.duration += 1
+            if self.on_primitive_step is not None:
+                self.on_primitive_step(core)
             self.pending_reward += self.extrinsic_reward * core.last_events.arrived
             if core.needs_subgoal.any() or core.terminated or core.truncated:
                 break

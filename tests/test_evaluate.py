@@ -1,0 +1,138 @@
+"""The evaluation harness: CSV rows, summary, workers parity, MovingAI folders, recordings, errors."""
+
+from __future__ import annotations
+
+import csv
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from mapf_regions_env import evaluate
+from mapf_regions_env.evaluate import METRICS, main
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "movingai"
+
+
+def read_rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_cli_writes_rows_and_summary_with_the_paper_beside(tmp_path):
+    main(["--scales", "40,80", "--cases", "2,1", "--out", str(tmp_path), "--no-progress"])
+    rows = read_rows(tmp_path / "results.csv")
+    assert [r["scale"] for r in rows] == ["40x40/8", "40x40/8", "80x80/32"]
+    assert [r["seed"] for r in rows] == ["0", "1", "0"]
+    assert set(METRICS) <= set(rows[0]) and float(rows[0]["wall_s"]) > 0
+    for r in rows:
+        assert float(r["average_steps_lb"]) <= float(r["average_steps"]) <= float(r["steps"])
+    summary = (tmp_path / "summary.md").read_text()
+    assert "| 40x40/8 | greedy (ours) | 2 |" in summary
+    assert "| 80x80/32 | HELSA (paper) | 100 | 1.0 | 65.85 | 136.17 | 0.54 | 0.0 |" in summary
+
+
+def test_same_rows_with_one_or_two_workers():
+    cases = evaluate.table_i_cases([40], 3, seed=7)
+    one = evaluate.evaluate(cases, "congestion", workers=1, progress=False)
+    two = evaluate.evaluate(cases, "congestion", workers=2, progress=False)
+    for a, b in zip(one, two):
+        a.pop("wall_s"), b.pop("wall_s")
+        assert a == b
+
+
+def test_generated_cases_match_the_environment_seeding():
+    from mapf_regions_env import generate_instance
+
+    row = evaluate.run_case(evaluate.table_i_cases([40], 1, seed=4)[0], "greedy", {})
+    inst = generate_instance(40, 8, seed=4)
+    from mapf_regions_env.simulator import Simulator
+
+    lb = Simulator(inst).lower_bounds()
+    assert row["average_steps_lb"] == pytest.approx(lb.mean()) and row["makespan_lb"] == lb.max()
+
+
+@pytest.mark.skipif(not DATA.exists(), reason=f"MovingAI files not found at {DATA}")
+def test_movingai_folder(tmp_path):
+    folder = tmp_path / "maps"
+    folder.mkdir()
+    for name in ("random-32-32-20.map", "random-32-32-20-random-1.scen"):
+        shutil.copy(DATA / name, folder / name)
+    main(
+        [
+            "--instances",
+            str(folder),
+            "--num-agents",
+            "12",
+            "--region-size",
+            "8",
+            "--out",
+            str(tmp_path / "o"),
+            "--no-progress",
+        ]
+    )
+    (row,) = read_rows(tmp_path / "o" / "results.csv")
+    assert (
+        row["scale"] == "random-32-32-20"
+        and row["num_agents"] == "12"
+        and row["case"] == "random-32-32-20-random-1"
+    )
+    assert row["map_height"] == "32" and float(row["steps"]) <= 205  # 6.4 x 32
+    (folder / "random-32-32-20.map").unlink()
+    with pytest.raises(SystemExit):
+        main(["--instances", str(folder), "--out", str(tmp_path / "o2")])
+
+
+def test_recording_writes_an_animation_and_a_frame(tmp_path):
+    evaluate.evaluate(
+        evaluate.table_i_cases([40], 2, seed=0), "greedy", record=1, record_dir=tmp_path, progress=False
+    )
+    gif = tmp_path / "40x40_8_seed0.gif"
+    assert gif.exists() and not (tmp_path / "40x40_8_seed1.gif").exists()
+    with Image.open(gif) as im:
+        assert im.n_frames > 5 and im.size == (640, 640)
+    frame = np.asarray(Image.open(gif.with_suffix(".png")))
+    assert frame.shape == (640, 640, 3)
+
+
+def test_user_policy_from_module(tmp_path, monkeypatch):
+    (tmp_path / "my_policies.py").write_text(
+        "from mapf_regions_env.controllers import GreedyController, ShortestRoutePolicy\n"
+        "from mapf_regions_env.evaluate import Policy\n"
+        "CALLS = []\n"
+        "def make(seed):\n"
+        "    CALLS.append(seed)\n"
+        "    return Policy(ShortestRoutePolicy(seed), GreedyController(seed))\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    rows = evaluate.evaluate(evaluate.table_i_cases([40], 2, seed=3), "my_policies:make", progress=False)
+    import my_policies
+
+    assert my_policies.CALLS == [3, 4] and len(rows) == 2 and rows[0]["policy"] == "my_policies:make"
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--policy", "nope"], "unknown policy 'nope'"),
+        (["--policy", "no_such_module_xyz:make"], "cannot load policy 'no_such_module_xyz:make'"),
+        (["--policy", "mapf_regions_env.controllers:nothing_here"], "cannot load policy"),
+        (["--scales", "50"], "scale 50 is not in Table I"),
+        (["--map-size", "50"], "--map-size needs --num-agents"),
+        (["--instances", "/nonexistent/folder"], "is not a folder"),
+        (["--scales", "40,80", "--cases", "1,2,3"], "3 counts for 2 scales"),
+    ],
+)
+def test_bad_input(argv, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([*argv, "--out", str(tmp_path)])
+    assert exc.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "results.csv").exists()
+
+
+def test_custom_scale(tmp_path):
+    main(["--map-size", "30", "--num-agents", "6", "--cases", "2", "--out", str(tmp_path), "--no-progress"])
+    rows = read_rows(tmp_path / "results.csv")
+    assert [r["scale"] for r in rows] == ["30x30/6", "30x30/6"] and float(rows[0]["steps"]) <= 192
