@@ -8,11 +8,11 @@ import gymnasium
 import numpy as np
 import pettingzoo
 import pytest
-from conftest import make_instance
 from gymnasium.utils.env_checker import check_env
 from pettingzoo.test import api_test, parallel_api_test
 
 import mapf_regions_env
+from conftest import make_instance
 from mapf_regions_env import OptionsJointEnv, OptionsParallelEnv
 from mapf_regions_env.controllers import CongestionAwarePolicy, GreedyController, ShortestRoutePolicy
 

@@ -52,12 +52,21 @@ class ResidualEncoder(nn.Module):
 
     Takes (..., C, H, W) with any leading dims (e.g. batch, agents) and any dtype; returns (..., hidden).
     `view` is the side H = W of the observation (11 = FoV at the lower level, 5 regions at the upper).
+    Images are run `chunk` at a time in channels-last layout: on 2 CPU cores one 800-image NCHW pass
+    measured 35-270 ms against ~14 ms in chunks of 256 (cache-sized activations, fewer huge allocations).
     """
 
     def __init__(
-        self, in_channels: int, channels: int = 16, blocks: int = 2, hidden: int = 128, view: int = 11
+        self,
+        in_channels: int,
+        channels: int = 16,
+        blocks: int = 2,
+        hidden: int = 128,
+        view: int = 11,
+        chunk: int = 256,
     ):
         super().__init__()
+        self.chunk = chunk
         self.in_channels = in_channels
         self.view = view
         self.hidden = hidden
@@ -68,7 +77,13 @@ class ResidualEncoder(nn.Module):
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         lead = image.shape[:-3]
-        x = image.reshape(-1, *image.shape[-3:]).float()
+        flat = image.reshape(-1, *image.shape[-3:])
+        if flat.shape[0] <= self.chunk:
+            return self._encode(flat).reshape(*lead, self.hidden)
+        return torch.cat([self._encode(part) for part in flat.split(self.chunk)]).reshape(*lead, self.hidden)
+
+    def _encode(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.float().contiguous(memory_format=torch.channels_last)  # oneDNN convs ~4x faster in NHWC
         x = self.blocks(self.stem(x))
         x = torch.relu(self.squeeze(torch.relu(x)))
-        return torch.relu(self.fc(x.flatten(1))).reshape(*lead, self.hidden)
+        return torch.relu(self.fc(x.flatten(1)))
