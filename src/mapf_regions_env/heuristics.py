@@ -5,15 +5,16 @@ A subgoal is identified by an integer key:
 - `region * 5 + d` (d = 1..4): the region subgoal region -> its neighbour in direction d; the goal set
   is the neighbour's cells that an agent can step onto from `region` (the border crossings), less
   dead ends (see `Regions.subgoal_cells`);
-- `5 * num_regions + cell`: the goal vertex `cell` (flat index), used inside the goal region.
+- `5 * num_regions + cell`: the goal vertex `cell` (flat index), used in and near the goal region.
 
-An agent only reads a subgoal's channels while it is inside the subgoal's origin region (or, with
-`reach` > 0, within `reach` cells of it), so each subgoal stores its channels over that region grown
-by the FoV radius plus `reach` (the "interior"). Distances are
-found by one BFS batched over many subgoals at once, each in a window = interior grown by one cell plus
-`margin`. A windowed distance is provably exact where it is no longer than the shortest possible
-detour outside the window (the L1 distance from the cell to outside plus from outside to the goal
-set); cells that fail that check send the whole subgoal to an exact full-map BFS instead.
+An agent reads a region subgoal's channels only inside the subgoal's origin region, so they are
+stored over that region grown by the FoV radius; a goal vertex's are read up to `reach` cells
+further out (see `EnvConfig.goal_approach`), so every slot covers the region grown by radius + reach
+(the "interior"). The channels come from one bit-parallel BFS batched over many subgoals, each in a
+window = interior grown by one cell plus a margin. A windowed distance is provably exact where it is
+no longer than the shortest possible detour outside the window (an L1 bound through each open side
+of the window); a window that fails the check is redone in a larger window, then with scipy's
+full-map BFS.
 """
 
 from __future__ import annotations
@@ -326,12 +327,4 @@ def channels(dist: np.ndarray, offset: int, shape: tuple[int, int]) -> np.ndarra
     for c, (dr, dc) in enumerate(((-1, 0), (1, 0), (0, -1), (0, 1))):
         nb = dist[:, o + dr : o + dr + hi, o + dc : o + dc + wi]
         out[..., c] = (nb < centre) & reach
-    return out
-
-
-def distance_field(obstacles: np.ndarray, goal_cells: np.ndarray) -> np.ndarray:
-    """Exact full-map BFS distances (H, W) to a set of flat goal cells; INF where unreachable."""
-    full = dijkstra(grid_graph(obstacles), indices=np.asarray(goal_cells), unweighted=True, min_only=True)
-    out = np.where(np.isfinite(full), full, INF).astype(np.int64).reshape(obstacles.shape)
-    out[obstacles] = INF
     return out
