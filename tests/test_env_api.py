@@ -11,7 +11,14 @@ import numpy as np
 import pettingzoo
 import pytest
 from gymnasium.utils.env_checker import check_env
-from pettingzoo.test import api_test, max_cycles_test, parallel_api_test, render_test
+from pettingzoo.test import (
+    api_test,
+    max_cycles_test,
+    parallel_api_test,
+    parallel_seed_test,
+    render_test,
+    seed_test,
+)
 from pettingzoo.utils.conversions import parallel_to_aec
 
 import mapf_regions_env
@@ -84,6 +91,11 @@ def _episode(env, seed):
         rewards.append([rew[a] for a in sorted(rew)])
         last = (obs, infos)
     return np.array(trace), np.array(rewards), last
+
+
+def test_pettingzoo_seed_tests():
+    parallel_seed_test(lambda: mapf_regions_env.parallel_env(**SMALL), num_cycles=50)
+    seed_test(lambda: mapf_regions_env.env(**SMALL), num_cycles=50)
 
 
 def test_whole_episode_determinism():

@@ -195,6 +195,7 @@ def test_pluggable_meta_controller_is_called_and_checked():
         (dict(level="macro"), "level must be one of"),
         (dict(render_mode="video"), "render_mode"),
         (dict(instance="map.txt"), "instance must be an Instance"),
+        (dict(meta_controller="shortest"), "meta_controller must be a callable"),
     ],
 )
 def test_bad_options(kwargs, match):

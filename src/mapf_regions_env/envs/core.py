@@ -36,6 +36,10 @@ class MAPFCore:
         meta_controller: MetaControllerFn | None = None,
         auto_subgoals: bool = True,
     ):
+        if meta_controller is not None and not callable(meta_controller):
+            raise ValueError(
+                f"meta_controller must be a callable (core, agents) -> directions, got {meta_controller!r}"
+            )
         self.config = config.resolve(instance)
         self.fixed_instance = instance
         self.meta_controller = meta_controller or shortest_route
