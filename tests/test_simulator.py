@@ -126,6 +126,7 @@ def test_arrival_times_and_metrics():
     assert m["average_steps"] == 2.5 and m["makespan"] == 3.0
     assert m["average_steps_lb"] == 1.5 and m["makespan_lb"] == 2.0
     assert m["average_steps_ratio"] == pytest.approx(2.5 / 1.5)
+    assert m["average_moves"] == 2.5  # agent 0: right, right; agent 1: right, right, left
     sim.step(np.array([RIGHT, STAY]))  # agent 0 leaves its goal: it counts the elapsed steps
     m = sim.metrics()
     assert m["success"] == 0.0 and sim.arrival_times().tolist() == [4, 3]

@@ -44,6 +44,7 @@ METRICS = (
     "makespan_lb",
     "average_steps_ratio",
     "makespan_ratio",
+    "average_moves",
     "steps",
 )
 

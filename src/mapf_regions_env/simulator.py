@@ -75,6 +75,7 @@ class Simulator:
         self.arrival = np.zeros(self.num_agents, dtype=np.int64)  # valid where on_goal
         self.collisions_agents = 0
         self.collisions_obstacles = 0
+        self.moves = np.zeros(self.num_agents, dtype=np.int64)  # steps in which each agent changed cell
 
     def positions(self) -> np.ndarray:
         """(M, 2) int array of (row, col)."""
@@ -111,6 +112,7 @@ class Simulator:
             moved = target != pos
         self.occ[pos] = -1
         self.occ[target] = ids
+        self.moves += moved
         self.pos = target
         self.row, self.col = np.divmod(target, self.width)
         self.t += 1
@@ -167,6 +169,7 @@ class Simulator:
         success: 1.0 when every agent is on its goal (the episode terminated), else 0.0.
         average_steps / makespan: mean / max of `arrival_times()` (unfinished agents count the steps
         elapsed, i.e. the episode length at its end). Ratios are NaN when the bound is 0.
+        average_moves: mean number of steps in which an agent changed cell (its path without waits).
         """
         arrival = self.arrival_times()
         lb = self.lower_bounds()
@@ -182,5 +185,6 @@ class Simulator:
             "makespan_lb": ms_lb,
             "average_steps_ratio": avg / avg_lb if avg_lb > 0 else float("nan"),
             "makespan_ratio": ms / ms_lb if ms_lb > 0 else float("nan"),
+            "average_moves": float(self.moves.mean()),
             "steps": float(self.t),
         }
