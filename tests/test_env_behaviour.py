@@ -95,6 +95,19 @@ def test_observations_match_brute_force_along_an_episode(fov, region, goal_appro
         obs, _, _, _, infos = env.step({a: int(rng.integers(5)) for a in env.agents})
 
 
+def test_one_region_map_heads_straight_for_the_goals():
+    env = mapf_regions_env.parallel_env(map_size=(12, 15), num_agents=4, region_size=(12, 15), fov=5)
+    obs, infos = env.reset(seed=0)
+    inst = env.instance
+    assert env.core.regions.num_regions == 1
+    for _ in range(10):
+        for i, name in enumerate(env.possible_agents):
+            assert infos[name]["subgoal_direction"] == 0
+            dist = plain_bfs(inst.obstacles, [tuple(inst.goals[i])])
+            np.testing.assert_array_equal(obs[name]["heuristic"], plain_channels(dist, env.positions()[i], 5))
+        obs, _, _, _, infos = env.step({a: 1 for a in env.agents})
+
+
 def test_subgoals_follow_the_shortest_region_route():
     env = mapf_regions_env.parallel_env(map_size=40, num_agents=8)
     obs, infos = env.reset(seed=2)

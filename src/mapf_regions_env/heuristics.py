@@ -152,7 +152,11 @@ class HeuristicCache:
         counts = np.where(is_goal, 1, hi - lo)
         owner = np.repeat(np.arange(keys.size), counts)
         pos = np.arange(owner.size) - np.repeat(np.cumsum(counts) - counts, counts)
-        crossing = self.regions.goal_target[np.minimum(lo[owner] + pos, len(self.regions.goal_target) - 1)]
+        targets = self.regions.goal_target
+        if targets.size:  # (a one-region map has no crossings at all)
+            crossing = targets[np.minimum(lo[owner] + pos, targets.size - 1)]
+        else:
+            crossing = np.zeros(owner.size, dtype=np.int64)
         cells = np.where(is_goal[owner], keys[owner] - self.goal_key_base, crossing)
         return owner, cells
 

@@ -93,9 +93,8 @@ class PrimitiveParallelEnv(ParallelEnv):
     def reset(self, seed: int | None = None, options: dict | None = None):
         obs = self.core.reset(seed)
         self.agents = self.possible_agents[:]
-        if seed is not None:
-            for i, a in enumerate(self.possible_agents):
-                self.action_spaces[a].seed(seed + i)
+        if seed is not None:  # one Discrete(5) object serves every agent
+            self.action_spaces[self.possible_agents[0]].seed(seed)
         return self._per_agent(obs), self._infos(final=False)
 
     def step(self, actions: dict[str, Any]):
