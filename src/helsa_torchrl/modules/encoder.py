@@ -1,8 +1,8 @@
 """Residual CNN observation encoder shared by both levels (paper III-B.1, III-A), and channel stacking.
 
-Default size: 16 channels, 2 residual blocks, 128 hidden units (~1.4 MMAC per agent). On the 2-core CPU
-(`/work/shared/notes/cpu-budget.md`) a forward for 800 agents takes ~14 ms with these sizes against
-~48 ms for 32 channels, which would leave no room for communication and the critic inside a 50 ms step.
+Default size: 16 channels, 2 residual blocks, 128 hidden units (~1.4 MMAC per agent). For 800 agents on
+the 2-core CPU it measured 16-24 ms per forward (budget note: ~14 ms) against 50-90 ms for 32 channels
+(note: ~48 ms), which would leave no room for communication (~15-25 ms at K = 8) in a 50 ms step.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ OPTIONS_CHANNELS = 7  # log1p(N), log1p(T), 4 heuristic, off_map
 
 
 def stack_primitive_obs(obs: ObsLike) -> torch.Tensor:
-    """Float image (..., 6, l, l) = [A, O, H0..H3] from the primitive keys `agents`, `obstacles`, `heuristic`."""
+    """Float image (..., 6, l, l) = [A, O, H0..H3] from the keys `agents`, `obstacles`, `heuristic`."""
     agents = obs["agents"].unsqueeze(-3)
     obstacles = obs["obstacles"].unsqueeze(-3)
     return torch.cat([agents, obstacles, obs["heuristic"]], dim=-3).float()
@@ -52,8 +52,8 @@ class ResidualEncoder(nn.Module):
 
     Takes (..., C, H, W) with any leading dims (e.g. batch, agents) and any dtype; returns (..., hidden).
     `view` is the side H = W of the observation (11 = FoV at the lower level, 5 regions at the upper).
-    Images are run `chunk` at a time in channels-last layout: on 2 CPU cores one 800-image NCHW pass
-    measured 35-270 ms against ~14 ms in chunks of 256 (cache-sized activations, fewer huge allocations).
+    Images run `chunk` at a time in channels-last layout: on 2 CPU cores one 800-image NCHW pass measured
+    30-270 ms against 16-24 ms in chunks of 256 (oneDNN's NHWC convs; smaller, reusable allocations).
     """
 
     def __init__(

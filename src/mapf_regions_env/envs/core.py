@@ -270,10 +270,13 @@ class MAPFCore:
         return out.reshape(3, h, w)
 
     def agent_info(self) -> dict[str, np.ndarray]:
-        """Per-agent arrays (fresh copies): region, subgoal region and direction, collided this step."""
+        """Per-agent arrays (fresh copies): position, region, subgoal region and direction, collided
+        this step (positions let communication modules find the neighbours within range)."""
         ev = self.last_events
         collided = ev.collided if ev is not None else np.zeros(self.num_agents, dtype=bool)
         return {
+            "row": self.sim.row.copy(),
+            "col": self.sim.col.copy(),
             "region": self.region.copy(),
             "subgoal_region": self.sub_target.copy(),
             "subgoal_direction": self.sub_dir.copy(),

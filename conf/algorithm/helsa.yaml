@@ -1,0 +1,41 @@
+# HELSA: COMA at the lower level, IQL at the upper level (paper IV-B where it says; the rest are
+# choices the paper leaves open: marked "not in the paper").
+defaults:
+  - base_algorithm
+  - _self_
+
+name: helsa
+lower:                      # COMA actor-critic over primitive moves
+  optimizer: rmsprop        # paper: RMSProp for actor and critic
+  lr: 0.001                 # paper
+  critic_lr: 0.001          # paper
+  rmsprop_alpha: 0.99       # paper ("decay rate")
+  rmsprop_eps: 1.0e-05      # not in the paper
+  gamma: 0.99               # not in the paper for the lower level
+  td_lambda: 0.8            # not in the paper
+  entropy_coef: 0.01        # not in the paper
+  critic_loss: l2
+  target_update: hard       # hard: copy every target_update_interval critic updates; soft: Polyak tau
+  tau: 0.005
+  target_update_interval: 200
+  frames_per_batch: 1024    # 4 episodes of 256 steps
+  minibatch_size: 1024
+  num_epochs: 1
+  max_grad_norm: 10.0
+upper:                      # IQL meta controller over region subgoals, prioritized replay
+  optimizer: adam           # not in the paper
+  lr: 0.0005                # not in the paper
+  rmsprop_alpha: 0.99
+  batch_size: 32            # paper
+  n_steps: 2                # paper: 2-step TD (Eq. 4)
+  gamma: 0.99               # paper
+  buffer_size: 100000
+  learning_starts: 1000
+  per_alpha: 0.6
+  per_beta: 0.4
+  eps_start: 1.0
+  eps_end: 0.05
+  eps_anneal_steps: 50000   # upper-level decisions
+  target_update_interval: 200
+  double_dqn: true
+  max_grad_norm: 10.0

@@ -1,0 +1,42 @@
+# HELSA: the root of the Hydra config tree (schemas: helsa_torchrl/config.py, `base_config`).
+#   python -m helsa_torchrl.train +experiment=quickstart            # one run
+#   python -m helsa_torchrl.train +experiment=smoke env.fov=9        # any field can be overridden
+#   python -m helsa_torchrl.evaluate checkpoint=runs/.../last.pt     # evaluation
+# Unknown keys and wrong types fail while composing; ranges are checked by config.validate().
+defaults:
+  - base_config
+  - env: default
+  - algorithm: helsa
+  - model: default
+  - _self_
+
+name: default
+seed: 0
+total_frames: 1000000
+hierarchy: true
+meta_controller: learned
+num_workers: 0
+device: auto
+logger: csv
+log_interval: 1000
+checkpoint_interval: 50000
+max_train_time_s: null
+resume: null
+checkpoint: null
+eval_after_train: false
+eval_cases: 100
+eval_scales: [40, 80, 160, 240, 320, 400]
+eval_seed: 1000000
+out_dir: null  # null: the Hydra run folder below
+
+hydra:
+  job:
+    chdir: false  # version_base 1.3 keeps the working directory; runs read their folder from HydraConfig
+    config:
+      override_dirname:
+        exclude_keys: [experiment]
+  run:
+    dir: runs/${name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: runs/${name}/multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}_${hydra.job.override_dirname}

@@ -1,0 +1,25 @@
+# The paper's training environment (IV-B): 40x40 map, 8 agents, obstacle density 0.2, FoV 11x11,
+# 10x10 regions, at most 256 steps. Options: docs/env.md (num_agents / max_episode_steps: null take
+# Table I's values for map_size).
+defaults:
+  - base_env
+  - _self_
+
+map_size: 40
+num_agents: 8
+obstacle_density: 0.2
+fov: 11
+region_size: 10
+max_episode_steps: 256
+reward_mode: team
+step_penalty: -0.025
+subgoal_reward: 5.0
+collision_penalty: -5.0
+subgoal_reward_once: true
+goal_approach: true
+heuristic_margin: 10
+heuristic_cache_mb: 256.0
+# options (upper) level
+region_view: 5
+extrinsic_reward: 1.0
+invalid_subgoal: raise

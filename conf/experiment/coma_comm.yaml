@@ -1,0 +1,13 @@
+# @package _global_
+# Table III ablation: COMA+Comm, with the hierarchy, at the paper's setting.
+# The same without the upper level: +experiment=coma_comm_flat (or +experiment=coma_comm hierarchy=false).
+#   python -m helsa_torchrl.train +experiment=coma_comm
+defaults:
+  - paper
+  - _self_
+
+name: coma_comm
+hierarchy: true
+model:
+  comm: true
+  attention: false

@@ -1,0 +1,10 @@
+# @package _global_
+# Table III ablation: COMA+Comm without hierarchy: no upper level; the controller alone, with its goal
+# vertex as the subgoal everywhere (the whole map is one region; env.region_size is ignored).
+#   python -m helsa_torchrl.train +experiment=coma_comm_flat
+defaults:
+  - coma_comm
+  - _self_
+
+name: coma_comm_flat
+hierarchy: false

@@ -1,0 +1,37 @@
+# @package _global_
+# The paper's setting (IV-B): train at 40x40 / 8 agents / density 0.2, FoV 11, 10x10 regions, 256
+# steps; lower level COMA with RMSProp lr 1e-3 alpha 0.99; upper level IQL with batch 32, gamma 0.99,
+# 2-step TD; evaluate 100 cases at every Table I scale. The paper does not give the training length
+# or the network sizes: total_frames is our choice, and on a GPU add `model=large`.
+#   python -m helsa_torchrl.train +experiment=paper
+name: paper
+seed: 0
+total_frames: 10000000
+hierarchy: true
+meta_controller: learned
+num_workers: 4
+device: auto
+log_interval: 10240
+checkpoint_interval: 200000
+eval_after_train: true
+eval_cases: 100
+eval_scales: [40, 80, 160, 240, 320, 400]
+
+env:
+  map_size: 40
+  num_agents: 8
+  obstacle_density: 0.2
+  fov: 11
+  region_size: 10
+  max_episode_steps: 256
+
+algorithm:
+  lower:
+    optimizer: rmsprop
+    lr: 0.001
+    critic_lr: 0.001
+    rmsprop_alpha: 0.99
+  upper:
+    batch_size: 32
+    n_steps: 2
+    gamma: 0.99

@@ -1,0 +1,20 @@
+# Sized for a 2-core CPU (shared/notes/cpu-budget.md: 16 channels x 2 blocks ~ 1.4 MMAC per agent,
+# ~14 ms per step for 800 agents). The paper gives no channel counts. GPU runs: model=large.
+defaults:
+  - base_model
+  - _self_
+
+encoder_channels: 16
+encoder_blocks: 2
+encoder_hidden: 128
+comm: true                # Table III ablations: COMA (comm/attention off), COMA+Comm, COMA+Comm+Attention
+attention: true
+comm_radius: null         # null: fov // 2 (the field of view)
+max_neighbors: 8
+gumbel_tau: 1.0
+comm_merge: concat
+critic_hidden: 128
+upper_encoder_channels: 16
+upper_encoder_blocks: 1
+upper_encoder_hidden: 128
+dueling_hidden: 128

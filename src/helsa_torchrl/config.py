@@ -1,0 +1,494 @@
+"""Typed configuration of HELSA training and evaluation.
+
+The dataclasses below are Hydra ConfigStore schemas: `conf/config.yaml` (shipped in the wheel as
+`helsa_torchrl/conf`) starts from `base_config`, so an unknown key (`env.regon_size=3`) or a value of
+the wrong type (`env.fov=eleven`) fails while composing. Ranges and cross-field rules are checked by
+`validate(cfg)`, which the entry points call before any work; it raises one `ValueError` that names
+every bad field and its value.
+
+Units: a *frame* is one step of the primitive (lower-level) environment, all agents together, as in
+TorchRL collectors. Upper-level counters (`algorithm.upper.*_steps`) count upper-level decisions.
+
+`hierarchy: false` is Table III's "w/o hierarchy": no upper level at all; the lower-level controller
+alone is trained and evaluated with its **goal vertex as the subgoal everywhere**. `env_kwargs` builds
+that environment by making the whole map one region (`region_size` = the map side), so the env's
+heuristic channels and subgoal rewards point at the goal vertex; `env.region_size` is then ignored.
+(mapf_regions_env 0.1.0 still raises IndexError on a one-region map: see the strict xfail
+`tests/helsa/test_config.py::test_flat_env_resets`.)
+With `hierarchy: true`, `meta_controller` picks the upper level: `learned` (IQL, trained together with
+the lower level) or `shortest_route` (the env's built-in region-graph BFS route, nothing learned
+above the controller).
+
+This module imports neither torch nor torchrl (config loading works in a torch-free install), and it
+never imports `torchrl.trainers.algorithms.configs`, whose import registers its own `env`, `model`
+and `loss` groups in Hydra's global ConfigStore.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any, get_type_hints
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig, OmegaConf
+
+CONFIG_NAME = "config"
+LOGGERS = ("csv", "tensorboard", "wandb")
+OPTIMIZERS = ("rmsprop", "adam")
+TARGET_UPDATES = ("soft", "hard")
+CRITIC_LOSSES = ("l2", "smooth_l1", "l1")
+COMM_MERGES = ("concat", "sum")
+META_CONTROLLERS = ("learned", "shortest_route")
+OPTIONS_ONLY_FIELDS = ("region_view", "extrinsic_reward", "invalid_subgoal")
+_DEVICE = re.compile(r"^(auto|cpu|mps|cuda(:\d+)?)$")
+
+
+# --------------------------------------------------------------------------------------------- schemas
+@dataclass
+class EnvSchema:
+    """`mapf_regions_env.EnvConfig` options (see docs/env.md), square maps, plus the options level's.
+
+    Defaults are the paper's training setting (IV-B): 40x40, 8 agents, density 0.2, FoV 11, 10x10
+    regions, 256 steps. `num_agents` / `max_episode_steps` = None take Table I's values for the map.
+    """
+
+    map_size: int = 40
+    num_agents: int | None = 8
+    obstacle_density: float = 0.2
+    fov: int = 11
+    region_size: int = 10
+    max_episode_steps: int | None = 256
+    reward_mode: str = "team"
+    step_penalty: float = -0.025
+    subgoal_reward: float = 5.0
+    collision_penalty: float = -5.0
+    subgoal_reward_once: bool = True
+    goal_approach: bool = True
+    heuristic_margin: int = 10
+    heuristic_cache_mb: float = 256.0
+    # options (upper) level only
+    region_view: int = 5
+    extrinsic_reward: float = 1.0
+    invalid_subgoal: str = "raise"
+
+
+@dataclass
+class LowerLevelSchema:
+    """COMA for the lower-level controller. Paper: actor and critic with RMSProp, lr 1e-3, alpha 0.99.
+
+    target_update: "soft" (Polyak, `tau` per update) or "hard" (copy every `target_update_interval`
+    critic updates; note TorchRL's `HardUpdate(value_network_update_interval=N)` copies every N + 1).
+    frames_per_batch: frames collected per training iteration; `minibatch_size` (frames) slices it
+    `num_epochs` times.
+    """
+
+    optimizer: str = "rmsprop"
+    lr: float = 1e-3
+    critic_lr: float = 1e-3
+    rmsprop_alpha: float = 0.99
+    rmsprop_eps: float = 1e-5
+    gamma: float = 0.99
+    td_lambda: float = 0.8
+    entropy_coef: float = 0.01
+    critic_loss: str = "l2"
+    target_update: str = "hard"
+    tau: float = 0.005
+    target_update_interval: int = 200
+    frames_per_batch: int = 1024
+    minibatch_size: int = 1024
+    num_epochs: int = 1
+    max_grad_norm: float = 10.0
+
+
+@dataclass
+class UpperLevelSchema:
+    """Independent Q-learning (dueling, optionally double) for the meta controller, prioritized replay.
+
+    Paper: batch 32, gamma 0.99, 2-step TD. Steps here are upper-level decisions (one per agent and
+    option). `target_update_interval` counts gradient updates.
+    """
+
+    optimizer: str = "adam"
+    lr: float = 5e-4
+    rmsprop_alpha: float = 0.99
+    batch_size: int = 32
+    n_steps: int = 2
+    gamma: float = 0.99
+    buffer_size: int = 100_000
+    learning_starts: int = 1_000
+    per_alpha: float = 0.6
+    per_beta: float = 0.4
+    eps_start: float = 1.0
+    eps_end: float = 0.05
+    eps_anneal_steps: int = 50_000
+    target_update_interval: int = 200
+    double_dqn: bool = True
+    max_grad_norm: float = 10.0
+
+
+@dataclass
+class AlgorithmSchema:
+    name: str = "helsa"
+    lower: LowerLevelSchema = field(default_factory=LowerLevelSchema)
+    upper: UpperLevelSchema = field(default_factory=UpperLevelSchema)
+
+
+@dataclass
+class ModelSchema:
+    """Network sizes. The paper gives no channel counts; the defaults fit a 2-core CPU
+    (shared/notes/cpu-budget.md: 16 channels x 2 blocks = 1.4 MMAC per agent).
+
+    comm / attention are Table III's ablations: COMA (both off), COMA+Comm (comm), COMA+Comm+Attention
+    (both; HELSA). attention needs comm. comm_radius: Chebyshev radius of the neighbourhood (None =
+    fov // 2, the field of view); max_neighbors caps K.
+    """
+
+    encoder_channels: int = 16
+    encoder_blocks: int = 2
+    encoder_hidden: int = 128
+    comm: bool = True
+    attention: bool = True
+    comm_radius: int | None = None
+    max_neighbors: int = 8
+    gumbel_tau: float = 1.0
+    comm_merge: str = "concat"
+    critic_hidden: int = 128
+    upper_encoder_channels: int = 16
+    upper_encoder_blocks: int = 1
+    upper_encoder_hidden: int = 128
+    dueling_hidden: int = 128
+
+
+@dataclass
+class TrainConfig:
+    """The root. `experiment/*.yaml` files only set these fields (they are `# @package _global_`)."""
+
+    name: str = "default"  # names the run folder: runs/<name>/<time>
+    seed: int = 0
+    total_frames: int = 1_000_000
+    hierarchy: bool = True  # False: Table III "w/o hierarchy" (see the module docstring)
+    meta_controller: str = "learned"  # with hierarchy: "learned" (IQL) or "shortest_route"
+    num_workers: int = 0  # collection processes; 0 collects in the training process
+    device: str = "auto"  # auto | cpu | cuda | cuda:N | mps
+    logger: str = "csv"  # csv | tensorboard | wandb
+    log_interval: int = 1_000  # frames
+    checkpoint_interval: int = 50_000  # frames; 0 = only at the end
+    max_train_time_s: float | None = None  # wall-clock cap on training (then checkpoint, evaluate)
+    resume: str | None = None  # a checkpoint file to continue training from
+    checkpoint: str | None = None  # the checkpoint file `helsa_torchrl.evaluate` loads
+    eval_after_train: bool = False
+    eval_cases: int = 100  # cases per scale (the paper: 100)
+    eval_scales: list[int] = field(default_factory=lambda: [40, 80, 160, 240, 320, 400])
+    eval_seed: int = 1_000_000  # case k of a scale uses eval_seed + k, away from training seeds
+    out_dir: str | None = None  # None = Hydra's run folder (see `resolve_out_dir`)
+    env: EnvSchema = field(default_factory=EnvSchema)
+    algorithm: AlgorithmSchema = field(default_factory=AlgorithmSchema)
+    model: ModelSchema = field(default_factory=ModelSchema)
+
+
+def register_configs(cs: ConfigStore | None = None) -> None:
+    """Store the schemas (idempotent): `base_config` at the root, `base_<group>` in each group."""
+    cs = cs or ConfigStore.instance()
+    cs.store(name="base_config", node=TrainConfig)
+    cs.store(group="env", name="base_env", node=EnvSchema)
+    cs.store(group="algorithm", name="base_algorithm", node=AlgorithmSchema)
+    cs.store(group="model", name="base_model", node=ModelSchema)
+
+
+register_configs()
+
+
+# ----------------------------------------------------------------------------------------- loading
+def conf_dir() -> Path:
+    """The config tree: `helsa_torchrl/conf` inside an installed wheel, else `<repo>/conf` (editable
+    install or a source checkout with `src/` on the path)."""
+    here = Path(__file__).resolve().parent
+    candidates = (here / "conf", here.parents[1] / "conf")
+    for path in candidates:
+        if (path / f"{CONFIG_NAME}.yaml").is_file():
+            return path
+    raise FileNotFoundError(
+        f"no {CONFIG_NAME}.yaml in {' or '.join(str(p) for p in candidates)}: the HELSA config tree is "
+        "missing (a wheel built without conf/ mapped to helsa_torchrl/conf?)"
+    )
+
+
+def load_config(
+    overrides: Sequence[str] | None = None,
+    config_name: str = CONFIG_NAME,
+    config_dir: str | Path | None = None,
+) -> DictConfig:
+    """Compose the packaged config (or `config_dir`'s) with Hydra's compose API, e.g.
+    `load_config(["+experiment=smoke", "env.fov=9"])`.
+
+    Composition errors (unknown key, wrong type, unknown experiment, a bad YAML file) raise `ValueError`
+    with Hydra's message and its cause (which names the key, the value and the schema). Ranges are not
+    checked here: call `validate`. Works inside a running `@hydra.main` app too (its global Hydra state
+    is set aside and restored).
+    """
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.singleton import Singleton
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    if isinstance(overrides, str):
+        raise TypeError("overrides must be a list of strings, e.g. ['+experiment=smoke']")
+    register_configs()
+    directory = Path(config_dir).resolve() if config_dir is not None else conf_dir()
+    running = Singleton._instances.pop(GlobalHydra, None)  # an app's Hydra (compose needs a fresh one)
+    try:
+        with initialize_config_dir(config_dir=str(directory), version_base="1.3", job_name="helsa"):
+            return compose(config_name=config_name, overrides=list(overrides or []))
+    except (HydraException, OmegaConfBaseException) as err:
+        causes, cause = [], err.__cause__
+        while cause is not None and len(causes) < 3:
+            causes.append(str(cause))
+            cause = cause.__cause__
+        message = "\n".join([f"cannot compose the HELSA config ({directory}): {err}", *causes])
+        raise ValueError(message) from err
+    finally:
+        if running is not None:
+            Singleton._instances[GlobalHydra] = running
+
+
+def config_to_dict(cfg: DictConfig | TrainConfig) -> dict[str, Any]:
+    """A plain, resolved dict (for checkpoints and logs)."""
+    node = cfg if isinstance(cfg, DictConfig) else OmegaConf.structured(cfg)
+    return OmegaConf.to_container(node, resolve=True)  # type: ignore[return-value]
+
+
+def config_from_dict(data: dict[str, Any] | DictConfig) -> DictConfig:
+    """The inverse of `config_to_dict`, type-checked against `TrainConfig` (unknown keys raise)."""
+    return OmegaConf.merge(OmegaConf.structured(TrainConfig), data)  # type: ignore[return-value]
+
+
+# -------------------------------------------------------------------------------------- validation
+def validate(cfg: DictConfig | TrainConfig) -> None:
+    """Raise `ValueError` listing every bad field as `path = value (rule)`; return None if all are fine.
+
+    Env fields are checked by `mapf_regions_env.EnvConfig(...).resolve(None)` (fov odd and >= 1,
+    region_size >= 1, obstacle_density in [0, 1), agents fit the free cells, ...).
+    """
+    if not isinstance(cfg, DictConfig):
+        cfg = OmegaConf.structured(cfg) if is_dataclass(cfg) else OmegaConf.create(cfg)
+    errors: list[str] = [f"{key} (unknown key)" for key in _unknown_keys(cfg, TrainConfig)]
+
+    def bad(path: str, value: Any, rule: str) -> None:
+        errors.append(f"{path} = {value!r} ({rule})")
+
+    def positive(path: str, value: Any) -> None:
+        if not (_is_number(value) and math.isfinite(value) and value > 0):
+            bad(path, value, "must be > 0")
+
+    def at_least(path: str, value: Any, minimum: int) -> None:
+        if not (_is_int(value) and value >= minimum):
+            bad(path, value, f"must be an int >= {minimum}")
+
+    def within(path: str, value: Any, lo: float, hi: float, lo_open: bool, hi_open: bool) -> None:
+        ok = _is_number(value) and (lo < value if lo_open else lo <= value)
+        ok = ok and (value < hi if hi_open else value <= hi)
+        if not ok:
+            bad(path, value, f"must be in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}")
+
+    def one_of(path: str, value: Any, choices: Sequence[str]) -> None:
+        if value not in choices:
+            bad(path, value, f"must be one of {list(choices)}")
+
+    # root
+    at_least("total_frames", cfg.total_frames, 1)
+    at_least("num_workers", cfg.num_workers, 0)
+    at_least("log_interval", cfg.log_interval, 1)
+    at_least("checkpoint_interval", cfg.checkpoint_interval, 0)
+    at_least("eval_cases", cfg.eval_cases, 1)
+    one_of("logger", cfg.logger, LOGGERS)
+    one_of("meta_controller", cfg.meta_controller, META_CONTROLLERS)
+    if not (isinstance(cfg.device, str) and _DEVICE.match(cfg.device)):
+        bad("device", cfg.device, "must be auto, cpu, cuda, cuda:N or mps")
+    if cfg.max_train_time_s is not None:
+        positive("max_train_time_s", cfg.max_train_time_s)
+    for key in ("resume", "checkpoint"):
+        value = cfg[key]
+        if value is not None and not Path(value).is_file():
+            bad(key, value, "no such checkpoint file")
+    if cfg.eval_after_train and not cfg.eval_scales:
+        bad("eval_scales", list(cfg.eval_scales), "must not be empty with eval_after_train")
+
+    # env (reusing the env's own checks)
+    env = cfg.env
+    env_errors = _env_errors(_env_config_fields(env), "env")
+    errors += env_errors
+    if env.region_view < 1 or env.region_view % 2 == 0:
+        bad("env.region_view", env.region_view, "must be a positive odd int")
+    from mapf_regions_env.envs.options import INVALID_SUBGOAL
+
+    one_of("env.invalid_subgoal", env.invalid_subgoal, INVALID_SUBGOAL)
+    if (
+        cfg.hierarchy
+        and _is_int(env.region_size)
+        and _is_int(env.map_size)
+        and env.region_size >= env.map_size
+    ):
+        bad(
+            "env.region_size", env.region_size, f"must be < env.map_size = {env.map_size} with hierarchy=true"
+        )
+    for i, scale in enumerate([] if env_errors else cfg.eval_scales):  # the scale-dependent env rules
+        fields_ = dict(_env_config_fields(env), map_size=scale, num_agents=None, max_episode_steps=None)
+        errors += _env_errors(fields_, f"eval_scales[{i}]")
+
+    # algorithm
+    low = cfg.algorithm.lower
+    one_of("algorithm.lower.optimizer", low.optimizer, OPTIMIZERS)
+    positive("algorithm.lower.lr", low.lr)
+    positive("algorithm.lower.critic_lr", low.critic_lr)
+    within("algorithm.lower.rmsprop_alpha", low.rmsprop_alpha, 0, 1, lo_open=False, hi_open=True)
+    positive("algorithm.lower.rmsprop_eps", low.rmsprop_eps)
+    within("algorithm.lower.gamma", low.gamma, 0, 1, lo_open=True, hi_open=False)
+    within("algorithm.lower.td_lambda", low.td_lambda, 0, 1, lo_open=False, hi_open=False)
+    if not (_is_number(low.entropy_coef) and low.entropy_coef >= 0):
+        bad("algorithm.lower.entropy_coef", low.entropy_coef, "must be >= 0")
+    one_of("algorithm.lower.critic_loss", low.critic_loss, CRITIC_LOSSES)
+    one_of("algorithm.lower.target_update", low.target_update, TARGET_UPDATES)
+    within("algorithm.lower.tau", low.tau, 0, 1, lo_open=True, hi_open=False)
+    at_least("algorithm.lower.target_update_interval", low.target_update_interval, 1)
+    at_least("algorithm.lower.frames_per_batch", low.frames_per_batch, 1)
+    at_least("algorithm.lower.minibatch_size", low.minibatch_size, 1)
+    if (
+        _is_int(low.minibatch_size)
+        and _is_int(low.frames_per_batch)
+        and low.minibatch_size > low.frames_per_batch
+    ):
+        bad(
+            "algorithm.lower.minibatch_size",
+            low.minibatch_size,
+            f"must be <= frames_per_batch = {low.frames_per_batch}",
+        )
+    at_least("algorithm.lower.num_epochs", low.num_epochs, 1)
+    positive("algorithm.lower.max_grad_norm", low.max_grad_norm)
+
+    up = cfg.algorithm.upper
+    one_of("algorithm.upper.optimizer", up.optimizer, OPTIMIZERS)
+    positive("algorithm.upper.lr", up.lr)
+    within("algorithm.upper.rmsprop_alpha", up.rmsprop_alpha, 0, 1, lo_open=False, hi_open=True)
+    at_least("algorithm.upper.batch_size", up.batch_size, 1)
+    at_least("algorithm.upper.n_steps", up.n_steps, 1)
+    within("algorithm.upper.gamma", up.gamma, 0, 1, lo_open=True, hi_open=False)
+    at_least("algorithm.upper.buffer_size", up.buffer_size, 1)
+    if _is_int(up.buffer_size) and _is_int(up.batch_size) and up.buffer_size < up.batch_size:
+        bad("algorithm.upper.buffer_size", up.buffer_size, f"must be >= batch_size = {up.batch_size}")
+    at_least("algorithm.upper.learning_starts", up.learning_starts, 0)
+    if not (_is_number(up.per_alpha) and up.per_alpha >= 0):
+        bad("algorithm.upper.per_alpha", up.per_alpha, "must be >= 0")
+    within("algorithm.upper.per_beta", up.per_beta, 0, 1, lo_open=False, hi_open=False)
+    within("algorithm.upper.eps_start", up.eps_start, 0, 1, lo_open=False, hi_open=False)
+    within("algorithm.upper.eps_end", up.eps_end, 0, 1, lo_open=False, hi_open=False)
+    if _is_number(up.eps_start) and _is_number(up.eps_end) and up.eps_end > up.eps_start:
+        bad("algorithm.upper.eps_end", up.eps_end, f"must be <= eps_start = {up.eps_start}")
+    at_least("algorithm.upper.eps_anneal_steps", up.eps_anneal_steps, 0)
+    at_least("algorithm.upper.target_update_interval", up.target_update_interval, 1)
+    positive("algorithm.upper.max_grad_norm", up.max_grad_norm)
+
+    # model
+    m = cfg.model
+    for key in ("encoder_channels", "encoder_hidden", "critic_hidden", "max_neighbors"):
+        at_least(f"model.{key}", m[key], 1)
+    for key in ("upper_encoder_channels", "upper_encoder_hidden", "dueling_hidden"):
+        at_least(f"model.{key}", m[key], 1)
+    at_least("model.encoder_blocks", m.encoder_blocks, 0)
+    at_least("model.upper_encoder_blocks", m.upper_encoder_blocks, 0)
+    if m.comm_radius is not None:
+        at_least("model.comm_radius", m.comm_radius, 1)
+    positive("model.gumbel_tau", m.gumbel_tau)
+    one_of("model.comm_merge", m.comm_merge, COMM_MERGES)
+    if m.attention and not m.comm:
+        bad("model.attention", m.attention, "needs model.comm = true (Table III has no COMA+Attention)")
+
+    if errors:
+        raise ValueError("invalid HELSA config:\n  " + "\n  ".join(errors))
+
+
+def _unknown_keys(node: DictConfig, schema: type, prefix: str = "") -> list[str]:
+    """Keys the schema does not define (Hydra's `+key=value` adds them even to a structured config)."""
+    hints = get_type_hints(schema)
+    out = []
+    for key in node.keys():
+        if key == "hydra" and not prefix:
+            continue
+        if key not in hints:
+            out.append(f"{prefix}{key}")
+        elif is_dataclass(hints[key]) and isinstance(node[key], DictConfig):
+            out += _unknown_keys(node[key], hints[key], f"{prefix}{key}.")
+    return out
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _env_config_fields(env: DictConfig) -> dict[str, Any]:
+    """The `mapf_regions_env.EnvConfig` keyword arguments held in the `env` group."""
+    from mapf_regions_env.config import EnvConfig
+
+    return {f.name: env[f.name] for f in fields(EnvConfig)}
+
+
+def _env_errors(kwargs: dict[str, Any], prefix: str) -> list[str]:
+    from mapf_regions_env.config import EnvConfig
+
+    try:
+        EnvConfig(**kwargs).resolve(None)
+    except ValueError as err:
+        message = str(err)
+        first = message.split(" ", 1)[0]
+        return [f"{prefix}.{message}" if first in kwargs else f"{prefix}: {message}"]
+    return []
+
+
+# ------------------------------------------------------------------------------------------ helpers
+def env_kwargs(cfg: DictConfig, level: str = "primitive", map_size: int | None = None) -> dict[str, Any]:
+    """Keyword arguments for `mapf_regions_env.parallel_env(level=level, **kwargs)` (or gymnasium.make).
+
+    `map_size` given (an evaluation scale): Table I's agent count and episode limit for that side.
+    `cfg.hierarchy = False`: the whole map is one region, so every subgoal is the goal vertex.
+    """
+    if level not in ("primitive", "options"):
+        raise ValueError(f"level must be 'primitive' or 'options', got {level!r}")
+    kwargs = _env_config_fields(cfg.env)
+    if map_size is not None:
+        kwargs.update(map_size=int(map_size), num_agents=None, max_episode_steps=None)
+    if not cfg.hierarchy:
+        kwargs["region_size"] = int(kwargs["map_size"])
+    if level == "options":
+        kwargs.update({key: cfg.env[key] for key in OPTIONS_ONLY_FIELDS})
+    return kwargs
+
+
+def resolve_device(device: str) -> str:
+    """`auto` -> `cuda` when torch sees a GPU, else `cpu`; other names pass through (imports torch)."""
+    if device != "auto":
+        return device
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def resolve_out_dir(cfg: DictConfig) -> Path:
+    """Where a run writes: `cfg.out_dir`, else Hydra's run folder (`HydraConfig.get().runtime.output_dir`,
+    since `version_base="1.3"` leaves the working directory alone), else `runs/<name>/<time>` outside a
+    Hydra app (e.g. after `load_config`)."""
+    if cfg.out_dir:
+        return Path(cfg.out_dir)
+    from hydra.core.hydra_config import HydraConfig
+
+    if HydraConfig.initialized():
+        return Path(HydraConfig.get().runtime.output_dir)
+    return Path("runs") / str(cfg.name) / _dt.datetime.now().strftime("%Y-%m-%d_%H-%M-%S")

@@ -1,0 +1,43 @@
+"""Networks of both HELSA levels: residual encoder, two-stage communication, COMA critic, dueling Q."""
+
+from .allocator import retain_freed_memory
+from .comm import PairBiLSTM, TwoStageAttention, gather_neighbors, neighbors_within
+from .critic import CentralCritic
+from .dueling import DuelingQNet
+from .encoder import ResidualBlock, ResidualEncoder, stack_options_obs, stack_primitive_obs
+from .policy import (
+    GROUP,
+    MaskedLogitsHead,
+    NeighborComm,
+    StackedObsNet,
+    lower_actor,
+    lower_actor_module,
+    lower_critic_module,
+    primitive_encoder_module,
+    upper_qnet_module,
+    upper_qvalue_actor,
+)
+
+__all__ = [
+    "GROUP",
+    "CentralCritic",
+    "DuelingQNet",
+    "MaskedLogitsHead",
+    "NeighborComm",
+    "PairBiLSTM",
+    "ResidualBlock",
+    "ResidualEncoder",
+    "StackedObsNet",
+    "TwoStageAttention",
+    "gather_neighbors",
+    "lower_actor",
+    "lower_actor_module",
+    "lower_critic_module",
+    "neighbors_within",
+    "primitive_encoder_module",
+    "retain_freed_memory",
+    "stack_options_obs",
+    "stack_primitive_obs",
+    "upper_qnet_module",
+    "upper_qvalue_actor",
+]

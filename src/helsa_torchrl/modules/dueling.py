@@ -1,0 +1,40 @@
+"""Dueling Q-network of the upper level over the region triad <N, T, H~> (paper III-A).
+
+The encoder is the lower level's residual CNN ("follows the same structure"), on the 7 x k x k image
+of `stack_options_obs`; Q = V + A - mean(A) separates a state's value from its subgoals' advantages.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .encoder import OPTIONS_CHANNELS, ResidualEncoder
+
+
+class DuelingQNet(nn.Module):
+    """(..., C, k, k) image -> Q (..., n_actions), through a residual encoder and value/advantage streams."""
+
+    def __init__(
+        self,
+        in_channels: int = OPTIONS_CHANNELS,
+        view: int = 5,
+        n_actions: int = 5,
+        hidden: int = 128,
+        channels: int = 16,
+        blocks: int = 2,
+    ):
+        super().__init__()
+        self.n_actions = n_actions
+        self.encoder = ResidualEncoder(in_channels, channels, blocks, hidden, view=view)
+        self.value = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+        self.advantage = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, n_actions))
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        value, advantage = self.streams(image)
+        return value + advantage - advantage.mean(-1, keepdim=True)
+
+    def streams(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """State value V (..., 1) and raw advantages A (..., n_actions)."""
+        z = self.encoder(image)
+        return self.value(z), self.advantage(z)

@@ -1,0 +1,229 @@
+"""TensorDict wrappers of the networks, keyed like TorchRL's `PettingZooWrapper` names the "agents" group.
+
+Read keys: (group, "observation", <obs key>), (group, "action_mask") (bool), (group, "mask") (active
+agents, written with `use_mask=True`; optional) and (group, "position") (int (n, 2) cells, e.g. from
+`env.positions()`; PettingZoo does not provide it, the env adapter has to write it). Written keys:
+(group, "embedding"), (group, "neighbors"), (group, "comm_embedding"), (group, "logits"), the COMA
+critic's (group, "state_action_value") and the upper level's (group, "action_value").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.modules import MaskedCategorical, ProbabilisticActor, QValueModule
+
+from .comm import TwoStageAttention, neighbors_within
+from .critic import CentralCritic
+from .dueling import DuelingQNet
+from .encoder import PRIMITIVE_CHANNELS, ResidualEncoder, stack_options_obs, stack_primitive_obs
+
+GROUP = "agents"
+PRIMITIVE_OBS = ("agents", "obstacles", "heuristic")
+OPTIONS_OBS = ("agents", "targets", "heuristic", "off_map")
+
+
+def obs_keys(names: Sequence[str], group: str = GROUP) -> list[tuple[str, str, str]]:
+    """Nested observation keys (group, "observation", name) for each name."""
+    return [(group, "observation", name) for name in names]
+
+
+class StackedObsNet(nn.Module):
+    """Runs `net` on the image that `stack` builds from the observation tensors given positionally."""
+
+    def __init__(self, net: nn.Module, names: Sequence[str], stack: Callable[[dict], torch.Tensor]):
+        super().__init__()
+        self.net = net
+        self.names = tuple(names)
+        self.stack = stack
+
+    def forward(self, *tensors: torch.Tensor) -> torch.Tensor:
+        return self.net(self.stack(dict(zip(self.names, tensors))))
+
+
+class NeighborComm(nn.Module):
+    """Neighbours within `radius` (Chebyshev, K nearest) of every agent, then two-stage attention."""
+
+    def __init__(self, comm: TwoStageAttention, radius: float):
+        super().__init__()
+        self.comm = comm
+        self.radius = radius
+
+    def forward(
+        self, embedding: torch.Tensor, position: torch.Tensor, agent_mask: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(comm_embedding (..., n, out_dim), neighbors (..., n, K))."""
+        if agent_mask is not None:
+            agent_mask = agent_mask.bool()
+        neighbors = neighbors_within(position, self.radius, self.comm.max_neighbors, agent_mask)
+        return self.comm(embedding, neighbors, agent_mask), neighbors
+
+
+class MaskedLogitsHead(nn.Module):
+    """MLP to action logits, with invalid actions (action_mask False) set to `neg_inf` (-inf).
+
+    -inf gives them probability 0 exactly; an unmasked entropy sum(p log p) is then NaN (0 * -inf), so
+    entropy code must mask again or use `MaskedCategorical.entropy`, or pass a finite `neg_inf`.
+    """
+
+    def __init__(self, in_dim: int, n_actions: int = 5, hidden: int = 128, neg_inf: float = float("-inf")):
+        super().__init__()
+        self.neg_inf = neg_inf
+        self.net = nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, n_actions))
+
+    def forward(self, features: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
+        return self.net(features).masked_fill(~action_mask.bool(), self.neg_inf)
+
+
+def primitive_encoder_module(
+    fov: int = 11,
+    channels: int = 16,
+    blocks: int = 2,
+    hidden: int = 128,
+    group: str = GROUP,
+    out: str = "embedding",
+) -> TensorDictModule:
+    """<A, O, H> observation keys -> (group, out) embedding (..., n, hidden)."""
+    net = StackedObsNet(
+        ResidualEncoder(PRIMITIVE_CHANNELS, channels, blocks, hidden, fov), PRIMITIVE_OBS, stack_primitive_obs
+    )
+    return TensorDictModule(net, in_keys=obs_keys(PRIMITIVE_OBS, group), out_keys=[(group, out)])
+
+
+def lower_actor_module(
+    fov: int = 11,
+    channels: int = 16,
+    blocks: int = 2,
+    hidden: int = 128,
+    n_actions: int = 5,
+    max_neighbors: int = 8,
+    radius: float | None = None,
+    tau: float = 1.0,
+    group: str = GROUP,
+    position_key: NestedKey | None = None,
+    mask_key: NestedKey | None = None,
+) -> TensorDictSequential:
+    """Encoder -> neighbour communication -> masked logits, writing (group, "logits").
+
+    `radius` defaults to the FoV half-width (the paper's communication range is the FoV). The agent
+    mask key defaults to (group, "mask"); when absent from the input every agent is active.
+    """
+    radius = fov // 2 if radius is None else radius
+    position_key = (group, "position") if position_key is None else position_key
+    mask_key = (group, "mask") if mask_key is None else mask_key
+    comm = TwoStageAttention(hidden, max_neighbors, tau)
+    return TensorDictSequential(
+        primitive_encoder_module(fov, channels, blocks, hidden, group),
+        TensorDictModule(
+            NeighborComm(comm, radius),
+            in_keys=[(group, "embedding"), position_key, mask_key],
+            out_keys=[(group, "comm_embedding"), (group, "neighbors")],
+        ),
+        TensorDictModule(
+            MaskedLogitsHead(comm.out_dim, n_actions, hidden),
+            in_keys=[(group, "comm_embedding"), (group, "action_mask")],
+            out_keys=[(group, "logits")],
+        ),
+    )
+
+
+def lower_actor(module: TensorDictModule | None = None, group: str = GROUP, **kwargs) -> ProbabilisticActor:
+    """ProbabilisticActor sampling (group, "action") from `MaskedCategorical` over the masked logits.
+
+    Writes (group, "action_log_prob") too. `kwargs` go to `lower_actor_module` when no module is given.
+    """
+    module = lower_actor_module(group=group, **kwargs) if module is None else module
+    return ProbabilisticActor(
+        module,
+        in_keys={"logits": (group, "logits"), "mask": (group, "action_mask")},
+        out_keys=[(group, "action")],
+        distribution_class=MaskedCategorical,
+        return_log_prob=True,
+    )
+
+
+def lower_critic_module(
+    fov: int = 11,
+    channels: int = 16,
+    blocks: int = 2,
+    hidden: int = 128,
+    n_actions: int = 5,
+    max_neighbors: int = 8,
+    radius: float | None = None,
+    group: str = GROUP,
+    position_key: NestedKey | None = None,
+    mask_key: NestedKey | None = None,
+    out: str = "state_action_value",
+) -> TensorDictSequential:
+    """COMA critic with its own encoder: observations, (group, "action") and positions -> Q (..., n, A).
+
+    Writes (group, "critic_embedding"), (group, "neighbors") and the Q rows at (group, out).
+    """
+    radius = fov // 2 if radius is None else radius
+    position_key = (group, "position") if position_key is None else position_key
+    mask_key = (group, "mask") if mask_key is None else mask_key
+    return TensorDictSequential(
+        primitive_encoder_module(fov, channels, blocks, hidden, group, out="critic_embedding"),
+        TensorDictModule(
+            _Neighbors(radius, max_neighbors),
+            in_keys=[position_key, mask_key],
+            out_keys=[(group, "neighbors")],
+        ),
+        TensorDictModule(
+            CentralCritic(hidden, n_actions, hidden, max_neighbors),
+            in_keys=[(group, "critic_embedding"), (group, "action"), (group, "neighbors"), mask_key],
+            out_keys=[(group, out)],
+        ),
+    )
+
+
+class _Neighbors(nn.Module):
+    """`neighbors_within` as a module, for TensorDictModule."""
+
+    def __init__(self, radius: float, max_neighbors: int):
+        super().__init__()
+        self.radius = radius
+        self.max_neighbors = max_neighbors
+
+    def forward(self, position: torch.Tensor, agent_mask: torch.Tensor | None = None) -> torch.Tensor:
+        return neighbors_within(
+            position, self.radius, self.max_neighbors, None if agent_mask is None else agent_mask.bool()
+        )
+
+
+def upper_qnet_module(
+    view: int = 5,
+    n_actions: int = 5,
+    hidden: int = 128,
+    channels: int = 16,
+    blocks: int = 2,
+    group: str = GROUP,
+) -> TensorDictModule:
+    """<N, T, H~> observation keys -> dueling Q (group, "action_value") of shape (..., n, n_actions)."""
+    net = StackedObsNet(
+        DuelingQNet(view=view, n_actions=n_actions, hidden=hidden, channels=channels, blocks=blocks),
+        OPTIONS_OBS,
+        stack_options_obs,
+    )
+    return TensorDictModule(net, in_keys=obs_keys(OPTIONS_OBS, group), out_keys=[(group, "action_value")])
+
+
+def upper_qvalue_actor(
+    spec, qnet: TensorDictModule | None = None, group: str = GROUP, **kwargs
+) -> TensorDictSequential:
+    """Greedy subgoal actor: dueling Q then `QValueModule` over the valid subgoals (action_mask).
+
+    `spec` must be the env's composite `full_action_spec` (a leaf spec fails a shape check in 0.14).
+    """
+    qnet = upper_qnet_module(group=group, **kwargs) if qnet is None else qnet
+    qvalue = QValueModule(
+        spec=spec,
+        action_value_key=(group, "action_value"),
+        action_mask_key=(group, "action_mask"),
+        out_keys=[(group, "action"), (group, "action_value"), (group, "chosen_action_value")],
+    )
+    return TensorDictSequential(qnet, qvalue)

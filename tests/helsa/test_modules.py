@@ -1,0 +1,393 @@
+"""Behaviour of the HELSA networks: encoder, two-stage communication, COMA critic, dueling Q, actors."""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.data import Categorical, Composite
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import MaskedCategorical
+
+from helsa_torchrl.modules import (
+    CentralCritic,
+    DuelingQNet,
+    PairBiLSTM,
+    ResidualEncoder,
+    TwoStageAttention,
+    lower_actor,
+    lower_critic_module,
+    neighbors_within,
+    retain_freed_memory,
+    stack_options_obs,
+    stack_primitive_obs,
+    upper_qvalue_actor,
+)
+
+B, N, FOV, VIEW, A = 3, 4, 11, 5, 5
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)
+
+
+def primitive_obs(*lead: int) -> dict[str, torch.Tensor]:
+    return {
+        "agents": (torch.rand(*lead, FOV, FOV) < 0.1).to(torch.uint8),
+        "obstacles": (torch.rand(*lead, FOV, FOV) < 0.2).to(torch.uint8),
+        "heuristic": (torch.rand(*lead, 4, FOV, FOV) < 0.5).to(torch.uint8),
+    }
+
+
+def options_obs(*lead: int) -> dict[str, torch.Tensor]:
+    return {
+        "agents": torch.randint(0, 30, (*lead, VIEW, VIEW), dtype=torch.int32),
+        "targets": torch.randint(0, 30, (*lead, VIEW, VIEW), dtype=torch.int32),
+        "heuristic": (torch.rand(*lead, 4, VIEW, VIEW) < 0.5).to(torch.uint8),
+        "off_map": (torch.rand(*lead, VIEW, VIEW) < 0.2).to(torch.uint8),
+    }
+
+
+def random_action_mask(*lead: int) -> torch.Tensor:
+    mask = torch.rand(*lead, A) < 0.5
+    mask[..., 0] = True  # stay is always valid in the env
+    return mask
+
+
+# --- encoder ---------------------------------------------------------------------------------------
+
+
+def test_stacking_channels_and_scaling():
+    obs = primitive_obs(B, N)
+    image = stack_primitive_obs(obs)
+    assert image.shape == (B, N, 6, FOV, FOV) and image.dtype == torch.float32
+    assert torch.equal(image[:, :, 0], obs["agents"].float())
+    assert torch.equal(image[:, :, 1], obs["obstacles"].float())
+    assert torch.equal(image[:, :, 2:], obs["heuristic"].float())
+    up = options_obs(B, N)
+    image = stack_options_obs(up)
+    assert image.shape == (B, N, 7, VIEW, VIEW)
+    assert torch.allclose(image[:, :, 0], torch.log1p(up["agents"].float()))
+    assert torch.allclose(image[:, :, 1], torch.log1p(up["targets"].float()))
+    assert torch.equal(image[:, :, 2:6], up["heuristic"].float())
+    assert torch.equal(image[:, :, 6], up["off_map"].float())
+
+
+def test_encoder_shapes_and_batch_independence():
+    enc = ResidualEncoder(6).eval()
+    image = stack_primitive_obs(primitive_obs(B, N))
+    out = enc(image.to(torch.uint8))  # any dtype is cast inside
+    assert out.shape == (B, N, 128)
+    # each agent's encoding is its own: encoding one image alone gives the same row
+    assert torch.allclose(out[1, 2], enc(image[1, 2]), atol=1e-5)
+    enc.chunk = 5  # chunked evaluation is only a memory/speed detail
+    assert torch.allclose(enc(image), out, atol=1e-5)
+    up = ResidualEncoder(7, view=VIEW)
+    assert up(stack_options_obs(options_obs(B, N))).shape == (B, N, 128)
+
+
+def test_residual_block_skip_connection():
+    enc = ResidualEncoder(6, channels=8, blocks=2).eval()
+    x = torch.randn(5, 8, FOV, FOV)
+    block = enc.blocks[0]
+    assert not torch.allclose(block(x), x)
+    with torch.no_grad():
+        block.conv2.weight.zero_()
+        block.conv2.bias.zero_()
+    assert torch.equal(block(x), x)  # zero residual branch: the block is exactly the skip
+    # with every block zeroed the encoder is stem -> (identity) -> head
+    with torch.no_grad():
+        for blk in enc.blocks:
+            blk.conv2.weight.zero_()
+            blk.conv2.bias.zero_()
+    image = stack_primitive_obs(primitive_obs(2))
+    h = enc.stem(image)
+    expected = torch.relu(enc.fc(torch.relu(enc.squeeze(torch.relu(h))).flatten(1)))
+    assert torch.allclose(enc(image), expected, atol=1e-6)
+
+
+# --- communication --------------------------------------------------------------------------------
+
+
+def brute_neighbors(pos, radius, k, mask=None):
+    n = pos.shape[0]
+    rows = []
+    for i in range(n):
+        cands = []
+        for j in range(n):
+            if j == i or (mask is not None and not (mask[i] and mask[j])):
+                continue
+            d = (pos[i] - pos[j]).abs().max().item()
+            if d <= radius:
+                cands.append((d, j))
+        cands.sort()
+        row = [j for _, j in cands[:k]]
+        rows.append(row + [-1] * (k - len(row)))
+    return torch.tensor(rows)
+
+
+@pytest.mark.parametrize("floating", [False, True])
+def test_neighbors_within_matches_brute_force(floating):
+    for trial in range(20):
+        n = 1 + trial % 9
+        pos = torch.randint(0, 6, (2, n, 2))  # a small grid: many ties and duplicates
+        if floating:
+            pos = pos.float()
+        mask = torch.rand(2, n) < 0.7 if trial % 2 else None
+        for radius, k in [(0, 3), (1, 2), (2, 8), (10, 4)]:
+            got = neighbors_within(pos, radius, k, mask)
+            assert got.shape == (2, n, k)
+            for b in range(2):
+                want = brute_neighbors(pos[b], radius, k, None if mask is None else mask[b])
+                assert torch.equal(got[b], want), (trial, radius, k)
+
+
+def test_pair_bilstm_matches_torch_lstm():
+    pair = PairBiLSTM(16, 8)
+    h = torch.randn(10, 16)
+    recv, send = torch.randint(0, 10, (30,)), torch.randint(0, 10, (30,))
+    _, (h_n, _) = pair.lstm(torch.stack([h[recv], h[send]], dim=1))  # sequences (h_i, h_j)
+    assert torch.allclose(pair(h, recv, send), torch.cat([h_n[0], h_n[1]], dim=-1), atol=1e-6)
+
+
+def comm_setup(n=6, k=4, dim=16):
+    comm = TwoStageAttention(dim, max_neighbors=k).eval()
+    with torch.no_grad():
+        comm.hard_fc.bias.copy_(torch.tensor([-5.0, 5.0]))  # keep edges unless a test cuts them
+    h = torch.randn(B, n, dim)
+    pos = torch.randint(0, 3, (B, n, 2))
+    return comm, h, pos
+
+
+def test_comm_shapes_and_merge():
+    comm, h, pos = comm_setup(n=N)
+    nbrs = neighbors_within(pos, 2, 4)
+    out = comm(h, nbrs)
+    assert out.shape == (B, N, 32) and torch.equal(out[..., :16], h)
+    summed = TwoStageAttention(16, 4, merge="sum")
+    summed.load_state_dict(comm.state_dict())
+    summed.eval()
+    assert torch.allclose(summed(h, nbrs), h + out[..., 16:], atol=1e-6)
+
+
+def test_masked_agents_neither_receive_nor_send():
+    comm, h, pos = comm_setup()
+    mask = torch.ones(B, 6, dtype=torch.bool)
+    mask[:, 2] = False
+    nbrs = neighbors_within(pos, 2, 4)  # built without the mask: the module must enforce it
+    out = comm(h, nbrs, mask)
+    # receives nothing: its output is the no-neighbour output [h_i, 0]
+    lonely = comm(h, torch.full_like(nbrs, -1))
+    assert torch.equal(out[:, 2], lonely[:, 2]) and torch.equal(out[:, 2, 16:], torch.zeros(B, 16))
+    # sends nothing: changing its embedding changes no one else's output
+    h2 = h.clone()
+    h2[:, 2] += 10 * torch.randn(B, 16)
+    out2 = comm(h2, nbrs, mask)
+    assert torch.allclose(out2[:, [0, 1, 3, 4, 5]], out[:, [0, 1, 3, 4, 5]])
+    # control: the same change to an active agent does reach its neighbours
+    mask_all = torch.ones_like(mask)
+    assert not torch.allclose(comm(h2, nbrs, mask_all), comm(h, nbrs, mask_all))
+    assert (nbrs == 2).any()
+
+
+def test_permutation_equivariance():
+    comm, h, pos = comm_setup(n=7, k=6)
+    comm.hard_fc.reset_parameters()  # a mix of cut and kept edges
+    nbrs = neighbors_within(pos, 1, 6)  # K = n - 1: no truncation, so no tie order matters
+    out = comm(h, nbrs)
+    gates = comm.attend(h, nbrs)[2]
+    assert 0 < gates.sum() < (nbrs >= 0).sum()  # some edges kept, some cut
+    perm = torch.randperm(7)
+    out_p = comm(h[:, perm], neighbors_within(pos[:, perm], 1, 6))
+    assert torch.allclose(out_p, out[:, perm], atol=1e-5)
+
+
+def test_hard_gate_cuts_edges():
+    comm = TwoStageAttention(16, max_neighbors=2).eval()
+    h = torch.randn(1, 3, 16)
+    nbrs = torch.tensor([[[1, 2], [0, -1], [0, -1]]])  # agent 0 hears 1 and 2
+
+    def force(cut_first: bool):
+        def hook(_module, _inputs, logits):
+            forced = torch.tensor([-5.0, 5.0]).expand_as(logits).clone()  # keep every edge
+            if cut_first:
+                forced[0] = torch.tensor([5.0, -5.0])  # edges are row-major: edge 0 is (0 <- 1)
+            return forced
+
+        return comm.hard_fc.register_forward_hook(hook)
+
+    h1 = h.clone()
+    h1[0, 1] += 3 * torch.randn(16)
+    handle = force(cut_first=False)
+    assert not torch.allclose(comm(h1, nbrs)[0, 0], comm(h, nbrs)[0, 0])  # kept edge carries h_1
+    handle.remove()
+    handle = force(cut_first=True)
+    _, weights, gates = comm.attend(h, nbrs)
+    assert gates[0, 0].tolist() == [0.0, 1.0] and weights[0, 0].tolist() == [0.0, 1.0]
+    assert torch.equal(comm(h1, nbrs)[0, 0], comm(h, nbrs)[0, 0])  # the cut edge carries nothing
+    h2 = h.clone()
+    h2[0, 2] += 3 * torch.randn(16)
+    assert not torch.allclose(comm(h2, nbrs)[0, 0], comm(h, nbrs)[0, 0])  # the kept one still does
+    handle.remove()
+
+
+def test_soft_weights_and_training_gates():
+    comm, h, pos = comm_setup()
+    nbrs = neighbors_within(pos, 2, 4)
+    _, weights, gates = comm.attend(h, nbrs)
+    has_edge = (gates > 0).any(-1)
+    assert torch.allclose(weights.sum(-1)[has_edge], torch.ones(int(has_edge.sum())))
+    comm.train()
+    comm.hard_fc.reset_parameters()
+    h = h.requires_grad_()
+    message, weights, gates = comm.attend(h, nbrs)
+    assert set(gates.unique().round(decimals=4).tolist()) <= {0.0, 1.0}  # sampled, but hard
+    message.sum().backward()  # straight-through: the gate logits get gradients
+    assert comm.hard_fc.weight.grad.abs().sum() > 0
+    assert comm.pair.lstm.weight_hh_l0.grad.abs().sum() > 0
+
+
+# --- critic ---------------------------------------------------------------------------------------
+
+
+def test_critic_shape_and_own_action_independence():
+    critic = CentralCritic(feature_dim=12, n_actions=A, max_neighbors=3)
+    feats = torch.randn(B, N, 12)
+    actions = torch.randint(0, A, (B, N))
+    nbrs = neighbors_within(torch.randint(0, 3, (B, N, 2)), 5, 3)  # everyone hears everyone
+    q = critic(feats, actions, nbrs)
+    assert q.shape == (B, N, A)
+    for i, a in itertools.product(range(N), range(A)):
+        changed = actions.clone()
+        changed[:, i] = a
+        q2 = critic(feats, changed, nbrs)
+        assert torch.equal(q2[:, i], q[:, i])  # agent i's own action is not an input of its row
+        if a != actions[0, i]:
+            others = [j for j in range(N) if j != i]
+            assert not torch.allclose(q2[0, others], q[0, others])  # the others' rows do see it
+    one_hot = torch.nn.functional.one_hot(actions, A).float()
+    assert torch.allclose(critic(feats, one_hot, nbrs), q)
+    assert torch.allclose(critic(feats, actions.unsqueeze(-1), nbrs), q)  # (..., n, 1) indices
+
+
+def test_critic_ignores_masked_agents_actions():
+    critic = CentralCritic(feature_dim=12, n_actions=A, max_neighbors=3)
+    feats = torch.randn(B, N, 12)
+    actions = torch.randint(0, A, (B, N))
+    mask = torch.tensor([True, False, True, True]).expand(B, N)
+    nbrs = neighbors_within(torch.zeros(B, N, 2), 1, 3, mask)
+    q = critic(feats, actions, nbrs, mask)
+    changed = actions.clone()
+    changed[:, 1] = (actions[:, 1] + 1) % A
+    assert torch.equal(critic(feats, changed, nbrs, mask)[:, [0, 2, 3]], q[:, [0, 2, 3]])
+
+
+# --- dueling --------------------------------------------------------------------------------------
+
+
+def test_dueling_mean_advantage_is_zero():
+    net = DuelingQNet()
+    image = stack_options_obs(options_obs(B, N))
+    q = net(image)
+    value, advantage = net.streams(image)
+    assert q.shape == (B, N, A) and value.shape == (B, N, 1)
+    assert torch.allclose((q - value).mean(-1), torch.zeros(B, N), atol=1e-6)
+    assert torch.allclose(q - value, advantage - advantage.mean(-1, keepdim=True), atol=1e-6)
+    assert isinstance(net.encoder, ResidualEncoder) and len(net.encoder.blocks) == 2
+
+
+# --- TensorDict actors ----------------------------------------------------------------------------
+
+
+def lower_td(batch: int = B, with_mask: bool = True) -> TensorDict:
+    agents = {
+        "observation": TensorDict(primitive_obs(batch, N), [batch, N]),
+        "action_mask": random_action_mask(batch, N),
+        "position": torch.randint(0, 4, (batch, N, 2)),
+    }
+    if with_mask:
+        agents["mask"] = torch.tensor([True, True, False, True]).expand(batch, N)
+    return TensorDict({"agents": TensorDict(agents, [batch, N])}, [batch])
+
+
+def test_actor_samples_only_valid_actions():
+    actor = lower_actor()
+    td = lower_td(batch=400)  # 400 x 4 draws over varied masks
+    with set_exploration_type(ExplorationType.RANDOM):  # outside a collector the default is greedy
+        out = actor(td)
+    action, mask = out["agents", "action"], out["agents", "action_mask"]
+    assert action.shape == (400, N)
+    assert mask.gather(-1, action.unsqueeze(-1)).all()
+    logits = out["agents", "logits"]
+    assert torch.isinf(logits[~mask]).all() and torch.isfinite(logits[mask]).all()
+    log_prob = out["agents", "action_log_prob"]
+    assert log_prob.shape == (400, N) and torch.isfinite(log_prob).all()
+    dist = MaskedCategorical(logits=logits, mask=mask)
+    assert torch.allclose(log_prob, dist.log_prob(action), atol=1e-6)
+    assert torch.isfinite(dist.entropy()).all()
+    assert out["agents", "neighbors"].shape == (400, N, 8)
+    # repeated draws on one state cover the valid actions and never an invalid one
+    one = lower_td(batch=1)
+    with set_exploration_type(ExplorationType.RANDOM):
+        draws = actor(one.expand(100).clone())["agents", "action"]  # 100 draws on the same state
+    seen = torch.zeros(N, A, dtype=torch.bool)
+    seen[torch.arange(N).expand(100, N), draws] = True
+    valid = one["agents", "action_mask"][0]
+    assert not (seen & ~valid).any()
+    assert torch.equal(seen, valid)  # ~uniform logits at init: 100 draws hit every valid action
+    # deterministic mode (the default out of a collector) is the argmax of the masked logits
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        greedy = actor(td.clone())
+    assert torch.equal(greedy["agents", "action"], greedy["agents", "logits"].argmax(-1))
+
+
+def test_actor_without_agent_mask_key():
+    out = lower_actor()(lower_td(with_mask=False))
+    assert out["agents", "action_mask"].gather(-1, out["agents", "action"].unsqueeze(-1)).all()
+
+
+def test_critic_module_keys():
+    td = lower_td()
+    td["agents", "action"] = torch.randint(0, A, (B, N))
+    out = lower_critic_module()(td)
+    assert out["agents", "state_action_value"].shape == (B, N, A)  # the key COMALoss reads
+    assert out["agents", "critic_embedding"].shape == (B, N, 128)
+
+
+def test_upper_qvalue_actor_respects_action_mask():
+    spec = Composite(
+        {"agents": Composite({"action": Categorical(A, shape=(N,), dtype=torch.long)}, shape=(N,))}
+    )
+    actor = upper_qvalue_actor(spec)
+    td = TensorDict(
+        {
+            "agents": TensorDict(
+                {
+                    "observation": TensorDict(options_obs(50, N), [50, N]),
+                    "action_mask": random_action_mask(50, N),
+                },
+                [50, N],
+            )
+        },
+        [50],
+    )
+    out = actor(td)
+    action = out["agents", "action"]
+    assert action.shape == (50, N)
+    assert out["agents", "action_mask"].gather(-1, action.unsqueeze(-1)).all()
+    q = out["agents", "action_value"].masked_fill(~out["agents", "action_mask"], -torch.inf)
+    assert torch.equal(action, q.argmax(-1))
+
+
+def test_retain_freed_memory_on_linux():
+    import sys
+
+    assert retain_freed_memory() is sys.platform.startswith("linux")
+
+
+def test_modules_are_torch_modules():
+    assert all(issubclass(cls, nn.Module) for cls in (ResidualEncoder, TwoStageAttention, CentralCritic))
