@@ -108,7 +108,8 @@ class OptionsCore:
             self.duration[deciding] = 0
             self.pending_reward[deciding] = 0.0
         while True:
-            low = np.asarray(self.low_level(self.primitive_obs))
+            # the low level sees the stacked primitive observations plus every agent's cell
+            low = np.asarray(self.low_level({**self.primitive_obs, "position": core.positions()}))
             self.primitive_obs, _ = core.step(core.check_actions(low))
             self.duration += 1
             if self.on_primitive_step is not None:
