@@ -13,9 +13,9 @@ import numpy as np
 from gymnasium import spaces
 
 from ..instances import Instance
-from ..render import render
 from .core import MetaControllerFn
-from .primitive import RENDER_MODES, make_core
+from .facade import RENDER_MODES, CoreFacade, check_render_mode
+from .primitive import make_core
 
 
 def joint_observation_space(m: int, fov: int) -> spaces.Dict:
@@ -30,7 +30,7 @@ def joint_observation_space(m: int, fov: int) -> spaces.Dict:
     )
 
 
-class PrimitiveJointEnv(gymnasium.Env):
+class PrimitiveJointEnv(CoreFacade, gymnasium.Env):
     """All agents as one gymnasium Env: Dict of stacked arrays in, `MultiDiscrete([5] * M)` out."""
 
     metadata = {"render_modes": RENDER_MODES, "render_fps": 4}
@@ -43,9 +43,7 @@ class PrimitiveJointEnv(gymnasium.Env):
         max_cycles: int | None = None,
         **options: Any,
     ):
-        if render_mode is not None and render_mode not in RENDER_MODES:
-            raise ValueError(f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}")
-        self.render_mode = render_mode
+        self.render_mode = check_render_mode(render_mode)
         self.core = make_core(instance, meta_controller, max_cycles, options)
         self.config = self.core.config
         m = self.core.num_agents
@@ -73,17 +71,3 @@ class PrimitiveJointEnv(gymnasium.Env):
         if final:
             info["metrics"] = self.core.metrics()
         return info
-
-    def metrics(self) -> dict[str, float]:
-        return self.core.metrics()
-
-    def positions(self) -> np.ndarray:
-        return self.core.positions()
-
-    def state(self) -> np.ndarray:
-        return self.core.state()
-
-    def render(self):
-        if self.render_mode is None or self.core.instance is None:
-            return None
-        return render(self.core, self.render_mode)

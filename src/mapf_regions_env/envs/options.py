@@ -27,9 +27,9 @@ from pettingzoo import ParallelEnv
 from ..controllers import GreedyController, shortest_route
 from ..instances import Instance
 from ..observations import RegionObserver
-from ..render import render
 from .core import MAPFCore
-from .primitive import RENDER_MODES, joint_actions, make_core
+from .facade import RENDER_MODES, CoreFacade, check_render_mode, info_dicts, per_agent
+from .primitive import joint_actions, make_core
 
 LowLevelFn = Callable[[dict[str, np.ndarray]], np.ndarray]
 INVALID_SUBGOAL = ("raise", "shortest_route")
@@ -140,7 +140,7 @@ class OptionsCore:
         return info
 
 
-class OptionsParallelEnv(ParallelEnv):
+class OptionsParallelEnv(CoreFacade, ParallelEnv):
     """Region subgoals as PettingZoo actions, with a low-level controller underneath (see module doc)."""
 
     metadata = {"name": "mapf_regions_env_options_v0", "render_modes": RENDER_MODES, "render_fps": 4}
@@ -156,9 +156,7 @@ class OptionsParallelEnv(ParallelEnv):
         max_cycles: int | None = None,
         **options: Any,
     ):
-        if render_mode is not None and render_mode not in RENDER_MODES:
-            raise ValueError(f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}")
-        self.render_mode = render_mode
+        self.render_mode = check_render_mode(render_mode)
         core = make_core(instance, None, max_cycles, options, auto_subgoals=False)
         self.options = OptionsCore(core, low_level, region_view, extrinsic_reward, invalid_subgoal)
         self.core = core
@@ -207,43 +205,14 @@ class OptionsParallelEnv(ParallelEnv):
         return out
 
     def _per_agent(self, obs: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
-        keys = list(obs)
-        return {name: dict(zip(keys, rows)) for name, rows in zip(self.possible_agents, zip(*obs.values()))}
+        return per_agent(self.possible_agents, obs)
 
     def _infos(self, final: bool) -> dict[str, dict[str, Any]]:
-        arrays = self.options.agent_info()
-        keys = list(arrays)
-        cols = [arrays[k].tolist() for k in keys]
-        infos = {name: dict(zip(keys, vals)) for name, vals in zip(self.possible_agents, zip(*cols))}
-        if final:
-            metrics = self.core.metrics()
-            for info in infos.values():
-                info["metrics"] = metrics
-        return infos
-
-    def state(self) -> np.ndarray:
-        return self.core.state()
-
-    def metrics(self) -> dict[str, float]:
-        return self.core.metrics()
-
-    def positions(self) -> np.ndarray:
-        return self.core.positions()
-
-    @property
-    def instance(self) -> Instance | None:
-        return self.core.instance
-
-    def render(self):
-        if self.render_mode is None or self.core.instance is None:
-            return None
-        return render(self.core, self.render_mode)
-
-    def close(self) -> None:
-        pass
+        metrics = self.core.metrics() if final else None
+        return info_dicts(self.possible_agents, self.options.agent_info(), metrics)
 
 
-class OptionsJointEnv(gymnasium.Env):
+class OptionsJointEnv(CoreFacade, gymnasium.Env):
     """The options level as one gymnasium Env: stacked region triads, `MultiDiscrete([5] * M)` actions
     (entries of agents whose option is running are ignored); reward = the sum of the agents' F."""
 
@@ -260,9 +229,7 @@ class OptionsJointEnv(gymnasium.Env):
         max_cycles: int | None = None,
         **options: Any,
     ):
-        if render_mode is not None and render_mode not in RENDER_MODES:
-            raise ValueError(f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}")
-        self.render_mode = render_mode
+        self.render_mode = check_render_mode(render_mode)
         core = make_core(instance, None, max_cycles, options, auto_subgoals=False)
         self.options = OptionsCore(core, low_level, region_view, extrinsic_reward, invalid_subgoal)
         self.core = core
@@ -294,14 +261,3 @@ class OptionsJointEnv(gymnasium.Env):
         if term or trunc:
             info["metrics"] = self.core.metrics()
         return obs, float(rewards.sum()), term, trunc, info
-
-    def metrics(self) -> dict[str, float]:
-        return self.core.metrics()
-
-    def positions(self) -> np.ndarray:
-        return self.core.positions()
-
-    def render(self):
-        if self.render_mode is None or self.core.instance is None:
-            return None
-        return render(self.core, self.render_mode)

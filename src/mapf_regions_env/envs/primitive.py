@@ -10,10 +10,8 @@ from pettingzoo import ParallelEnv
 
 from ..config import EnvConfig
 from ..instances import Instance
-from ..render import render
 from .core import MAPFCore, MetaControllerFn
-
-RENDER_MODES = ["rgb_array", "ansi", "human"]  # human: print the ANSI frame
+from .facade import RENDER_MODES, CoreFacade, check_render_mode, info_dicts, per_agent
 
 
 def primitive_observation_space(fov: int) -> spaces.Dict:
@@ -48,7 +46,7 @@ def make_core(
     return MAPFCore(EnvConfig(**options), instance, meta_controller, auto_subgoals=auto_subgoals)
 
 
-class PrimitiveParallelEnv(ParallelEnv):
+class PrimitiveParallelEnv(CoreFacade, ParallelEnv):
     """MAPF with region subgoals, one primitive action per agent per step (PettingZoo Parallel API).
 
     Actions: 0 stay, 1 up, 2 down, 3 left, 4 right. Agents missing from the action dict stay.
@@ -69,9 +67,7 @@ class PrimitiveParallelEnv(ParallelEnv):
         max_cycles: int | None = None,
         **options: Any,
     ):
-        if render_mode is not None and render_mode not in RENDER_MODES:
-            raise ValueError(f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}")
-        self.render_mode = render_mode
+        self.render_mode = check_render_mode(render_mode)
         self.core = make_core(instance, meta_controller, max_cycles, options)
         self.config = self.core.config
         self.possible_agents = [f"agent_{i}" for i in range(self.core.num_agents)]
@@ -113,47 +109,12 @@ class PrimitiveParallelEnv(ParallelEnv):
         return obs_d, rew_d, term_d, trunc_d, info_d
 
     def _per_agent(self, obs: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
-        # iterating an array yields its rows as views: cheaper than indexing agent by agent
-        rows = zip(obs["agents"], obs["obstacles"], obs["heuristic"], obs["action_mask"])
-        return {
-            name: {"agents": a, "obstacles": o, "heuristic": h, "action_mask": m}
-            for name, (a, o, h, m) in zip(self.possible_agents, rows)
-        }
+        return per_agent(self.possible_agents, obs)
 
     def _infos(self, final: bool) -> dict[str, dict[str, Any]]:
-        arrays = self.core.agent_info()
-        keys = list(arrays)
-        cols = [arrays[k].tolist() for k in keys]
-        infos = {name: dict(zip(keys, vals)) for name, vals in zip(self.possible_agents, zip(*cols))}
-        if final:
-            metrics = self.core.metrics()
-            for info in infos.values():
-                info["metrics"] = metrics
-        return infos
-
-    # ---------------------------------------------------------------- extras
-    def state(self) -> np.ndarray:
-        return self.core.state()
-
-    def metrics(self) -> dict[str, float]:
-        """The paper's metrics (IV-A) for the episode so far; see `Simulator.metrics`."""
-        return self.core.metrics()
-
-    def positions(self) -> np.ndarray:
-        """(M, 2) int array of (row, col) in `possible_agents` order."""
-        return self.core.positions()
-
-    @property
-    def instance(self) -> Instance | None:
-        return self.core.instance
-
-    def render(self):
-        if self.render_mode is None or self.core.instance is None:
-            return None
-        return render(self.core, self.render_mode)
-
-    def close(self) -> None:
-        pass
+        return info_dicts(
+            self.possible_agents, self.core.agent_info(), self.core.metrics() if final else None
+        )
 
 
 def joint_actions(
