@@ -97,6 +97,21 @@ def test_recording_writes_an_animation_and_a_frame(tmp_path):
     assert frame.shape == (640, 640, 3)
 
 
+def test_recording_as_mp4(tmp_path):
+    import imageio.v3 as iio
+
+    evaluate.evaluate(
+        evaluate.table_i_cases([40], 1, seed=0),
+        "greedy",
+        record=1,
+        record_dir=tmp_path,
+        record_format="mp4",
+        progress=False,
+    )
+    frames = iio.imread(tmp_path / "40x40_8_seed0.mp4")
+    assert frames.ndim == 4 and frames.shape[1:] == (640, 640, 3) and len(frames) > 5
+
+
 def test_user_policy_from_module(tmp_path, monkeypatch):
     (tmp_path / "my_policies.py").write_text(
         "from mapf_regions_env.controllers import GreedyController, ShortestRoutePolicy\n"
