@@ -11,6 +11,7 @@ import pytest
 from PIL import Image
 
 from mapf_regions_env import evaluate
+from mapf_regions_env.controllers import GreedyController, ShortestRoutePolicy
 from mapf_regions_env.evaluate import METRICS, main
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "movingai"
@@ -126,6 +127,35 @@ def test_user_policy_from_module(tmp_path, monkeypatch):
     import my_policies
 
     assert my_policies.CALLS == [3, 4] and len(rows) == 2 and rows[0]["policy"] == "my_policies:make"
+
+
+def _greedy_factory(seed, label="unused"):
+    """A module-level (picklable) factory, as `functools.partial(load, path)` would be."""
+    return evaluate.Policy(ShortestRoutePolicy(seed), GreedyController(seed))
+
+
+class NamedFactory:
+    name = "named"
+
+    def __call__(self, seed):
+        return _greedy_factory(seed)
+
+
+def test_callable_policy_factory_with_workers():
+    import functools
+
+    cases = evaluate.table_i_cases([40], 2, seed=5)
+    reference = evaluate.evaluate(cases, "greedy", progress=False)
+    factory = functools.partial(_greedy_factory, label="x")
+    for workers in (1, 2):
+        rows = evaluate.evaluate(cases, factory, workers=workers, progress=False)
+        assert [r["policy"] for r in rows] == ["_greedy_factory"] * 2
+        for got, want in zip(rows, reference):
+            assert {k: got[k] for k in METRICS} == {k: want[k] for k in METRICS}
+    rows = evaluate.evaluate(cases[:1], NamedFactory(), progress=False)
+    assert rows[0]["policy"] == "named"
+    with pytest.raises(ValueError, match="callable factory"):
+        evaluate.load_policy(42)
 
 
 @pytest.mark.parametrize(

@@ -22,6 +22,7 @@ lower:                      # COMA actor-critic over primitive moves
   minibatch_size: 1024
   num_epochs: 1
   max_grad_norm: 10.0
+  critic_warmup_frames: 0   # frames of critic-only updates before the actor learns (not in the paper)
 upper:                      # IQL meta controller over region subgoals, prioritized replay
   optimizer: adam           # not in the paper
   lr: 0.0005                # not in the paper
@@ -39,3 +40,4 @@ upper:                      # IQL meta controller over region subgoals, prioriti
   target_update_interval: 200
   double_dqn: true
   max_grad_norm: 10.0
+  episodes_per_iteration: 1  # options-env episodes per iteration (not in the paper)

@@ -1,5 +1,6 @@
-# Sized for a 2-core CPU (shared/notes/cpu-budget.md: 16 channels x 2 blocks ~ 1.4 MMAC per agent,
-# ~14 ms per step for 800 agents). The paper gives no channel counts. GPU runs: model=large.
+# Sized for a 2-core CPU (shared/notes/cpu-budget.md: 16 channels x 2 blocks ~ 1.4 MMAC per agent;
+# measured: the whole lower actor ~24-36 ms per step for 800 agents, see docs/helsa.md). The paper
+# gives no channel counts. GPU runs: model=large.
 defaults:
   - base_model
   - _self_

@@ -13,8 +13,6 @@ TorchRL collectors. Upper-level counters (`algorithm.upper.*_steps`) count upper
 alone is trained and evaluated with its **goal vertex as the subgoal everywhere**. `env_kwargs` builds
 that environment by making the whole map one region (`region_size` = the map side), so the env's
 heuristic channels and subgoal rewards point at the goal vertex; `env.region_size` is then ignored.
-(mapf_regions_env 0.1.0 still raises IndexError on a one-region map: see the strict xfail
-`tests/helsa/test_config.py::test_flat_env_resets`.)
 With `hierarchy: true`, `meta_controller` picks the upper level: `learned` (IQL, trained together with
 the lower level) or `shortest_route` (the env's built-in region-graph BFS route, nothing learned
 above the controller).
@@ -103,6 +101,7 @@ class LowerLevelSchema:
     minibatch_size: int = 1024
     num_epochs: int = 1
     max_grad_norm: float = 10.0
+    critic_warmup_frames: int = 0  # frames during which only the critic learns (not in the paper)
 
 
 @dataclass
@@ -110,7 +109,9 @@ class UpperLevelSchema:
     """Independent Q-learning (dueling, optionally double) for the meta controller, prioritized replay.
 
     Paper: batch 32, gamma 0.99, 2-step TD. Steps here are upper-level decisions (one per agent and
-    option). `target_update_interval` counts gradient updates.
+    option). `target_update_interval` counts gradient updates. Each training iteration plays
+    `episodes_per_iteration` options-env episodes and, as Algorithm 1, takes one gradient step per
+    stored decision once `learning_starts` decisions are in the buffer.
     """
 
     optimizer: str = "adam"
@@ -129,6 +130,7 @@ class UpperLevelSchema:
     target_update_interval: int = 200
     double_dqn: bool = True
     max_grad_norm: float = 10.0
+    episodes_per_iteration: int = 1  # options-env episodes per training iteration (not in the paper)
 
 
 @dataclass
@@ -185,6 +187,7 @@ class TrainConfig:
     eval_cases: int = 100  # cases per scale (the paper: 100)
     eval_scales: list[int] = field(default_factory=lambda: [40, 80, 160, 240, 320, 400])
     eval_seed: int = 1_000_000  # case k of a scale uses eval_seed + k, away from training seeds
+    eval_workers: int = 1  # evaluation processes (mapf_regions_env.evaluate workers)
     out_dir: str | None = None  # None = Hydra's run folder (see `resolve_out_dir`)
     env: EnvSchema = field(default_factory=EnvSchema)
     algorithm: AlgorithmSchema = field(default_factory=AlgorithmSchema)
@@ -306,6 +309,7 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
     at_least("log_interval", cfg.log_interval, 1)
     at_least("checkpoint_interval", cfg.checkpoint_interval, 0)
     at_least("eval_cases", cfg.eval_cases, 1)
+    at_least("eval_workers", cfg.eval_workers, 1)
     one_of("logger", cfg.logger, LOGGERS)
     one_of("meta_controller", cfg.meta_controller, META_CONTROLLERS)
     if not (isinstance(cfg.device, str) and _DEVICE.match(cfg.device)):
@@ -370,6 +374,7 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
         )
     at_least("algorithm.lower.num_epochs", low.num_epochs, 1)
     positive("algorithm.lower.max_grad_norm", low.max_grad_norm)
+    at_least("algorithm.lower.critic_warmup_frames", low.critic_warmup_frames, 0)
 
     up = cfg.algorithm.upper
     one_of("algorithm.upper.optimizer", up.optimizer, OPTIMIZERS)
@@ -392,6 +397,7 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
     at_least("algorithm.upper.eps_anneal_steps", up.eps_anneal_steps, 0)
     at_least("algorithm.upper.target_update_interval", up.target_update_interval, 1)
     positive("algorithm.upper.max_grad_norm", up.max_grad_norm)
+    at_least("algorithm.upper.episodes_per_iteration", up.episodes_per_iteration, 1)
 
     # model
     m = cfg.model

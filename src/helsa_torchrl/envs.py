@@ -17,6 +17,7 @@ key                                                     shape               dtyp
 ``("agents", "info", "subgoal_direction")``             (M,)                int64
 ``("agents", "info", "collided")``                      (M,)                bool
 ``("agents", "info", "metrics_<name>")``                (M,)                float32
+``("agents", "position")``                              (M, 2)              int64
 ``"state"``                                             (3, H, W)           uint8
 ``("agents", "action")``                                (M,)                int64
 ``("next", "agents", "reward")``                        (M, 1)              float32
@@ -35,6 +36,10 @@ set: that is the N of the SMDP target ``F + gamma ** N * max Q``.
 ``average_steps``, ``makespan``, ``collisions_agents``, ...), the same for every agent; on a done step
 they are the episode's final ``info["metrics"]``. Pass ``metrics=False`` to leave them out.
 
+``("agents", "position")`` holds each agent's (row, col) cell, which the communication modules and the
+COMA critic read to find neighbours; `PositionTransform` builds it from the ``row`` / ``col`` infos at
+reset and at every step (``position=False`` in the factories leaves it out).
+
 Speed: `PettingZooWrapper` works agent by agent in Python (spec indexing, encoding, one
 ``torch.tensor`` per info value), about 0.6 ms per agent per step on a 2-core CPU (7 ms at 8 agents,
 77 ms at 128) against 0.04-0.3 ms for the env's whole step. Fine for the small maps; for hundreds of
@@ -51,7 +56,16 @@ import torch
 from pettingzoo.utils.env import ParallelEnv
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 from tensordict import TensorDictBase
-from torchrl.envs import ActionMask, Compose, DTypeCastTransform, EnvBase, SerialEnv, TransformedEnv
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import (
+    ActionMask,
+    Compose,
+    DTypeCastTransform,
+    EnvBase,
+    SerialEnv,
+    Transform,
+    TransformedEnv,
+)
 from torchrl.envs import ParallelEnv as TorchRLParallelEnv
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 from torchrl.envs.utils import MarlGroupMapType
@@ -62,6 +76,7 @@ __all__ = [
     "GROUP",
     "MaskedRandomPolicy",
     "PartialResetActionMask",
+    "PositionTransform",
     "TorchRLInfoAdapter",
     "make_batched_env",
     "make_options_env",
@@ -144,7 +159,11 @@ def _kind(value: Any) -> str:
 
 
 def wrap_parallel_env(
-    env: ParallelEnv, device: str | torch.device = "cpu", metrics: bool = True, **wrapper_kwargs: Any
+    env: ParallelEnv,
+    device: str | torch.device = "cpu",
+    metrics: bool = True,
+    position: bool = True,
+    **wrapper_kwargs: Any,
 ) -> TransformedEnv:
     """Wrap one of our PettingZoo ParallelEnvs (either level) for TorchRL.
 
@@ -152,7 +171,8 @@ def wrap_parallel_env(
     one group ``"agents"``, ``use_mask=False`` (nobody leaves early; ``True`` adds an all-True
     ``("agents", "mask")``), ``done_on_any=False``, ``categorical_actions=True``, ``return_state=True``
     (``"state"``, for a centralised critic). Info entries are cast back from TorchRL's float32 to
-    bool / int64 by `DTypeCastTransform`s.
+    bool / int64 by `DTypeCastTransform`s. With `position` (default), `PositionTransform` adds
+    ``(group, "position")`` from the ``row`` / ``col`` infos.
     """
     adapter = TorchRLInfoAdapter(env, metrics=metrics)
     kwargs: dict[str, Any] = {
@@ -175,7 +195,12 @@ def wrap_parallel_env(
         ]
         if keys:
             casts.append(DTypeCastTransform(torch.float32, dtype, in_keys=keys))
-    return TransformedEnv(base, Compose(*casts, *_action_masks(base)))
+    positions = [
+        PositionTransform(group)
+        for group in groups
+        if position and (group, "info", "row") in base.observation_spec.keys(True, True)
+    ]
+    return TransformedEnv(base, Compose(*casts, *positions, *_action_masks(base)))
 
 
 class PartialResetActionMask(ActionMask):
@@ -208,6 +233,41 @@ def _action_masks(env: EnvBase) -> list[ActionMask]:
     ]
 
 
+class PositionTransform(Transform):
+    """Writes ``(group, "position")`` (..., M, 2) int64 = the agents' (row, col) cells, at reset and step.
+
+    PettingZoo observations carry no positions, but the lower level's neighbour search (communication
+    range, critic neighbours) needs them; the env reports them as the ``row`` / ``col`` infos, which
+    this transform stacks (after the `DTypeCastTransform` that makes them int64).
+    """
+
+    def __init__(self, group: str = GROUP):
+        self.group = group
+        super().__init__(
+            in_keys=[(group, "info", "row"), (group, "info", "col")], out_keys=[(group, "position")]
+        )
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        row = next_tensordict.get(self.in_keys[0])
+        col = next_tensordict.get(self.in_keys[1])
+        next_tensordict.set(self.out_keys[0], torch.stack([row, col], dim=-1).to(torch.int64))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:  # e.g. on replay-buffer samples
+        return self._call(tensordict)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        row = observation_spec[self.in_keys[0]]
+        group_spec = observation_spec[self.group]
+        group_spec[self.out_keys[0][-1]] = Unbounded(
+            shape=(*row.shape, 2), dtype=torch.int64, device=row.device
+        )
+        return observation_spec
+
+
 class MaskedRandomPolicy:
     """Uniformly random allowed actions: reads ``(group, "action_mask")``, writes ``(group, "action")``.
 
@@ -237,6 +297,7 @@ def make_primitive_env(
     device: str | torch.device = "cpu",
     seed: int | None = None,
     metrics: bool = True,
+    position: bool = True,
     **wrapper_kwargs: Any,
 ) -> TransformedEnv:
     """The primitive level (one move per agent per step) as a TorchRL env.
@@ -244,10 +305,11 @@ def make_primitive_env(
     `env_options` are `mapf_regions_env.parallel_env` keywords (``map_size``, ``num_agents``, ``fov``,
     ...). With `seed`, `set_seed(seed)` is called: the env is reset with it, and later resets draw the
     following instances of that seeded stream. ``env.reset(seed=s)`` starts exactly the episode of
-    ``parallel_env(...).reset(seed=s)``. See the module docstring for the tensordict keys.
+    ``parallel_env(...).reset(seed=s)``. `position` adds ``("agents", "position")`` (the networks read
+    it). See the module docstring for the tensordict keys.
     """
     env = mapf_regions_env.parallel_env(level="primitive", **dict(env_options or {}))
-    out = wrap_parallel_env(env, device=device, metrics=metrics, **wrapper_kwargs)
+    out = wrap_parallel_env(env, device=device, metrics=metrics, position=position, **wrapper_kwargs)
     if seed is not None:
         out.set_seed(seed)
     return out
@@ -259,6 +321,7 @@ def make_options_env(
     device: str | torch.device = "cpu",
     seed: int | None = None,
     metrics: bool = True,
+    position: bool = True,
     **wrapper_kwargs: Any,
 ) -> TransformedEnv:
     """The options level (one region subgoal per decision, `low_level` moving the agents in between).
@@ -273,7 +336,7 @@ def make_options_env(
     if low_level is not None:
         options["low_level"] = low_level
     env = mapf_regions_env.parallel_env(level="options", **options)
-    out = wrap_parallel_env(env, device=device, metrics=metrics, **wrapper_kwargs)
+    out = wrap_parallel_env(env, device=device, metrics=metrics, position=position, **wrapper_kwargs)
     if seed is not None:
         out.set_seed(seed)
     return out

@@ -5,7 +5,9 @@ A policy is a meta controller (options-level observations -> region directions) 
 controller (primitive observations -> moves), both on stacked (M, ...) arrays. Built-in names:
 `greedy` (shortest region route + greedy moves) and `congestion` (congestion-aware route + greedy
 moves). Any `module:callable` works too: `callable(seed=...)` must return an object with `meta` and
-`low_level` callables (see `Policy`).
+`low_level` callables (see `Policy`). From Python, `evaluate` also takes such a factory object itself
+(picklable for `workers` > 1, e.g. `functools.partial(load, path)`); its `name` attribute, if any,
+fills the CSV's `policy` column.
 
 Every case is seeded on its own (`--seed` + case index), so 1 or N `--workers` give the same rows.
 """
@@ -63,8 +65,27 @@ BUILTIN_POLICIES: dict[str, Callable[[int], Policy]] = {
 }
 
 
-def load_policy(spec: str) -> Callable[[int], Any]:
-    """A policy factory from a built-in name or `module:callable`; ValueError if neither works."""
+PolicySpec = str | Callable[..., Any]
+
+
+def policy_name(spec: PolicySpec) -> str:
+    """The CSV's `policy` value: the spec string, or a factory's `name` / function name."""
+    if isinstance(spec, str):
+        return spec
+    name = getattr(spec, "name", None)
+    if isinstance(name, str) and name:
+        return name
+    func = getattr(spec, "func", spec)  # functools.partial
+    return getattr(func, "__name__", type(spec).__name__)
+
+
+def load_policy(spec: PolicySpec) -> Callable[[int], Any]:
+    """A policy factory from a built-in name, `module:callable`, or a factory given as is (any
+    callable `factory(seed=...)`); ValueError if none of these works."""
+    if callable(spec):
+        return spec
+    if not isinstance(spec, str):
+        raise ValueError(f"a policy must be a name, 'module:callable' or a callable factory, got {spec!r}")
     if spec in BUILTIN_POLICIES:
         return BUILTIN_POLICIES[spec]
     if ":" not in spec:
@@ -144,7 +165,7 @@ def movingai_cases(folder: str | Path, num_agents: int | None, seed: int) -> lis
 
 
 def run_case(
-    case: Case, policy_spec: str, env_options: dict[str, Any], record: Path | None = None
+    case: Case, policy_spec: PolicySpec, env_options: dict[str, Any], record: Path | None = None
 ) -> dict[str, Any]:
     """Run one episode; returns its CSV row."""
     start = time.perf_counter()
@@ -171,21 +192,23 @@ def run_case(
     metrics = env.metrics()
     if recorder is not None:
         recorder.save(record)
-    row = {"policy": policy_spec, "scale": case.scale, "case": case.name, "seed": case.seed}
+    row = {"policy": policy_name(policy_spec), "scale": case.scale, "case": case.name, "seed": case.seed}
     row.update(map_height=case.map_size[0], map_width=case.map_size[1], num_agents=case.num_agents)
     row.update({k: metrics[k] for k in METRICS})
     row["wall_s"] = round(time.perf_counter() - start, 4)
     return row
 
 
-def _run_indexed(args: tuple[int, Case, str, dict[str, Any], Path | None]) -> tuple[int, dict[str, Any]]:
+def _run_indexed(
+    args: tuple[int, Case, PolicySpec, dict[str, Any], Path | None],
+) -> tuple[int, dict[str, Any]]:
     index, case, policy, options, record = args
     return index, run_case(case, policy, options, record)
 
 
 def evaluate(
     cases: Sequence[Case],
-    policy: str,
+    policy: PolicySpec,
     env_options: dict[str, Any] | None = None,
     workers: int = 1,
     record: int = 0,
@@ -193,7 +216,8 @@ def evaluate(
     record_format: str = "gif",
     progress: bool = True,
 ) -> list[dict[str, Any]]:
-    """Rows for every case, in case order, whatever the number of workers."""
+    """Rows for every case, in case order, whatever the number of workers. `policy` is a name,
+    `module:callable` or a factory callable (picklable when `workers` > 1)."""
     load_policy(policy)  # fail before any work
     env_options = env_options or {}
     jobs = []
@@ -203,7 +227,7 @@ def evaluate(
             path = (record_dir or Path(".")) / f"{case.scale.replace('/', '_')}_{case.name}.{record_format}"
         jobs.append((i, case, policy, env_options, path))
     rows: list[dict[str, Any] | None] = [None] * len(jobs)
-    bar = tqdm(total=len(jobs), desc=f"evaluate {policy}", disable=not progress, unit="case")
+    bar = tqdm(total=len(jobs), desc=f"evaluate {policy_name(policy)}", disable=not progress, unit="case")
     if workers <= 1:
         for job in jobs:
             i, row = _run_indexed(job)

@@ -297,3 +297,34 @@ def test_parallel_env_workers_match_serial_env():
     want = serial.rollout(12, MaskedRandomPolicy(seed=0), break_when_any_done=False)
     serial.close()
     assert_same_leaves(got, want)
+
+
+# ------------------------------------------------------------------------------------- positions
+@pytest.mark.parametrize("level", ["primitive", "options"])
+def test_position_transform_writes_the_agents_cells_at_reset_and_step(level):
+    env = FACTORIES[level](SMALL)
+    plain = mapf_regions_env.parallel_env(level=level, **SMALL)
+    td = rollout_from_seed(env, 14, seed=4)
+    _, infos = plain.reset(seed=4)
+    assert td[GROUP, "position"].shape == (14, SMALL["num_agents"], 2)
+    assert td[GROUP, "position"].dtype == torch.int64
+    assert np.array_equal(td[GROUP, "position"][0].numpy(), plain.positions())  # the reset step
+    for t, joint in enumerate(td[GROUP, "action"].tolist()):
+        plain.step(dict(zip(plain.possible_agents, joint)))
+        assert np.array_equal(td["next", GROUP, "position"][t].numpy(), plain.positions()), t
+        if not plain.agents:  # the episode ended: TorchRL reset the env without a seed
+            break
+    # it is the (row, col) info pair, also after a reset inside the rollout
+    info = td["next", GROUP, "info"]
+    assert torch.equal(td["next", GROUP, "position"], torch.stack([info["row"], info["col"]], -1))
+    assert (GROUP, "position") in env.observation_spec.keys(True, True)
+
+
+def test_position_can_be_left_out_and_batched_envs_carry_it():
+    env = make_primitive_env(SMALL, position=False)
+    assert (GROUP, "position") not in env.reset(seed=0).keys(True, True)
+    batched = make_batched_env(functools.partial(make_primitive_env, SMALL), 2, serial=True, seed=1)
+    td = batched.rollout(3, MaskedRandomPolicy(seed=0))
+    assert td["next", GROUP, "position"].shape == (2, 3, SMALL["num_agents"], 2)
+    check_env_specs(batched)
+    batched.close()

@@ -15,10 +15,12 @@ from torchrl.modules import MaskedCategorical
 from helsa_torchrl.modules import (
     CentralCritic,
     DuelingQNet,
+    MeanComm,
     PairBiLSTM,
     ResidualEncoder,
     TwoStageAttention,
     lower_actor,
+    lower_actor_module,
     lower_critic_module,
     neighbors_within,
     retain_freed_memory,
@@ -391,3 +393,64 @@ def test_retain_freed_memory_on_linux():
 
 def test_modules_are_torch_modules():
     assert all(issubclass(cls, nn.Module) for cls in (ResidualEncoder, TwoStageAttention, CentralCritic))
+
+
+# --- communication ablations (Table III) ------------------------------------------------------------
+
+
+def test_mean_comm_is_the_mean_of_the_neighbours_messages():
+    comm = MeanComm(16, max_neighbors=4)
+    h = torch.randn(B, 6, 16)
+    nbrs = neighbors_within(torch.randint(0, 3, (B, 6, 2)), 2, 4)
+    out = comm(h, nbrs)
+    assert out.shape == (B, 6, 32) and torch.equal(out[..., :16], h)
+    values = torch.relu(comm.value(h))
+    for b, i in itertools.product(range(B), range(6)):
+        idx = [j for j in nbrs[b, i].tolist() if j >= 0]
+        want = values[b, idx].mean(0) if idx else torch.zeros(16)
+        assert torch.allclose(out[b, i, 16:], want, atol=1e-6), (b, i)
+    summed = MeanComm(16, 4, merge="sum")
+    summed.load_state_dict(comm.state_dict())
+    assert torch.allclose(summed(h, nbrs), h + out[..., 16:], atol=1e-6)
+
+
+def test_mean_comm_masks_and_permutations():
+    comm = MeanComm(16, max_neighbors=6)
+    h = torch.randn(B, 7, 16)
+    pos = torch.randint(0, 3, (B, 7, 2))
+    nbrs = neighbors_within(pos, 1, 6)
+    mask = torch.ones(B, 7, dtype=torch.bool)
+    mask[:, 3] = False
+    out = comm(h, nbrs, mask)
+    assert torch.equal(out[:, 3, 16:], torch.zeros(B, 16))  # a masked agent receives nothing
+    h2 = h.clone()
+    h2[:, 3] += 10.0
+    assert torch.allclose(
+        comm(h2, nbrs, mask)[:, [0, 1, 2, 4, 5, 6]], out[:, [0, 1, 2, 4, 5, 6]]
+    )  # nor sends
+    perm = torch.randperm(7)
+    assert torch.allclose(
+        comm(h[:, perm], neighbors_within(pos[:, perm], 1, 6)), comm(h, nbrs)[:, perm], atol=1e-6
+    )
+
+
+@pytest.mark.parametrize("mode", ["none", "mean", "attention"])
+def test_actor_comm_modes(mode):
+    module = lower_actor_module(channels=4, blocks=1, hidden=16, max_neighbors=3, comm=mode)
+    names = [type(m).__name__ for m in module.modules()]
+    assert ("TwoStageAttention" in names) == (mode == "attention")
+    assert ("MeanComm" in names) == (mode == "mean")
+    td = lower_td(with_mask=False)
+    if mode == "none":  # no communication: positions are not even read
+        del td["agents", "position"]
+    out = lower_actor(module)(td)
+    assert out["agents", "logits"].shape == (B, N, A)
+    assert out["agents", "action_mask"].gather(-1, out["agents", "action"].unsqueeze(-1)).all()
+    if mode == "none":  # each agent's logits depend on its own observation only
+        td2 = td.clone()
+        td2["agents", "observation", "agents"][:, 1:] = 1 - td2["agents", "observation", "agents"][:, 1:]
+        assert torch.equal(
+            module(td2)["agents", "logits"][:, 0], module(td.clone())["agents", "logits"][:, 0]
+        )
+    with pytest.raises(ValueError, match="comm"):
+        lower_actor_module(comm="gossip")

@@ -1,11 +1,12 @@
 """Networks of both HELSA levels: residual encoder, two-stage communication, COMA critic, dueling Q."""
 
 from .allocator import retain_freed_memory
-from .comm import PairBiLSTM, TwoStageAttention, gather_neighbors, neighbors_within
+from .comm import MeanComm, PairBiLSTM, TwoStageAttention, gather_neighbors, neighbors_within
 from .critic import CentralCritic
 from .dueling import DuelingQNet
 from .encoder import ResidualBlock, ResidualEncoder, stack_options_obs, stack_primitive_obs
 from .policy import (
+    COMM_MODES,
     GROUP,
     MaskedLogitsHead,
     NeighborComm,
@@ -19,10 +20,12 @@ from .policy import (
 )
 
 __all__ = [
+    "COMM_MODES",
     "GROUP",
     "CentralCritic",
     "DuelingQNet",
     "MaskedLogitsHead",
+    "MeanComm",
     "NeighborComm",
     "PairBiLSTM",
     "ResidualBlock",

@@ -206,3 +206,30 @@ class TwoStageAttention(nn.Module):
             sender = gather_neighbors(agent_mask.unsqueeze(-1), neighbors).squeeze(-1)
             edge = edge & sender & agent_mask.unsqueeze(-1)
         return edge
+
+
+class MeanComm(nn.Module):
+    """Communication without attention (Table III's COMA+Comm): the plain mean of the neighbours' messages.
+
+    forward(h (..., n, D), neighbors (..., n, K), agent_mask (..., n) | None) -> (..., n, out_dim) with the
+    same merge rule and interface as `TwoStageAttention` (``max_neighbors``, ``out_dim``), and the message
+    m_i = mean_j relu(W_v h_j) over the real edges (filled slot, both ends active); m_i = 0 without any.
+    """
+
+    def __init__(self, dim: int, max_neighbors: int = 8, merge: str = "concat"):
+        super().__init__()
+        if merge not in ("concat", "sum"):
+            raise ValueError(f"merge must be 'concat' or 'sum', got {merge!r}")
+        self.dim = dim
+        self.max_neighbors = max_neighbors
+        self.merge = merge
+        self.out_dim = 2 * dim if merge == "concat" else dim
+        self.value = nn.Linear(dim, dim)
+
+    def forward(
+        self, h: torch.Tensor, neighbors: torch.Tensor, agent_mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        edge = TwoStageAttention.edge_mask(neighbors, agent_mask).to(h.dtype).unsqueeze(-1)  # (..., n, K, 1)
+        values = gather_neighbors(torch.relu(self.value(h)), neighbors)  # (..., n, K, D)
+        message = (values * edge).sum(-2) / edge.sum(-2).clamp(min=1.0)
+        return torch.cat([h, message], dim=-1) if self.merge == "concat" else h + message

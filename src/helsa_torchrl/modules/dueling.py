@@ -13,7 +13,10 @@ from .encoder import OPTIONS_CHANNELS, ResidualEncoder
 
 
 class DuelingQNet(nn.Module):
-    """(..., C, k, k) image -> Q (..., n_actions), through a residual encoder and value/advantage streams."""
+    """(..., C, k, k) image -> Q (..., n_actions), through a residual encoder and value/advantage streams.
+
+    `hidden` is the encoder's output width; `stream_hidden` (default: `hidden`) the streams' hidden width.
+    """
 
     def __init__(
         self,
@@ -23,12 +26,14 @@ class DuelingQNet(nn.Module):
         hidden: int = 128,
         channels: int = 16,
         blocks: int = 2,
+        stream_hidden: int | None = None,
     ):
         super().__init__()
         self.n_actions = n_actions
+        width = hidden if stream_hidden is None else stream_hidden
         self.encoder = ResidualEncoder(in_channels, channels, blocks, hidden, view=view)
-        self.value = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1))
-        self.advantage = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, n_actions))
+        self.value = nn.Sequential(nn.Linear(hidden, width), nn.ReLU(), nn.Linear(width, 1))
+        self.advantage = nn.Sequential(nn.Linear(hidden, width), nn.ReLU(), nn.Linear(width, n_actions))
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         value, advantage = self.streams(image)

@@ -17,12 +17,13 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import MaskedCategorical, ProbabilisticActor, QValueModule
 
-from .comm import TwoStageAttention, neighbors_within
+from .comm import MeanComm, TwoStageAttention, neighbors_within
 from .critic import CentralCritic
 from .dueling import DuelingQNet
 from .encoder import PRIMITIVE_CHANNELS, ResidualEncoder, stack_options_obs, stack_primitive_obs
 
 GROUP = "agents"
+COMM_MODES = ("none", "mean", "attention")  # Table III: COMA, COMA+Comm, COMA+Comm+Attention
 PRIMITIVE_OBS = ("agents", "obstacles", "heuristic")
 OPTIONS_OBS = ("agents", "targets", "heuristic", "off_map")
 
@@ -46,9 +47,10 @@ class StackedObsNet(nn.Module):
 
 
 class NeighborComm(nn.Module):
-    """Neighbours within `radius` (Chebyshev, K nearest) of every agent, then two-stage attention."""
+    """Neighbours within `radius` (Chebyshev, K nearest) of every agent, then `comm` over them
+    (`TwoStageAttention`, or `MeanComm` for the ablation without attention)."""
 
-    def __init__(self, comm: TwoStageAttention, radius: float):
+    def __init__(self, comm: TwoStageAttention | MeanComm, radius: float):
         super().__init__()
         self.comm = comm
         self.radius = radius
@@ -106,25 +108,47 @@ def lower_actor_module(
     group: str = GROUP,
     position_key: NestedKey | None = None,
     mask_key: NestedKey | None = None,
+    comm: str = "attention",
+    merge: str = "concat",
 ) -> TensorDictSequential:
     """Encoder -> neighbour communication -> masked logits, writing (group, "logits").
 
     `radius` defaults to the FoV half-width (the paper's communication range is the FoV). The agent
     mask key defaults to (group, "mask"); when absent from the input every agent is active.
+    `comm` picks Table III's lower level: ``"attention"`` (two-stage attention, HELSA), ``"mean"``
+    (`MeanComm`: the neighbours' mean message, COMA+Comm) or ``"none"`` (no communication, COMA: the
+    head reads the agent's own embedding and positions are not needed). `merge` ("concat" / "sum")
+    joins a message to the agent's embedding.
     """
+    if comm not in COMM_MODES:
+        raise ValueError(f"comm must be one of {COMM_MODES}, got {comm!r}")
     radius = fov // 2 if radius is None else radius
     position_key = (group, "position") if position_key is None else position_key
     mask_key = (group, "mask") if mask_key is None else mask_key
-    comm = TwoStageAttention(hidden, max_neighbors, tau)
+    encoder = primitive_encoder_module(fov, channels, blocks, hidden, group)
+    if comm == "none":
+        return TensorDictSequential(
+            encoder,
+            TensorDictModule(
+                MaskedLogitsHead(hidden, n_actions, hidden),
+                in_keys=[(group, "embedding"), (group, "action_mask")],
+                out_keys=[(group, "logits")],
+            ),
+        )
+    exchange = (
+        TwoStageAttention(hidden, max_neighbors, tau, merge=merge)
+        if comm == "attention"
+        else MeanComm(hidden, max_neighbors, merge=merge)
+    )
     return TensorDictSequential(
-        primitive_encoder_module(fov, channels, blocks, hidden, group),
+        encoder,
         TensorDictModule(
-            NeighborComm(comm, radius),
+            NeighborComm(exchange, radius),
             in_keys=[(group, "embedding"), position_key, mask_key],
             out_keys=[(group, "comm_embedding"), (group, "neighbors")],
         ),
         TensorDictModule(
-            MaskedLogitsHead(comm.out_dim, n_actions, hidden),
+            MaskedLogitsHead(exchange.out_dim, n_actions, hidden),
             in_keys=[(group, "comm_embedding"), (group, "action_mask")],
             out_keys=[(group, "logits")],
         ),
@@ -202,10 +226,20 @@ def upper_qnet_module(
     channels: int = 16,
     blocks: int = 2,
     group: str = GROUP,
+    stream_hidden: int | None = None,
 ) -> TensorDictModule:
-    """<N, T, H~> observation keys -> dueling Q (group, "action_value") of shape (..., n, n_actions)."""
+    """<N, T, H~> observation keys -> dueling Q (group, "action_value") of shape (..., n, n_actions).
+
+    `hidden` is the encoder's width, `stream_hidden` (default `hidden`) the value/advantage streams'."""
     net = StackedObsNet(
-        DuelingQNet(view=view, n_actions=n_actions, hidden=hidden, channels=channels, blocks=blocks),
+        DuelingQNet(
+            view=view,
+            n_actions=n_actions,
+            hidden=hidden,
+            channels=channels,
+            blocks=blocks,
+            stream_hidden=stream_hidden,
+        ),
         OPTIONS_OBS,
         stack_options_obs,
     )

@@ -1,0 +1,191 @@
+"""`python -m helsa_torchrl.evaluate checkpoint=PATH`: a trained HELSA policy through the evaluation harness.
+
+The checkpoint's stored config rebuilds the networks (sizes, FoV, region view) and gives the
+environment the policy was trained in; the command line picks what to evaluate, with the fields of the
+training config (`conf/config.yaml`)::
+
+    python -m helsa_torchrl.evaluate checkpoint=runs/quickstart/.../last.pt
+    python -m helsa_torchrl.evaluate checkpoint=PATH eval_scales=[40,80] eval_cases=5 eval_workers=2
+    python -m helsa_torchrl.evaluate -m checkpoint=PATH env.region_size=6,8,10,12,14   # Fig. 5's study
+
+`env.*` overrides given on the command line replace the checkpoint's env settings (e.g. the region size
+of the partition); all other env settings stay the checkpoint's. Cases are Table I's scales, case k of
+a scale seeded with `eval_seed + k` (`mapf_regions_env.evaluate.table_i_cases`), so the rows equal those
+of any other policy on the same seeds. Writes `results.csv` (one row per case, the harness's columns)
+and `summary.md` (the harness's table beside the paper's Table II rows) into `out_dir` (default: the
+Hydra run folder), and prints the table.
+
+A checkpoint trained with `hierarchy=false` is evaluated flat as well: the whole map is one region at
+every scale, so its cases run scale by scale with `region_size` = the map side.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import hydra
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+
+from mapf_regions_env import evaluate as harness
+
+from .config import conf_dir, config_from_dict, env_kwargs, resolve_out_dir, validate
+
+__all__ = ["eval_env_options", "evaluate_checkpoint", "main", "subgoal_success_rate"]
+
+# fields a case (its generated instance and Table I's episode limit) fixes, not the environment options
+_INSTANCE_FIELDS = ("map_size", "num_agents", "obstacle_density", "max_episode_steps")
+
+
+def eval_env_options(cfg: DictConfig, map_size: int) -> dict[str, Any]:
+    """`OptionsJointEnv` keyword options for one evaluation scale (the instance gives the rest)."""
+    options = env_kwargs(cfg, level="options", map_size=map_size)
+    for key in _INSTANCE_FIELDS:
+        options.pop(key, None)
+    return options
+
+
+def evaluate_checkpoint(
+    checkpoint: str | os.PathLike,
+    scales: Sequence[int],
+    cases: int,
+    seed: int = 1_000_000,
+    workers: int = 1,
+    env_overrides: Mapping[str, Any] | None = None,
+    out_dir: str | os.PathLike | None = None,
+    progress: bool = True,
+) -> tuple[list[dict[str, Any]], str]:
+    """Evaluate a checkpoint's `HELSAPolicy` on `cases` Table I cases per scale; returns (rows, table).
+
+    `env_overrides` replace entries of the checkpoint's env config (e.g. ``{"region_size": 8}``). With
+    `out_dir`, writes ``results.csv`` and ``summary.md`` there.
+    """
+    from .checkpoint import checkpoint_info
+    from .models import CheckpointPolicyFactory
+
+    info = checkpoint_info(checkpoint)
+    if info["config"] is None:
+        raise ValueError(f"checkpoint {checkpoint} stores no config: cannot rebuild its networks")
+    cfg = config_from_dict(info["config"])
+    if env_overrides:
+        unknown = sorted(set(env_overrides) - set(cfg.env.keys()))
+        if unknown:
+            raise ValueError(f"unknown env option(s) {unknown}")
+        for key, value in env_overrides.items():
+            cfg.env[key] = value
+    factory = CheckpointPolicyFactory(
+        str(Path(checkpoint).resolve()), name=f"helsa:{cfg.name}", processes=workers
+    )
+    # one harness call per group of scales that share env options (flat runs: one region per map side)
+    groups: list[tuple[list[int], dict[str, Any]]] = []
+    for scale in scales:
+        options = eval_env_options(cfg, scale)
+        if groups and groups[-1][1] == options:
+            groups[-1][0].append(int(scale))
+        else:
+            groups.append(([int(scale)], options))
+    rows: list[dict[str, Any]] = []
+    for group_scales, options in groups:
+        case_list = harness.table_i_cases(group_scales, cases, seed)
+        rows += harness.evaluate(case_list, factory, options, workers=workers, progress=progress)
+    table = harness.summary_markdown(rows)
+    if out_dir is not None:
+        out = Path(out_dir)
+        harness.write_csv(rows, out / "results.csv")
+        (out / "summary.md").write_text(table)
+    return rows, table
+
+
+def subgoal_success_rate(
+    low_level: Callable[[dict[str, np.ndarray]], np.ndarray],
+    env_options: Mapping[str, Any],
+    seeds: Sequence[int],
+    window: int,
+) -> float:
+    """Fraction of agents that accomplish their first subgoal within `window` primitive steps.
+
+    One episode per seed of ``parallel_env(level="primitive", **env_options)`` with the env's
+    shortest-route subgoals; `low_level` (stacked primitive observations plus ``position`` -> moves)
+    drives every agent. An agent succeeds when the first region it enters is its subgoal region, or,
+    when its first subgoal is its goal vertex (it starts in its goal region), when it arrives there.
+    A lower-level measure (the paper's intrinsic objective), independent of the upper level.
+    """
+    import mapf_regions_env
+
+    env = mapf_regions_env.parallel_env(level="primitive", **dict(env_options))
+    hits = trials = 0
+    for seed in seeds:
+        env.reset(seed=int(seed))
+        core = env.core
+        obs = core.observe()
+        target, to_goal = core.sub_target.copy(), core.sub_dir == 0
+        start = core.region.copy()
+        decided = np.zeros(core.num_agents, dtype=bool)
+        success = np.zeros(core.num_agents, dtype=bool)
+        for _ in range(window):
+            actions = np.asarray(low_level({**obs, "position": core.positions()}))
+            obs, _ = core.step(core.check_actions(actions))
+            left = ~decided & ~to_goal & (core.region != start)  # entered its first other region
+            success |= left & (core.region == target)
+            arrived = ~decided & to_goal & core.last_events.arrived
+            success |= arrived
+            decided |= left | arrived
+            if decided.all():
+                break
+        hits += int(success.sum())
+        trials += core.num_agents
+    return hits / max(trials, 1)
+
+
+def _env_overrides_from_command_line(cfg: DictConfig) -> dict[str, Any]:
+    """The `env.*` keys set on this command line (Hydra's task overrides), with their composed values."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return {}
+    out: dict[str, Any] = {}
+    for override in HydraConfig.get().overrides.task:
+        key = override.split("=", 1)[0].lstrip("+~")
+        if key.startswith("env.") and key.count(".") == 1:
+            name = key.split(".", 1)[1]
+            out[name] = OmegaConf.to_container(cfg.env, resolve=True)[name]
+    return out
+
+
+@hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    """Hydra entry point: validate, evaluate `cfg.checkpoint`, print the summary table."""
+    try:
+        if cfg.checkpoint is None:
+            raise ValueError(
+                "give the checkpoint to evaluate: checkpoint=PATH (e.g. runs/<name>/<time>/last.pt)"
+            )
+        validate(cfg)
+    except ValueError as err:
+        print(f"helsa_torchrl.evaluate: {err}", file=sys.stderr)
+        sys.exit(2)
+    from .models import set_torch_threads
+    from .modules import retain_freed_memory
+
+    retain_freed_memory()
+    set_torch_threads(cfg.eval_workers)
+    out = resolve_out_dir(cfg)
+    rows, table = evaluate_checkpoint(
+        cfg.checkpoint,
+        list(cfg.eval_scales),
+        int(cfg.eval_cases),
+        seed=int(cfg.eval_seed),
+        workers=int(cfg.eval_workers),
+        env_overrides=_env_overrides_from_command_line(cfg),
+        out_dir=out,
+    )
+    print(table)
+    print(f"rows: {out / 'results.csv'} ({len(rows)} cases)", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,386 @@
+"""HELSA's networks built from a config, and the policies that run them on the torch-free env.
+
+* :func:`build_models` turns ``cfg.model`` / ``cfg.env`` into the three trainable networks
+  (:class:`Models`): the COMA actor (a ``ProbabilisticActor`` over masked primitive moves, with the
+  communication Table III asks for), the centralised COMA critic and the dueling upper-level Q network.
+* :class:`LearnedMetaController` is a ``meta_controller`` for ``parallel_env(level="primitive")``: the
+  env calls it with ``(core, agents)`` whenever agents enter a region outside their goal region; it
+  builds their options-level triad <N, T, H~> from ``core`` (exactly what ``OptionsCore.observe``
+  shows) and picks an epsilon-greedy subgoal over the masked Q values. It can record the decisions.
+* :class:`HELSAPolicy` has ``meta(options_obs)`` and ``low_level(primitive_obs + position)`` on stacked
+  numpy dicts (the `mapf_regions_env.evaluate.Policy` protocol, and the options env's ``low_level``).
+  :func:`load_helsa_policy` rebuilds one from a checkpoint, whose stored config gives the network
+  sizes; :class:`CheckpointPolicyFactory` is the picklable factory the evaluation harness takes.
+
+Policies run without gradients, on the CPU by default, in whatever thread budget `set_torch_threads`
+gave this process (2 cores here: one thread per process when several processes share them).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import ProbabilisticActor
+
+from mapf_regions_env.controllers import ShortestRoutePolicy
+from mapf_regions_env.observations import RegionObserver
+
+from .checkpoint import checkpoint_info, load_checkpoint
+from .config import config_from_dict
+from .modules.policy import (
+    GROUP,
+    OPTIONS_OBS,
+    PRIMITIVE_OBS,
+    lower_actor,
+    lower_actor_module,
+    lower_critic_module,
+    upper_qnet_module,
+)
+
+__all__ = [
+    "CheckpointPolicyFactory",
+    "Decision",
+    "HELSAPolicy",
+    "LearnedMetaController",
+    "Models",
+    "build_models",
+    "comm_mode",
+    "load_helsa_policy",
+    "masked_argmax",
+    "meta_mode",
+    "q_values",
+    "set_torch_threads",
+]
+
+N_ACTIONS = 5
+
+
+def set_torch_threads(processes: int = 1) -> int:
+    """Give torch ``cpu_count // processes`` intra-op threads (at least 1) and 1 inter-op thread.
+
+    On a 2-core machine torch's default is fine for one process, but every collection worker takes
+    the same default and they oversubscribe the cores; the entry points call this once. Returns the
+    thread count set.
+    """
+    cores = os.cpu_count() or 1
+    threads = max(1, cores // max(1, processes))
+    torch.set_num_threads(threads)
+    try:
+        torch.set_num_interop_threads(1)
+    except RuntimeError:  # only allowed before the first parallel op in this process
+        pass
+    return threads
+
+
+def comm_mode(model_cfg: Any) -> str:
+    """Table III's lower level from the model switches: COMA (``none``), COMA+Comm (``mean``: messages
+    averaged over the neighbours) or COMA+Comm+Attention (``attention``: the two-stage attention)."""
+    if not model_cfg.comm:
+        return "none"
+    return "attention" if model_cfg.attention else "mean"
+
+
+def meta_mode(cfg: Any) -> str:
+    """How the upper level decides: ``learned`` (IQL Q network), ``shortest_route`` (the env's region
+    route) or ``goal`` (``hierarchy=false``: one region, every subgoal is the goal vertex)."""
+    if not cfg.hierarchy:
+        return "goal"
+    return "learned" if cfg.meta_controller == "learned" else "shortest_route"
+
+
+@dataclass
+class Models:
+    """The trainable networks of both levels (parameters shared, not copied, between the fields).
+
+    actor: COMA actor, a ``ProbabilisticActor`` writing ``("agents", "action")`` and its log-prob.
+    actor_logits: the actor's deterministic part (writes ``("agents", "logits")``), what `COMALoss` runs.
+    critic: COMA's centralised critic, writes ``("agents", "state_action_value")`` (n, 5).
+    qnet: the upper level's dueling Q network, writes ``("agents", "action_value")`` (n, 5).
+    """
+
+    actor: ProbabilisticActor
+    actor_logits: TensorDictSequential
+    critic: TensorDictSequential
+    qnet: TensorDictModule
+    region_view: int = 5
+
+    def modules(self) -> dict[str, nn.Module]:
+        """The networks by checkpoint name."""
+        return {"actor": self.actor, "critic": self.critic, "qnet": self.qnet}
+
+    def to(self, device: str | torch.device) -> Models:
+        for module in self.modules().values():
+            module.to(device)
+        return self
+
+
+def build_models(cfg: DictConfig | Any) -> Models:
+    """The networks that `cfg` describes (``cfg.env.fov`` / ``region_view`` fix the input sizes)."""
+    m, env = cfg.model, cfg.env
+    logits = lower_actor_module(
+        fov=env.fov,
+        channels=m.encoder_channels,
+        blocks=m.encoder_blocks,
+        hidden=m.encoder_hidden,
+        n_actions=N_ACTIONS,
+        max_neighbors=m.max_neighbors,
+        radius=m.comm_radius,
+        tau=m.gumbel_tau,
+        comm=comm_mode(m),
+        merge=m.comm_merge,
+    )
+    critic = lower_critic_module(
+        fov=env.fov,
+        channels=m.encoder_channels,
+        blocks=m.encoder_blocks,
+        hidden=m.critic_hidden,
+        n_actions=N_ACTIONS,
+        max_neighbors=m.max_neighbors,
+        radius=m.comm_radius,
+    )
+    qnet = upper_qnet_module(
+        view=env.region_view,
+        n_actions=N_ACTIONS,
+        hidden=m.upper_encoder_hidden,
+        channels=m.upper_encoder_channels,
+        blocks=m.upper_encoder_blocks,
+        stream_hidden=m.dueling_hidden,
+    )
+    return Models(lower_actor(logits), logits, critic, qnet, region_view=int(env.region_view))
+
+
+def masked_argmax(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Argmax over the last dim among the allowed entries (mask True); rows with none allowed give 0."""
+    mask = mask.to(torch.bool)
+    masked = values.masked_fill(~mask, -torch.inf)
+    best = masked.argmax(-1)
+    return torch.where(mask.any(-1), best, torch.zeros_like(best))
+
+
+def _options_td(obs: dict[str, np.ndarray], rows: np.ndarray | None = None) -> TensorDict:
+    """Stacked options observations (M, ...) -> a tensordict with group batch (M,) for the Q network."""
+    pick = (lambda x: x) if rows is None else (lambda x: x[rows])
+    tensors = {key: torch.as_tensor(np.ascontiguousarray(pick(obs[key]))) for key in OPTIONS_OBS}
+    m = next(iter(tensors.values())).shape[0]
+    return TensorDict({GROUP: TensorDict({"observation": TensorDict(tensors, [m])}, [m])}, [])
+
+
+@torch.no_grad()
+def q_values(
+    qnet: TensorDictModule, obs: dict[str, np.ndarray], rows: np.ndarray | None = None
+) -> torch.Tensor:
+    """The upper level's Q (k, 5) for the options observations of `rows` (all agents by default)."""
+    return qnet(_options_td(obs, rows)).get((GROUP, "action_value"))
+
+
+@dataclass
+class Decision:
+    """Upper-level decisions the `LearnedMetaController` took in one call: at primitive step `t`,
+    agents `agents` saw `obs` (their options triad and `action_mask`) and took `actions`."""
+
+    t: int
+    agents: np.ndarray
+    obs: dict[str, np.ndarray]
+    actions: np.ndarray
+    greedy: np.ndarray = field(repr=False)
+
+
+class LearnedMetaController:
+    """The learned upper level as the primitive env's ``meta_controller`` (``f(core, agents)``).
+
+    For the agents the env passes (those entering a region outside their goal region), it builds the
+    options-level observation from ``core`` — the same triad and ``action_mask`` as
+    ``OptionsCore.observe`` (counts over all agents, ``targets`` counting agents heading out) — and
+    takes ``argmax`` of the masked Q values, or with probability `epsilon` a uniformly random allowed
+    direction, drawn from `rng` (a Generator or a seed); ``rng=None`` draws from the env's own seeded
+    generator ``core.np_random``, as the built-in ``shortest_route`` does, so that seeding the env (per
+    worker, per episode) seeds the exploration too. Picklable (it is built into env factories); in
+    worker processes update it with `load_state_dict` / `set_epsilon` / `seed` (through TorchRL's
+    dispatch, e.g. ``batched_env.core.meta_controller.load_state_dict(sd)``).
+
+    With ``record=True`` every call appends a `Decision` to `records` (call `clear_records`); the
+    trainer itself learns from the options env, see `helsa_torchrl.train`.
+    """
+
+    def __init__(
+        self,
+        qnet: TensorDictModule,
+        epsilon: float = 0.0,
+        rng: np.random.Generator | int | None = None,
+        view: int = 5,
+        record: bool = False,
+    ):
+        self.qnet = qnet
+        self.epsilon = float(epsilon)
+        self.rng = rng if rng is None or isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        self.view = view
+        self.record = record
+        self.records: list[Decision] = []
+        self._observer: RegionObserver | None = None
+
+    def __call__(self, core: Any, agents: np.ndarray) -> np.ndarray:
+        agents = np.asarray(agents, dtype=np.int64)
+        obs = self.observe(core, agents)
+        mask = obs["action_mask"].astype(bool)
+        greedy = masked_argmax(q_values(self.qnet, obs), torch.from_numpy(mask)).numpy()
+        actions = greedy.copy()
+        rng = core.np_random if self.rng is None else self.rng
+        explore = rng.random(agents.size) < self.epsilon
+        if explore.any():
+            scores = np.where(mask[explore], rng.random((int(explore.sum()), mask.shape[1])), -1.0)
+            actions[explore] = scores.argmax(axis=1)
+        bad = ~mask[np.arange(agents.size), actions]
+        if bad.any():  # no allowed direction at all (cannot happen on a connected map): the env's route
+            from mapf_regions_env.controllers import shortest_route
+
+            actions[bad] = shortest_route(core, agents[bad])
+        if self.record:
+            self.records.append(Decision(int(core.sim.t), agents.copy(), obs, actions.copy(), greedy))
+        return actions.astype(np.int64)
+
+    def observe(self, core: Any, agents: np.ndarray) -> dict[str, np.ndarray]:
+        """The options-level observation (triad, ``action_mask``) of `agents`, built from ``core``."""
+        if self._observer is None or self._observer.regions is not core.regions:
+            self._observer = RegionObserver(core.regions, self.view)
+        heading_out = core.sub_target != core.region
+        full = self._observer.observe(core.region, core.sub_target, heading_out, core.routes)
+        obs = {key: value[agents] for key, value in full.items()}
+        obs["action_mask"] = core.valid_directions(agents).astype(np.int8)
+        return obs
+
+    # -- updates (local, or in worker processes through TorchRL's batched-env dispatch) --
+    def set_epsilon(self, epsilon: float) -> float:
+        self.epsilon = float(epsilon)
+        return self.epsilon
+
+    def seed(self, seed: int) -> int:
+        self.rng = np.random.default_rng(seed)
+        return seed
+
+    def load_state_dict(self, state_dict: dict[str, torch.Tensor]) -> bool:
+        self.qnet.load_state_dict(state_dict)
+        return True
+
+    def clear_records(self) -> list[Decision]:
+        records, self.records = self.records, []
+        return records
+
+
+class HELSAPolicy:
+    """A trained HELSA policy on stacked numpy observations (`mapf_regions_env.evaluate.Policy`).
+
+    ``meta(obs)``: options-level observations (M, ...) -> (M,) directions: the masked argmax of the
+    upper Q network (``meta_mode="learned"``), the env's shortest region route (``"shortest_route"``)
+    or 0 = the goal vertex (``"goal"``, the flat ablation, where every agent is in its goal region).
+    ``low_level(obs)``: primitive observations plus ``position`` (M, 2) -> (M,) moves from the COMA
+    actor: the masked argmax (``greedy=True``, with the communication's hard gates deterministic) or a
+    sample (``greedy=False``, as during training; draws from torch's global generator).
+
+    The networks are used in place (no copy): a policy over the training modules follows training.
+    """
+
+    def __init__(
+        self,
+        actor: ProbabilisticActor,
+        qnet: TensorDictModule | None = None,
+        meta_mode: str = "learned",
+        greedy: bool = True,
+        seed: int | None = 0,
+        device: str | torch.device = "cpu",
+    ):
+        if meta_mode not in ("learned", "shortest_route", "goal"):
+            raise ValueError(f"meta_mode must be 'learned', 'shortest_route' or 'goal', got {meta_mode!r}")
+        if meta_mode == "learned" and qnet is None:
+            raise ValueError("meta_mode='learned' needs the upper-level qnet")
+        self.actor = actor
+        self.qnet = qnet
+        self.meta_mode = meta_mode
+        self.greedy = greedy
+        self.device = torch.device(device)
+        self._route = ShortestRoutePolicy(seed)
+
+    def meta(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        mask = np.asarray(obs["action_mask"]).astype(bool)
+        if self.meta_mode == "shortest_route":
+            return np.asarray(self._route(obs), dtype=np.int64)
+        if self.meta_mode == "goal":
+            return masked_argmax(torch.zeros(mask.shape), torch.from_numpy(mask)).numpy()
+        q = q_values(self.qnet, obs).cpu()
+        return masked_argmax(q, torch.from_numpy(mask)).numpy()
+
+    @torch.no_grad()
+    def low_level(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        tensors = {key: torch.as_tensor(np.ascontiguousarray(obs[key])) for key in PRIMITIVE_OBS}
+        m = tensors["agents"].shape[0]
+        group = TensorDict(
+            {
+                "observation": TensorDict(tensors, [m]),
+                "action_mask": torch.as_tensor(np.asarray(obs["action_mask"])).to(torch.bool),
+                "position": torch.as_tensor(np.asarray(obs["position"])).to(torch.int64),
+            },
+            [m],
+        )
+        td = TensorDict({GROUP: group}, []).to(self.device)
+        mode = ExplorationType.DETERMINISTIC if self.greedy else ExplorationType.RANDOM
+        was_training = self.actor.training
+        if self.greedy and was_training:
+            self.actor.eval()
+        try:
+            with set_exploration_type(mode):
+                action = self.actor(td).get((GROUP, "action"))
+        finally:
+            if self.greedy and was_training:
+                self.actor.train()
+        return action.cpu().numpy().astype(np.int64)
+
+
+def load_helsa_policy(
+    checkpoint_path: str | os.PathLike, seed: int = 0, greedy: bool = True, device: str = "cpu"
+) -> HELSAPolicy:
+    """Rebuild the networks from the config stored in a training checkpoint and load their weights."""
+    info = checkpoint_info(checkpoint_path)
+    if info["config"] is None:
+        raise ValueError(f"checkpoint {checkpoint_path} stores no config: cannot rebuild its networks")
+    cfg = config_from_dict(info["config"])
+    models = build_models(cfg)
+    load_checkpoint(
+        checkpoint_path,
+        {"actor": models.actor, "qnet": models.qnet},
+        {},
+        restore_rng=False,
+        map_location=device,
+    )
+    models.to(device)
+    for module in models.modules().values():
+        module.eval()
+    return HELSAPolicy(
+        models.actor, models.qnet, meta_mode=meta_mode(cfg), greedy=greedy, seed=seed, device=device
+    )
+
+
+@dataclass(frozen=True)
+class CheckpointPolicyFactory:
+    """Picklable policy factory for `mapf_regions_env.evaluate.evaluate`: ``factory(seed=s)`` loads the
+    checkpoint's `HELSAPolicy` (in the worker process that runs the case). `name` fills the CSV's
+    ``policy`` column; with `processes` > 1 (evaluation workers sharing the cores) each process gets
+    its share of torch threads."""
+
+    path: str
+    name: str = "helsa"
+    greedy: bool = True
+    processes: int = 1
+
+    def __call__(self, seed: int = 0) -> HELSAPolicy:
+        if self.processes > 1:
+            set_torch_threads(self.processes)
+        return load_helsa_policy(Path(self.path), seed=seed, greedy=self.greedy)

@@ -1,0 +1,226 @@
+"""`helsa_torchrl.models` and the compaction of options rollouts into IQL decision rows."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+import mapf_regions_env
+from helsa_torchrl.checkpoint import save_checkpoint
+from helsa_torchrl.config import env_kwargs, load_config
+from helsa_torchrl.envs import GROUP, MaskedRandomPolicy, make_options_env
+from helsa_torchrl.models import (
+    CheckpointPolicyFactory,
+    HELSAPolicy,
+    LearnedMetaController,
+    build_models,
+    comm_mode,
+    load_helsa_policy,
+    masked_argmax,
+    meta_mode,
+    q_values,
+)
+from helsa_torchrl.modules import MeanComm, TwoStageAttention, upper_qvalue_actor
+from helsa_torchrl.objectives import IQLLoss, make_replay_buffer
+from helsa_torchrl.train import decision_spec, decision_transitions, epsilon_at
+from mapf_regions_env.envs.options import OptionsJointEnv
+from mapf_regions_env.instances import generate_instance
+
+
+@pytest.fixture(scope="module")
+def smoke():
+    return load_config(["+experiment=smoke"])
+
+
+@pytest.fixture(scope="module")
+def models(smoke):
+    torch.manual_seed(0)
+    return build_models(smoke)
+
+
+def _names(module):
+    return {type(m).__name__ for m in module.modules()}
+
+
+def test_build_models_honours_the_table_iii_switches(smoke):
+    expected = {(False, False): "none", (True, False): "mean", (True, True): "attention"}
+    for (comm, attention), mode in expected.items():
+        cfg = smoke.copy()
+        OmegaConf.update(cfg, "model.comm", comm)
+        OmegaConf.update(cfg, "model.attention", attention)
+        assert comm_mode(cfg.model) == mode
+        names = _names(build_models(cfg).actor)
+        assert (TwoStageAttention.__name__ in names) == (mode == "attention")
+        assert (MeanComm.__name__ in names) == (mode == "mean")
+    m = build_models(smoke)
+    assert m.qnet.module.net.encoder.view == smoke.env.region_view
+    assert m.actor.module[0] is m.actor_logits  # the loss trains the actor's own parameters
+    assert m.qnet.module.net.value[0].out_features == smoke.model.dueling_hidden
+
+
+def test_meta_mode(smoke):
+    assert meta_mode(smoke) == "learned"
+    assert meta_mode(OmegaConf.merge(smoke, {"meta_controller": "shortest_route"})) == "shortest_route"
+    assert meta_mode(OmegaConf.merge(smoke, {"hierarchy": False})) == "goal"
+
+
+def test_masked_argmax():
+    values = torch.tensor([[1.0, 5.0, 3.0], [9.0, 1.0, 2.0], [1.0, 2.0, 3.0]])
+    mask = torch.tensor([[True, False, True], [False, True, True], [False, False, False]])
+    assert masked_argmax(values, mask).tolist() == [2, 2, 0]
+
+
+def test_meta_controller_sees_the_options_observation(smoke, models):
+    """Its triad and mask equal what the options env shows for the same core state."""
+    env = mapf_regions_env.parallel_env(level="options", **env_kwargs(smoke, "options"))
+    env.reset(seed=3)
+    core = env.core
+    for _ in range(5):
+        full = env.options.observe()
+        agents = np.array([0, 2, 3])
+        meta = LearnedMetaController(models.qnet, view=smoke.env.region_view)
+        got = meta.observe(core, agents)
+        for key in ("agents", "targets", "heuristic", "off_map", "action_mask"):
+            assert np.array_equal(got[key], full[key][agents]), key
+        env.step(
+            {a: int(np.flatnonzero(full["action_mask"][i])[0]) for i, a in enumerate(env.possible_agents)}
+        )
+
+
+def test_meta_controller_in_the_primitive_env_greedy_records_and_explores(smoke, models):
+    meta = LearnedMetaController(models.qnet, epsilon=0.0, rng=0, view=smoke.env.region_view, record=True)
+    env = mapf_regions_env.parallel_env(level="primitive", meta_controller=meta, **env_kwargs(smoke))
+    env.reset(seed=0)
+    for _ in range(60):
+        env.step({a: int(np.random.randint(5)) for a in env.possible_agents})
+    records = meta.clear_records()
+    assert records and not meta.records
+    for d in records:
+        mask = d.obs["action_mask"].astype(bool)
+        q = q_values(models.qnet, d.obs)
+        assert np.array_equal(d.actions, masked_argmax(q, torch.from_numpy(mask)).numpy())  # greedy
+        assert mask[np.arange(d.agents.size), d.actions].all()
+        assert not mask[:, 0].any()  # it is only asked outside the goal regions
+    # epsilon = 1: uniformly random allowed directions (from its own rng, or the env's with rng=None)
+    for rng in (1, None):
+        meta = LearnedMetaController(
+            models.qnet, epsilon=1.0, rng=rng, view=smoke.env.region_view, record=True
+        )
+        env = mapf_regions_env.parallel_env(level="primitive", meta_controller=meta, **env_kwargs(smoke))
+        env.reset(seed=0)
+        for _ in range(200):
+            env.step({a: int(np.random.randint(5)) for a in env.possible_agents})
+            if not env.agents:
+                env.reset()
+        taken = np.concatenate([d.actions for d in meta.records])
+        greedy = np.concatenate([d.greedy for d in meta.records])
+        assert len(set(taken.tolist())) >= 3 and (taken != greedy).any()
+        assert all(d.obs["action_mask"][np.arange(d.agents.size), d.actions].all() for d in meta.records)
+    # in the env: the decision becomes the agent's subgoal direction
+    meta = LearnedMetaController(models.qnet, epsilon=0.5, rng=2, view=smoke.env.region_view, record=True)
+    env = mapf_regions_env.parallel_env(level="primitive", meta_controller=meta, **env_kwargs(smoke))
+    env.reset(seed=5)
+    last = meta.records[-1]
+    assert np.array_equal(env.core.sub_dir[last.agents], last.actions)
+
+
+def test_helsa_policy_greedy_is_the_masked_argmax_and_runs_an_episode(smoke, models):
+    policy = HELSAPolicy(models.actor, models.qnet)
+    env = OptionsJointEnv(
+        instance=generate_instance(16, 4, seed=1), low_level=policy.low_level, region_size=8
+    )
+    obs, _ = env.reset(seed=1)
+    meta = policy.meta(obs)
+    q = q_values(models.qnet, obs)
+    assert np.array_equal(meta, masked_argmax(q, torch.from_numpy(obs["action_mask"].astype(bool))).numpy())
+    prim = {**env.options.primitive_obs, "position": env.core.positions()}
+    moves = policy.low_level(prim)
+    assert moves.shape == (4,) and moves.dtype == np.int64
+    assert prim["action_mask"][np.arange(4), moves].all()
+    assert np.array_equal(moves, policy.low_level(prim))  # greedy: deterministic
+    assert models.actor.training  # switched to eval for the greedy pass only, then back
+    done, steps = False, 0
+    while not done:
+        obs, _, term, trunc, _ = env.step(policy.meta(obs))
+        done, steps = term or trunc, steps + 1
+    assert env.metrics()["steps"] >= 1
+    flat = HELSAPolicy(models.actor, meta_mode="goal")
+    mask = np.zeros((3, 5), dtype=np.int8)
+    mask[:, 0] = 1
+    assert flat.meta({"action_mask": mask}).tolist() == [0, 0, 0]
+    with pytest.raises(ValueError, match="qnet"):
+        HELSAPolicy(models.actor, None, meta_mode="learned")
+
+
+def test_load_helsa_policy_rebuilds_from_the_checkpoint_config(tmp_path, smoke):
+    torch.manual_seed(3)
+    trained = build_models(smoke)
+    path = save_checkpoint(
+        tmp_path / "c.pt", modules=trained.modules(), optimizers={}, counters={}, config=smoke
+    )
+    policy = load_helsa_policy(path)
+    assert policy.meta_mode == "learned" and not policy.actor.training
+    for a, b in zip(policy.actor.parameters(), trained.actor.parameters()):
+        assert torch.equal(a, b)
+    factory = CheckpointPolicyFactory(str(path))
+    again = factory(seed=4)
+    obs = {
+        "agents": np.zeros((2, 11, 11), np.uint8),
+        "obstacles": np.zeros((2, 11, 11), np.uint8),
+        "heuristic": np.ones((2, 4, 11, 11), np.uint8),
+        "action_mask": np.ones((2, 5), np.int8),
+        "position": np.array([[0, 0], [5, 5]]),
+    }
+    assert np.array_equal(again.low_level(obs), policy.low_level(obs))
+    import pickle
+
+    assert pickle.loads(pickle.dumps(factory)) == factory
+
+
+def test_epsilon_schedule():
+    assert epsilon_at(0, 1.0, 0.05, 100) == 1.0
+    assert epsilon_at(50, 1.0, 0.0, 100) == 0.5
+    assert epsilon_at(500, 1.0, 0.05, 100) == 0.05
+    assert epsilon_at(3, 1.0, 0.05, 0) == 0.05
+
+
+def test_decision_transitions_from_an_options_rollout(smoke, models):
+    env = make_options_env(env_kwargs(smoke, "options"), seed=0)
+    traj = env.rollout(200, MaskedRandomPolicy(seed=0), break_when_any_done=True)
+    assert traj["next", "done"][-1].all()
+    rows = decision_transitions(traj)
+    m = smoke.env.num_agents
+    decide = traj[GROUP, "info", "needs_subgoal"]
+    assert rows.numel() == int(decide.sum())  # every decision ended (the episode did)
+    assert rows[GROUP].batch_size == (rows.numel(), 1)
+    # the options of each agent tile its episode: durations add up to the episode's primitive steps
+    steps = int(traj["next", GROUP, "info", "metrics_steps"][-1, 0])
+    agent_of_row = decide.T.nonzero()[:, 0]
+    duration = rows["next", GROUP, "duration"].flatten()
+    for i in range(m):
+        assert int(duration[agent_of_row == i].sum()) == steps
+    # rows are one agent's consecutive options, each agent's run closed by done
+    done = rows["next", GROUP, "done"].flatten()
+    last = torch.ones_like(done)
+    last[:-1] = agent_of_row[1:] != agent_of_row[:-1]
+    assert torch.equal(done, last | done) and done[last].all()
+    # the extrinsic reward F is carried over exactly; actions are the decisions the env applied
+    assert torch.isclose(rows["next", GROUP, "reward"].sum(), traj["next", GROUP, "reward"].sum())
+    i0 = decide[:, 0].nonzero().flatten()
+    assert torch.equal(rows[GROUP, "action"][: i0.numel(), 0], traj[GROUP, "action"][i0, 0])
+    # next observation of an option = the observation at its agent's next decision
+    assert torch.equal(
+        rows["next", GROUP, "observation", "agents"][0, 0], traj[GROUP, "observation", "agents"][i0[1], 0]
+    )
+    # and the rows feed the prioritized SMDP buffer and the IQL loss
+    rb = make_replay_buffer(1000, batch_size=8, n_steps=2, gamma=0.99)
+    rb.extend(rows)
+    assert len(rb) == rows.numel()
+    loss = IQLLoss(upper_qvalue_actor(decision_spec(), models.qnet))
+    batch = rb.sample()
+    out = loss(batch)
+    assert torch.isfinite(out["loss"]) and batch["td_error"].shape == (8,)
+    assert (batch[GROUP, "steps_to_next_obs"] >= 1).all()
+    rb.update_tensordict_priority(batch)
