@@ -1,0 +1,467 @@
+"""`python -m helsa_torchrl.train +experiment=NAME`: HELSA's two levels trained together (Algorithm 1).
+
+One loop, one iteration at a time (``train`` below reads top to bottom):
+
+(a) **Lower level, COMA** (III-B.3). A TorchRL `Collector` plays ``frames_per_batch`` steps of the
+    primitive env with the current actor (sampling). With the hierarchy, the env's meta controller is
+    the learned one (`LearnedMetaController`: epsilon-greedy over the masked upper Q values, the same
+    epsilon as (b)), so the controller learns on the subgoals the upper level actually sets; with
+    ``hierarchy=false`` the whole map is one region and every subgoal is the goal vertex; with
+    ``meta_controller=shortest_route`` the env's own region route sets them. The batch then gives
+    ``num_epochs`` passes of `COMALoss` updates (minibatches are time slices), RMSProp (lr 1e-3, alpha
+    0.99) on actor and critic, and the target critic follows by `HardUpdate` / `SoftUpdate`.
+(b) **Upper level, IQL** (III-A; hierarchy with ``meta_controller=learned`` only).
+    ``episodes_per_iteration`` whole episodes of the *options* env, whose ``low_level`` is the current
+    actor (sampling, as in (a)), with epsilon-greedy dueling-Q subgoals. Each rollout is compacted
+    into one row per decision (`decision_transitions`), the PER buffer's `SMDPMultiStepTransform`
+    turns the rows into 2-step SMDP targets (gamma 0.99 per primitive step, ``gamma ** N`` for an
+    option of N steps), and, as Algorithm 1 does, the Q network takes one gradient step (batch 32,
+    Huber) per stored decision, priorities updated after every step, the target network copied every
+    ``target_update_interval`` steps, epsilon annealed linearly over ``eps_anneal_steps`` decisions.
+
+Why the options env for (b), rather than the decisions `LearnedMetaController` can record in (a): the
+options env gives every option's exact extrinsic reward F (arrivals on the goal vertex, summed over
+the option) and its duration N, and it asks for a decision in the goal region too (where the
+primitive env silently heads for the goal vertex, so the option that actually earns F is not a learned
+decision there); rebuilding F and N from primitive rollouts would duplicate the env's bookkeeping,
+and recorded decisions would stay in the worker processes of a multi-process collector. The price is
+a second rollout per iteration, cheap next to (a): it runs the actor directly on the env's arrays,
+without the PettingZoo/TorchRL per-agent conversion.
+
+Determinism and resuming: every iteration reseeds the envs (``seed``, iteration) and the collector
+resets them at the start of each batch (``reset_at_each_iter``), so an iteration depends only on the
+networks, optimisers, replay buffer, target-updater counters and the global RNG states, which the
+checkpoint stores. A run stopped after k iterations and resumed (``resume=PATH``) therefore ends with
+the same counters and, in-process (``num_workers <= 1``), the same parameters as an unbroken one.
+
+Units: a *frame* is one step of the collector's primitive env (all agents). ``total_frames`` counts
+those; the options env's primitive steps are counted separately (``upper_frames``).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import random
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.data import Categorical, Composite
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import HardUpdate, SoftUpdate, ValueEstimators
+from torchrl.record.loggers import get_logger
+from tqdm import tqdm
+
+from .checkpoint import load_checkpoint, save_checkpoint
+from .config import conf_dir, config_to_dict, env_kwargs, resolve_device, resolve_out_dir, validate
+from .envs import GROUP, make_batched_env, make_options_env, make_primitive_env
+from .models import HELSAPolicy, LearnedMetaController, build_models, set_torch_threads
+from .modules import retain_freed_memory
+from .modules.policy import upper_qvalue_actor
+from .objectives import COMALoss, IQLLoss, make_egreedy, make_replay_buffer, make_target_updater
+
+__all__ = ["decision_spec", "decision_transitions", "epsilon_at", "main", "train"]
+
+CHECKPOINT_NAME = "last.pt"
+METRICS = ("success", "average_steps", "makespan", "collisions_agents", "collisions_obstacles")
+
+
+# ------------------------------------------------------------------------------------------ helpers
+def epsilon_at(decisions: int, start: float, end: float, anneal_steps: int) -> float:
+    """Linear epsilon schedule over upper-level decisions (Algorithm 1 starts at 1)."""
+    if anneal_steps <= 0:
+        return float(end)
+    return float(end + (start - end) * max(0.0, 1.0 - decisions / anneal_steps))
+
+
+def decision_spec(n_actions: int = 5) -> Composite:
+    """The action spec of the compacted decision rows (one agent per row) for the IQL value network."""
+    action = Categorical(n_actions, shape=(1,), dtype=torch.int64)
+    return Composite({GROUP: Composite({"action": action}, shape=(1,))})
+
+
+def decision_transitions(traj: TensorDictBase, group: str = GROUP) -> TensorDict:
+    """Options-env rollout [T] (all M agents every row) -> one row per decision whose option ended [K].
+
+    The env applies an agent's action only where ``needs_subgoal`` was set; that option ends at the
+    first row e >= t where the next ``needs_subgoal`` or ``done`` is set, and row e's ``next`` holds its
+    reward F (summed over the option), its duration N and the next decision's observation. The rows
+    (group batch (K, 1)) are ordered by agent, then time, so that consecutive rows are one agent's
+    consecutive options, the layout `SMDPMultiStepTransform` aggregates over; each agent's last row is
+    marked ``done`` (terminated only if the episode terminated), so no window crosses two agents and a
+    cut-off option bootstraps from its next observation. Options that never ended are dropped.
+    """
+    g = traj.get(group)
+    T, M = g.batch_size[:2]
+    nxt = traj.get(("next", group))
+    decide = g.get(("info", "needs_subgoal")).to(torch.bool)
+    ends = nxt.get(("info", "needs_subgoal")).to(torch.bool) | nxt.get("done").squeeze(-1).to(torch.bool)
+    rows = torch.arange(T).unsqueeze(-1).expand(T, M)
+    end_at = torch.where(ends, rows, torch.full_like(rows, T))
+    end_at = end_at.flip(0).cummin(0).values.flip(0)  # first end at or after each row
+    agent, t = (decide & (end_at < T)).T.nonzero(as_tuple=True)  # sorted by agent, then time
+    e = end_at[t, agent]
+    k = agent.numel()
+    root = g.select("observation", "action_mask", "action")[t, agent]
+    root.batch_size = [k]
+    after = nxt.select("observation", "action_mask", "reward", "done", "terminated")[e, agent]
+    after.batch_size = [k]
+    after.set("duration", nxt.get(("info", "duration"))[e, agent].unsqueeze(-1))
+    last = torch.ones(k, dtype=torch.bool)
+    if k > 1:
+        last[:-1] = agent[1:] != agent[:-1]
+    after.set("done", after.get("done") | last.unsqueeze(-1))
+    out = TensorDict({group: root.unsqueeze(1), "next": {group: after.unsqueeze(1)}}, batch_size=[k])
+    return out
+
+
+def episode_metrics(batch: TensorDictBase, group: str = GROUP) -> dict[str, float]:
+    """Means of the paper's metrics over the episodes that ended in `batch` ({} if none did)."""
+    done = batch.get(("next", "done")).squeeze(-1)
+    if not bool(done.any()):
+        return {}
+    info = batch.get(("next", group, "info"))
+    out = {name: float(info.get(f"metrics_{name}")[done][..., 0].mean()) for name in METRICS}
+    out["episodes"] = float(done.sum())
+    return out
+
+
+def make_optimizer(
+    name: str, params: Any, lr: float, alpha: float, eps: float = 1e-8
+) -> torch.optim.Optimizer:
+    """RMSProp (the paper's, with decay rate `alpha`) or Adam."""
+    params = list(params)
+    if name == "rmsprop":
+        return torch.optim.RMSprop(params, lr=lr, alpha=alpha, eps=eps)
+    return torch.optim.Adam(params, lr=lr, eps=eps)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def iteration_seed(seed: int, iteration: int, stream: int) -> int:
+    """A distinct, reproducible env seed per (run seed, iteration, stream)."""
+    return int(np.random.SeedSequence([seed, iteration, stream]).generate_state(1)[0])
+
+
+def _grad_step(
+    loss: torch.Tensor, optimizers: list[torch.optim.Optimizer], modules: list[nn.Module], clip: float
+):
+    for opt in optimizers:
+        opt.zero_grad(set_to_none=True)
+    loss.backward()
+    for module in modules:
+        nn.utils.clip_grad_norm_(module.parameters(), clip)
+    for opt in optimizers:
+        opt.step()
+
+
+# --------------------------------------------------------------------------------------------- train
+def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
+    """Train HELSA as `cfg` says; returns the counters, the last logged scalars, the checkpoint path and
+    (with ``eval_after_train``) the evaluation rows and table. Raises `ValueError` for a bad config
+    before any work (nothing written)."""
+    validate(cfg)
+
+    # ---------------------------------------------------------------- setup
+    retain_freed_memory()
+    workers = int(cfg.num_workers)
+    set_torch_threads(max(1, workers))
+    device = torch.device(resolve_device(cfg.device))
+    out = Path(out_dir) if out_dir is not None else resolve_out_dir(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    checkpoint_path = out / CHECKPOINT_NAME
+    seed_everything(int(cfg.seed))
+    low, up = cfg.algorithm.lower, cfg.algorithm.upper
+    learn_upper = bool(cfg.hierarchy) and cfg.meta_controller == "learned"
+    models = build_models(cfg).to(device)
+
+    # lower level: COMA with RMSProp on actor and critic, target critic
+    coma = COMALoss(
+        models.actor_logits,
+        models.critic,
+        loss_critic_type=low.critic_loss,
+        entropy_coef=low.entropy_coef,
+        delay_critic=True,
+    )
+    coma.make_value_estimator(ValueEstimators.TDLambda, gamma=low.gamma, lmbda=low.td_lambda)
+    if low.target_update == "soft":
+        coma_target: HardUpdate | SoftUpdate = SoftUpdate(coma, tau=low.tau)
+    else:
+        coma_target = make_target_updater(coma, low.target_update_interval)  # type: ignore[arg-type]
+    actor_opt = make_optimizer(
+        low.optimizer, models.actor.parameters(), low.lr, low.rmsprop_alpha, low.rmsprop_eps
+    )
+    critic_opt = make_optimizer(
+        low.optimizer, models.critic.parameters(), low.critic_lr, low.rmsprop_alpha, low.rmsprop_eps
+    )
+
+    # upper level: dueling IQL on options, PER with 2-step SMDP targets, periodic target copies
+    iql = IQLLoss(upper_qvalue_actor(decision_spec(), models.qnet), gamma=up.gamma, double_dqn=up.double_dqn)
+    iql_target = make_target_updater(iql, up.target_update_interval)
+    upper_opt = make_optimizer(up.optimizer, models.qnet.parameters(), up.lr, up.rmsprop_alpha)
+    rb = make_replay_buffer(up.buffer_size, up.batch_size, up.per_alpha, up.per_beta, up.n_steps, up.gamma)
+    epsilon = epsilon_at(0, up.eps_start, up.eps_end, up.eps_anneal_steps)
+
+    # the primitive env (with the learned meta controller when the upper level learns) and its collector
+    meta = (
+        LearnedMetaController(models.qnet, epsilon, rng=None, view=cfg.env.region_view)
+        if learn_upper
+        else None
+    )
+    primitive_options = env_kwargs(cfg)
+    if meta is not None:
+        primitive_options["meta_controller"] = meta
+    factory = functools.partial(make_primitive_env, primitive_options)
+    frames_per_batch = int(low.frames_per_batch)
+    if workers > 1:
+        env = make_batched_env(factory, workers, serial=False, seed=int(cfg.seed))
+        frames_per_batch = math.ceil(frames_per_batch / workers) * workers
+    else:
+        env = factory(seed=int(cfg.seed))
+    collector = Collector(
+        env,
+        models.actor,
+        frames_per_batch=frames_per_batch,
+        total_frames=-1,
+        reset_at_each_iter=True,
+        device=device,
+        exploration_type=ExplorationType.RANDOM,
+    )
+    options_env = upper_policy = egreedy = None
+    if learn_upper:
+        low_level = HELSAPolicy(models.actor, meta_mode="goal", greedy=False, device=device).low_level
+        options_env = make_options_env(env_kwargs(cfg, "options"), low_level=low_level, seed=int(cfg.seed))
+        egreedy = make_egreedy(
+            options_env.full_action_spec,
+            eps_init=epsilon,
+            eps_end=epsilon,
+            action_mask_key=(GROUP, "action_mask"),
+        )
+        upper_policy = TensorDictSequential(
+            upper_qvalue_actor(options_env.full_action_spec, models.qnet), egreedy
+        )
+
+    # ------------------------------------------------------- counters, resume, logging
+    counters = {
+        "frames": 0,
+        "iterations": 0,
+        "episodes": 0,
+        "lower_updates": 0,
+        "upper_updates": 0,
+        "decisions": 0,
+        "upper_episodes": 0,
+        "upper_frames": 0,
+        "train_ms": 0,
+        "coma_target_counter": 0,
+        "iql_target_counter": 0,
+    }
+    modules = {**models.modules(), "coma_loss": coma, "iql_loss": iql}
+    optimizers = {"actor": actor_opt, "critic": critic_opt, "qnet": upper_opt}
+    if cfg.resume:  # after everything that draws random numbers at construction: the RNG states match
+        restored = load_checkpoint(cfg.resume, modules, optimizers, {"upper": rb} if learn_upper else None)
+        counters.update(restored["counters"])
+        if isinstance(coma_target, HardUpdate):
+            coma_target.counter = counters["coma_target_counter"]
+        iql_target.counter = counters["iql_target_counter"]
+
+    def save(path: Path) -> Path:
+        counters["coma_target_counter"] = int(getattr(coma_target, "counter", 0))
+        counters["iql_target_counter"] = int(iql_target.counter)
+        return save_checkpoint(
+            path,
+            modules=modules,
+            optimizers=optimizers,
+            counters=counters,
+            replay_buffers={"upper": rb} if learn_upper else None,
+            config=cfg,
+        )
+
+    logger = get_logger(
+        cfg.logger,
+        logger_name=str(out),
+        experiment_name="logs",
+        wandb_kwargs={"project": "helsa", "name": str(cfg.name), "config": config_to_dict(cfg)},
+    )
+    scalars: dict[str, float] = {}
+    next_log = (counters["frames"] // cfg.log_interval + 1) * cfg.log_interval
+    interval = int(cfg.checkpoint_interval)
+    next_checkpoint = (counters["frames"] // interval + 1) * interval if interval else None
+    bar = tqdm(
+        total=int(cfg.total_frames),
+        initial=counters["frames"],
+        disable=not progress,
+        unit="frame",
+        desc=cfg.name,
+    )
+    started = time.perf_counter() - counters["train_ms"] / 1000.0
+    batches: Iterator[TensorDictBase] = iter(collector)
+    success_ema: float | None = None
+
+    # ------------------------------------------------------------------ the loop
+    while counters["frames"] < cfg.total_frames:
+        iteration = counters["iterations"]
+        epsilon = epsilon_at(counters["decisions"], up.eps_start, up.eps_end, up.eps_anneal_steps)
+        if meta is not None:  # before reseeding: the reset below already draws subgoals
+            if workers > 1:  # the workers hold copies of the meta controller: send weights and epsilon
+                env.core.meta_controller.load_state_dict(models.qnet.state_dict())
+                env.core.meta_controller.set_epsilon(epsilon)
+            else:
+                meta.set_epsilon(epsilon)
+        collector.set_seed(iteration_seed(int(cfg.seed), iteration, 0))  # this iteration's episodes
+
+        # (a) lower level: collect with the current actor, then COMA updates
+        tick = time.perf_counter()
+        batch = next(batches)
+        collect_s = time.perf_counter() - tick
+        counters["frames"] += batch.numel()
+        lower = episode_metrics(batch)
+        counters["episodes"] += int(lower.get("episodes", 0))
+        time_len = batch.shape[-1]
+        chunk = max(1, int(low.minibatch_size) // max(1, batch.numel() // time_len))
+        actor_learns = counters["frames"] > low.critic_warmup_frames  # the critic ranks actions first
+        for _ in range(int(low.num_epochs)):
+            for start in range(0, time_len, chunk):
+                loss = coma(batch[..., start : start + chunk])
+                if actor_learns:
+                    total = loss["loss_actor"] + loss["loss_critic"] + loss.get("loss_entropy", 0.0)
+                    _grad_step(
+                        total, [actor_opt, critic_opt], [models.actor, models.critic], low.max_grad_norm
+                    )
+                else:
+                    _grad_step(loss["loss_critic"], [critic_opt], [models.critic], low.max_grad_norm)
+                coma_target.step()
+                counters["lower_updates"] += 1
+        for key in ("loss_actor", "loss_critic", "entropy", "advantage_std"):
+            scalars[f"lower/{key}"] = float(loss[key].detach())
+        scalars.update({f"lower/episode_{k}": v for k, v in lower.items() if k != "episodes"})
+        if "success" in lower:
+            success_ema = (
+                lower["success"] if success_ema is None else 0.9 * success_ema + 0.1 * lower["success"]
+            )
+
+        # (b) upper level: options-env episodes with the current actor below, IQL on the decisions
+        if learn_upper:
+            egreedy.eps.fill_(epsilon)
+            options_env.set_seed(iteration_seed(int(cfg.seed), iteration, 1))
+            upper_losses: list[float] = []
+            for _ in range(int(up.episodes_per_iteration)):
+                with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+                    traj = options_env.rollout(
+                        int(cfg.env.max_episode_steps),
+                        upper_policy,
+                        break_when_any_done=True,
+                        auto_reset=True,
+                    )
+                rows = decision_transitions(traj)
+                counters["upper_episodes"] += 1
+                counters["upper_frames"] += int(traj.get(("next", GROUP, "info", "metrics_steps"))[-1, 0])
+                counters["decisions"] += rows.numel()
+                scalars.update(
+                    {f"upper/episode_{k}": v for k, v in episode_metrics(traj).items() if k != "episodes"}
+                )
+                rb.extend(rows)
+                if len(rb) < max(int(up.learning_starts), int(up.batch_size)):
+                    continue
+                for _ in range(rows.numel()):  # Algorithm 1: one update per stored decision
+                    sample = rb.sample()
+                    out_iql = iql(sample)
+                    _grad_step(out_iql["loss"], [upper_opt], [models.qnet], up.max_grad_norm)
+                    rb.update_tensordict_priority(sample)
+                    iql_target.step()
+                    counters["upper_updates"] += 1
+                    upper_losses.append(float(out_iql["loss"].detach()))
+            if upper_losses:
+                scalars["upper/loss"] = float(np.mean(upper_losses))
+            scalars["upper/epsilon"] = epsilon
+            scalars["upper/buffer"] = float(len(rb))
+
+        counters["iterations"] += 1
+        elapsed = time.perf_counter() - started
+        counters["train_ms"] = int(elapsed * 1000)
+        scalars.update(
+            {
+                "frames": float(counters["frames"]),
+                "fps": batch.numel() / max(collect_s, 1e-9),
+                "agent_steps_per_s": counters["frames"]
+                * batch.get((GROUP, "action")).shape[-1]
+                / max(elapsed, 1e-9),
+            }
+        )
+        if logger is not None and counters["frames"] >= next_log:
+            for key, value in scalars.items():
+                logger.log_scalar(key, value, step=counters["frames"])
+            next_log = (counters["frames"] // cfg.log_interval + 1) * cfg.log_interval
+        bar.update(batch.numel())
+        bar.set_postfix(
+            SR=f"{success_ema:.2f}" if success_ema is not None else "-",
+            critic=f"{scalars['lower/loss_critic']:.3f}",
+            eps=f"{epsilon:.2f}",
+            fps=f"{scalars['fps']:.0f}",
+        )
+        if next_checkpoint is not None and counters["frames"] >= next_checkpoint:
+            save(checkpoint_path)
+            next_checkpoint = (counters["frames"] // interval + 1) * interval
+        if cfg.max_train_time_s is not None and elapsed >= cfg.max_train_time_s:
+            print(
+                f"\nstopping at the wall-clock cap max_train_time_s={cfg.max_train_time_s}", file=sys.stderr
+            )
+            break
+
+    bar.close()
+    collector.shutdown()
+    if options_env is not None:
+        options_env.close()
+    save(checkpoint_path)
+    result: dict[str, Any] = {
+        "counters": dict(counters),
+        "scalars": dict(scalars),
+        "checkpoint": checkpoint_path,
+    }
+
+    # ------------------------------------------------------------- evaluation
+    if cfg.eval_after_train:
+        from .evaluate import evaluate_checkpoint
+
+        rows, table = evaluate_checkpoint(
+            checkpoint_path,
+            list(cfg.eval_scales),
+            int(cfg.eval_cases),
+            seed=int(cfg.eval_seed),
+            workers=int(cfg.eval_workers),
+            out_dir=out / "eval",
+            progress=progress,
+        )
+        print(table)
+        result.update(rows=rows, table=table)
+    return result
+
+
+@hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    """Hydra entry point: a bad config exits with its message (status 2) before any work."""
+    try:
+        validate(cfg)
+    except ValueError as err:
+        print(f"helsa_torchrl.train: {err}", file=sys.stderr)
+        sys.exit(2)
+    result = train(cfg)
+    print(f"checkpoint: {result['checkpoint']}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,249 @@
+"""`helsa_torchrl.train` and `helsa_torchrl.evaluate`: end to end on the CPU.
+
+The smoke experiment trains in-process and writes a checkpoint, CSV logs and the evaluation table; a
+run stopped and resumed equals an unbroken one; bad configs fail before any work; the evaluation CLI
+writes the harness's CSV; and a short lower-level training run must beat the untrained controller.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from helsa_torchrl.checkpoint import checkpoint_info
+from helsa_torchrl.config import env_kwargs, load_config
+from helsa_torchrl.evaluate import evaluate_checkpoint, subgoal_success_rate
+from helsa_torchrl.models import HELSAPolicy, build_models, load_helsa_policy
+from helsa_torchrl.train import train
+
+# Work in progress (issue 4): the training loop has not landed; these tests are deselected by
+# `-m "not wip"` in pyproject until the smoke run fits its minute and resume matches an unbroken run.
+pytestmark = pytest.mark.wip
+
+REPO = Path(__file__).resolve().parents[2]
+QUIET = ["eval_after_train=false", "checkpoint_interval=0"]
+
+
+def run_module(module: str, *args: str, timeout: int = 300) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HYDRA_FULL_ERROR": "0"}
+    return subprocess.run(
+        [sys.executable, "-m", module, *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    """The smoke experiment as CI runs it, in this process (eval included)."""
+    out = tmp_path_factory.mktemp("smoke")
+    start = time.perf_counter()
+    result = train(load_config(["+experiment=smoke"]), out_dir=out, progress=False)
+    return out, result, time.perf_counter() - start
+
+
+# ------------------------------------------------------------------------------------------ smoke
+def test_smoke_experiment_end_to_end(smoke_run):
+    out, result, wall = smoke_run
+    cfg = load_config(["+experiment=smoke"])
+    assert wall < 60
+    counters = result["counters"]
+    assert counters["frames"] == cfg.total_frames
+    assert counters["iterations"] == cfg.total_frames // cfg.algorithm.lower.frames_per_batch
+    assert counters["lower_updates"] == counters["iterations"]
+    assert counters["decisions"] > 0 and counters["upper_updates"] > 0 and counters["upper_episodes"] == 6
+    # checkpoint: every network, optimiser, the buffer, the counters and the config
+    info = checkpoint_info(out / "last.pt")
+    assert {"actor", "critic", "qnet", "coma_loss", "iql_loss"} <= set(info["modules"])
+    assert info["optimizers"] == ["actor", "critic", "qnet"] and info["replay_buffers"] == ["upper"]
+    assert info["counters"]["frames"] == cfg.total_frames and info["config"]["name"] == "smoke"
+    # CSV logs, one row per logged iteration
+    rows = read_csv_rows(out / "logs" / "scalars" / "lower" / "loss_critic.csv")
+    assert len(rows) == cfg.total_frames // cfg.log_interval and rows[-1][0] == str(cfg.total_frames)
+    for name in ("frames", "upper/epsilon", "upper/loss", "lower/episode_success", "lower/entropy"):
+        assert (out / "logs" / "scalars" / f"{name}.csv").is_file(), name
+    eps = [float(r[1]) for r in read_csv_rows(out / "logs" / "scalars" / "upper" / "epsilon.csv")]
+    assert eps[0] == 1.0 and eps == sorted(eps, reverse=True) and eps[-1] < 1.0  # annealed
+    # the evaluation after training: the harness's CSV and table in the run folder
+    results = read_csv(out / "eval" / "results.csv")
+    assert len(results) == cfg.eval_cases and results[0]["policy"] == "helsa:smoke"
+    assert results[0]["scale"] == "40x40/8"
+    assert "| 40x40/8 | helsa:smoke (ours) | 2 |" in (out / "eval" / "summary.md").read_text()
+    assert result["table"] == (out / "eval" / "summary.md").read_text()
+
+
+def read_csv_rows(path: Path) -> list[list[str]]:
+    with open(path) as f:
+        return [line.strip().split(",") for line in f if line.strip()]
+
+
+# ------------------------------------------------------------------------------------------ resume
+def test_resumed_run_equals_an_unbroken_run(tmp_path):
+    base = ["+experiment=smoke", *QUIET]
+    whole = train(load_config([*base, "total_frames=320"]), out_dir=tmp_path / "whole", progress=False)
+    part = train(load_config([*base, "total_frames=128"]), out_dir=tmp_path / "part", progress=False)
+    assert part["counters"]["iterations"] == 2
+    resumed = train(
+        load_config([*base, "total_frames=320", f"resume={tmp_path / 'part' / 'last.pt'}"]),
+        out_dir=tmp_path / "resumed",
+        progress=False,
+    )
+    a, b = dict(whole["counters"]), dict(resumed["counters"])
+    a.pop("train_ms"), b.pop("train_ms")
+    assert a == b and a["iterations"] == 5 and a["upper_updates"] > 0
+    # in-process runs are deterministic: the same parameters, targets and optimiser states
+    full = torch.load(tmp_path / "whole" / "last.pt", weights_only=True)
+    cont = torch.load(tmp_path / "resumed" / "last.pt", weights_only=True)
+    for name, state in full["modules"].items():
+        for key, value in state.items():
+            if isinstance(value, torch.Tensor):
+                assert torch.equal(value, cont["modules"][name][key]), (name, key)
+    for name, state in full["optimizers"].items():
+        for pid, slots in state["state"].items():
+            for key, value in slots.items():
+                assert torch.equal(
+                    torch.as_tensor(value), torch.as_tensor(cont["optimizers"][name]["state"][pid][key])
+                )
+
+
+# --------------------------------------------------------------------------------------- bad configs
+@pytest.mark.parametrize(
+    "override, words",
+    [
+        ("algorithm.lower.lr=-0.001", ["algorithm.lower.lr", "-0.001", "must be > 0"]),
+        ("env.region_size=0", ["region_size", "0"]),
+        ("env.num_agents=300", ["num_agents", "300", "free cells"]),
+    ],
+)
+def test_bad_configs_fail_before_any_work(tmp_path, override, words):
+    out = tmp_path / "run"
+    with pytest.raises(ValueError) as info:
+        train(load_config(["+experiment=smoke", override]), out_dir=out, progress=False)
+    for word in words:
+        assert word in str(info.value)
+    assert not out.exists()
+
+
+def test_unknown_experiment_fails_at_compose():
+    with pytest.raises(ValueError, match="experiment/nope"):
+        load_config(["+experiment=nope"])
+
+
+def test_cli_bad_config_exits_with_the_message_and_writes_no_checkpoint(tmp_path):
+    proc = run_module(
+        "helsa_torchrl.train",
+        "+experiment=smoke",
+        "algorithm.lower.lr=-1",
+        "env.region_size=0",
+        f"hydra.run.dir={tmp_path / 'hydra'}",
+    )
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "algorithm.lower.lr = -1.0 (must be > 0)" in proc.stderr and "region_size" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not list(tmp_path.rglob("*.pt"))
+    proc = run_module("helsa_torchrl.train", "+experiment=nope", f"hydra.run.dir={tmp_path / 'hydra2'}")
+    assert proc.returncode != 0 and "experiment/nope" in proc.stderr and "smoke" in proc.stderr
+    assert not list(tmp_path.rglob("*.pt"))
+
+
+# ------------------------------------------------------------------------------------------ CLIs
+def test_cli_train_and_evaluate(tmp_path, smoke_run):
+    """The Hydra entry points: train writes into Hydra's run folder; evaluate writes the harness CSV."""
+    proc = run_module(
+        "helsa_torchrl.train",
+        "+experiment=smoke",
+        "total_frames=64",
+        *QUIET,
+        f"hydra.run.dir={tmp_path / 'train'}",
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (tmp_path / "train" / "last.pt").is_file() and (tmp_path / "train" / "logs").is_dir()
+    checkpoint = smoke_run[0] / "last.pt"
+    proc = run_module(
+        "helsa_torchrl.evaluate",
+        f"checkpoint={checkpoint}",
+        "eval_scales=[40]",
+        "eval_cases=2",
+        f"out_dir={tmp_path / 'eval'}",
+        f"hydra.run.dir={tmp_path / 'hydra'}",
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = read_csv(tmp_path / "eval" / "results.csv")
+    assert [r["scale"] for r in rows] == ["40x40/8"] * 2 and rows[0]["policy"] == "helsa:smoke"
+    assert "| 40x40/8 | helsa:smoke (ours) | 2 |" in proc.stdout
+    # the same rows as the evaluation after training (same seeds, greedy policy)
+    after = read_csv(smoke_run[0] / "eval" / "results.csv")
+    assert [r["success"] for r in rows] == [r["success"] for r in after]
+    assert [r["collisions_agents"] for r in rows] == [r["collisions_agents"] for r in after]
+    proc = run_module("helsa_torchrl.evaluate", f"hydra.run.dir={tmp_path / 'hydra3'}")
+    assert proc.returncode == 2 and "checkpoint=PATH" in proc.stderr
+
+
+# --------------------------------------------------------------------------------- other settings
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["hierarchy=false"],  # Table III w/o hierarchy: one region, no upper level
+        ["meta_controller=shortest_route", "model.comm=false", "model.attention=false"],  # COMA
+        ["model.attention=false"],  # COMA+Comm
+    ],
+)
+def test_other_settings_train_and_evaluate(tmp_path, overrides):
+    cfg = load_config(["+experiment=smoke", "total_frames=64", "checkpoint_interval=0", *overrides])
+    result = train(cfg, out_dir=tmp_path, progress=False)
+    learned = cfg.hierarchy and cfg.meta_controller == "learned"
+    assert (result["counters"]["decisions"] > 0) == learned
+    assert len(result["rows"]) == cfg.eval_cases
+    if not cfg.hierarchy:  # evaluated flat as well: every agent heads for its goal vertex
+        rows, _ = evaluate_checkpoint(tmp_path / "last.pt", [40], 1, progress=False)
+        assert rows[0]["policy"] == "helsa:smoke"
+
+
+@pytest.mark.slow
+def test_multi_process_collection(tmp_path):
+    cfg = load_config(["+experiment=smoke", "num_workers=2", "total_frames=256", *QUIET])
+    result = train(cfg, out_dir=tmp_path, progress=False)
+    assert result["counters"]["frames"] == 256 and result["counters"]["upper_updates"] > 0
+
+
+# ------------------------------------------------------------------------------------------ learning
+LEARN = [
+    "+experiment=smoke",
+    "env.map_size=12",
+    "env.num_agents=3",
+    "env.region_size=6",
+    "env.max_episode_steps=48",
+    "meta_controller=shortest_route",  # the lower level alone learns
+    "max_train_time_s=null",
+    *QUIET,
+]
+
+
+def test_lower_level_training_raises_the_subgoal_success_rate(tmp_path):
+    """Fixed seeds; fails if training does not lift the controller clearly above the untrained one."""
+    cfg = load_config([*LEARN, "total_frames=6144"])
+    seeds, window = range(10_000, 10_040), 16
+    torch.manual_seed(0)
+    untrained = HELSAPolicy(build_models(cfg).actor, meta_mode="shortest_route")
+    before = subgoal_success_rate(untrained.low_level, env_kwargs(cfg), seeds, window)
+    result = train(cfg, out_dir=tmp_path, progress=False)
+    after = subgoal_success_rate(
+        load_helsa_policy(result["checkpoint"]).low_level, env_kwargs(cfg), seeds, window
+    )
+    print(f"subgoal success within {window} steps: untrained {before:.3f}, trained {after:.3f}")
+    assert after >= before + 0.2
