@@ -48,7 +48,6 @@ import hashlib
 import json
 import os
 import platform
-import resource
 import statistics
 import subprocess
 import sys
@@ -62,21 +61,9 @@ DEFAULT_JSON = os.path.join("benchmarks", "results", "env_throughput.json")
 GYM_ID = "mapf_regions_env/MAPF-v0"
 
 APIS = ("pettingzoo", "joint", "gymnasium-make")
-WARMUP_STEPS = 10
-# Table I: map side -> (num_agents, max_episode_steps); the same table as pogema_throughput.py.
-SCALES: dict[int, tuple[int, int]] = {
-    40: (8, 256),
-    80: (32, 512),
-    160: (128, 1024),
-    240: (288, 1536),
-    320: (512, 2048),
-    400: (800, 2560),
-}
-
-
-def _peak_rss_mb() -> float:
-    # Linux reports ru_maxrss in KiB.
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+# The same scales, warm-up and memory reading as the POGEMA script (which imports nothing of ours).
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from pogema_throughput import SCALES, WARMUP_STEPS, _peak_rss_mb  # noqa: E402
 
 
 def measure_once(map_size: int, api: str, steps: int, seed: int) -> dict:
