@@ -14,6 +14,7 @@ comm_radius: null         # null: fov // 2 (the field of view)
 max_neighbors: 8
 gumbel_tau: 1.0
 comm_merge: concat
+own_cell_skip: false       # skip from the agent's own cell past the CNN (not in the paper)
 critic_hidden: 128
 upper_encoder_channels: 16
 upper_encoder_blocks: 1

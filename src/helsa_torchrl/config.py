@@ -159,6 +159,7 @@ class ModelSchema:
     max_neighbors: int = 8
     gumbel_tau: float = 1.0
     comm_merge: str = "concat"
+    own_cell_skip: bool = False  # actor and critic: a skip from the agent's own cell (not in the paper)
     critic_hidden: int = 128
     upper_encoder_channels: int = 16
     upper_encoder_blocks: int = 1

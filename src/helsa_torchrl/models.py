@@ -138,6 +138,7 @@ def build_models(cfg: DictConfig | Any) -> Models:
         tau=m.gumbel_tau,
         comm=comm_mode(m),
         merge=m.comm_merge,
+        own_cell_skip=m.own_cell_skip,
     )
     critic = lower_critic_module(
         fov=env.fov,
@@ -147,6 +148,7 @@ def build_models(cfg: DictConfig | Any) -> Models:
         n_actions=N_ACTIONS,
         max_neighbors=m.max_neighbors,
         radius=m.comm_radius,
+        own_cell_skip=m.own_cell_skip,
     )
     qnet = upper_qnet_module(
         view=env.region_view,

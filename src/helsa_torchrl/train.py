@@ -36,6 +36,16 @@ the same counters and, in-process (``num_workers <= 1``), the same parameters as
 
 Units: a *frame* is one step of the collector's primitive env (all agents). ``total_frames`` counts
 those; the options env's primitive steps are counted separately (``upper_frames``).
+
+Learning speed (measured on 2 CPU cores, small maps): from scratch the COMA critic needs on the order
+of a thousand updates before its counterfactual advantages rank moves, and until then the actor
+follows the critic's noise. With the paper's RMSProp (lr 1e-3, which without bias correction takes
+~10x larger first steps) the actor collapses onto a deterministic policy within tens of updates, and
+a deterministic policy's advantage is exactly 0, so it never recovers. What helped, all config:
+``algorithm.lower.critic_warmup_frames`` (critic-only updates first), many cheap updates per frame
+(``minibatch_size`` < ``frames_per_batch``, ``num_epochs`` > 1: an update costs ~25 ms whatever its
+size), a smaller actor lr or Adam, a shorter horizon (``gamma``), and ``model.own_cell_skip``. See
+``tests/helsa/test_train.py::test_lower_level_training_raises_the_subgoal_success_rate``.
 """
 
 from __future__ import annotations
@@ -241,6 +251,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
         reset_at_each_iter=True,
         device=device,
         exploration_type=ExplorationType.RANDOM,
+        auto_register_policy_transforms=False,  # a feed-forward policy: no InitTracker needed
     )
     options_env = upper_policy = egreedy = None
     if learn_upper:

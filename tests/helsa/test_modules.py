@@ -454,3 +454,24 @@ def test_actor_comm_modes(mode):
         )
     with pytest.raises(ValueError, match="comm"):
         lower_actor_module(comm="gossip")
+
+
+def test_own_cell_skip_features_and_switch():
+    from helsa_torchrl.modules.policy import own_cell_features
+
+    obs = primitive_obs(B, N)
+    feats = own_cell_features(obs["agents"], obs["obstacles"], obs["heuristic"])
+    c = FOV // 2
+    assert feats.shape == (B, N, 12)
+    assert torch.equal(feats[..., :4], obs["heuristic"][..., :, c, c].float())
+    assert torch.equal(feats[..., 4], obs["agents"][..., c - 1, c].float())  # the cell above
+    assert torch.equal(feats[..., 11], obs["obstacles"][..., c, c + 1].float())  # the obstacle to the right
+    plain = lower_actor_module(channels=4, blocks=1, hidden=16, max_neighbors=3)
+    skip = lower_actor_module(channels=4, blocks=1, hidden=16, max_neighbors=3, own_cell_skip=True)
+    assert "OwnCellSkip" not in {type(m).__name__ for m in plain.modules()}
+    assert "OwnCellSkip" in {type(m).__name__ for m in skip.modules()}
+    assert lower_actor(skip)(lower_td())["agents", "logits"].shape == (B, N, A)
+    critic = lower_critic_module(channels=4, blocks=1, hidden=16, max_neighbors=3, own_cell_skip=True)
+    td = lower_td()
+    td["agents", "action"] = torch.randint(0, A, (B, N))
+    assert critic(td)["agents", "state_action_value"].shape == (B, N, A)

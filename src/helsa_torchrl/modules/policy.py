@@ -81,6 +81,44 @@ class MaskedLogitsHead(nn.Module):
         return self.net(features).masked_fill(~action_mask.bool(), self.neg_inf)
 
 
+OWN_CELL_FEATURES = 12  # the 4 heuristic bits of the agent's cell, agents and obstacles on its 4 neighbours
+
+
+def own_cell_features(agents: torch.Tensor, obstacles: torch.Tensor, heuristic: torch.Tensor) -> torch.Tensor:
+    """(..., 12) float: heuristic channels 0-3 at the FoV centre (the agent's cell), then the agent and
+    obstacle maps at its up / down / left / right neighbours."""
+    c = agents.shape[-1] // 2
+    cells = ((c - 1, c), (c + 1, c), (c, c - 1), (c, c + 1))
+    near = [grid[..., r, q] for grid in (agents, obstacles) for r, q in cells]
+    return torch.cat([heuristic[..., :, c, c], torch.stack(near, -1)], -1).float()
+
+
+class OwnCellSkip(nn.Module):
+    """embedding' = relu(embedding + W [own-cell features]): a skip from the agent's own cell (its
+    heuristic bits: which moves get closer to the subgoal; which neighbours are taken) past the CNN.
+
+    The CNN sees the same bits but has to find the FoV centre among l x l positions first; from scratch
+    that costs the lower level hundreds of updates before any advantage is informative (see
+    `helsa_torchrl.train`). Opt-in (``model.own_cell_skip``); not in the paper.
+    """
+
+    def __init__(self, hidden: int):
+        super().__init__()
+        self.proj = nn.Linear(OWN_CELL_FEATURES, hidden)
+
+    def forward(
+        self, embedding: torch.Tensor, agents: torch.Tensor, obstacles: torch.Tensor, heuristic: torch.Tensor
+    ) -> torch.Tensor:
+        return torch.relu(embedding + self.proj(own_cell_features(agents, obstacles, heuristic)))
+
+
+def _own_cell_module(hidden: int, group: str, key: str) -> TensorDictModule:
+    """`OwnCellSkip` rewriting (group, key) from the observation keys."""
+    return TensorDictModule(
+        OwnCellSkip(hidden), in_keys=[(group, key), *obs_keys(PRIMITIVE_OBS, group)], out_keys=[(group, key)]
+    )
+
+
 def primitive_encoder_module(
     fov: int = 11,
     channels: int = 16,
@@ -110,6 +148,7 @@ def lower_actor_module(
     mask_key: NestedKey | None = None,
     comm: str = "attention",
     merge: str = "concat",
+    own_cell_skip: bool = False,
 ) -> TensorDictSequential:
     """Encoder -> neighbour communication -> masked logits, writing (group, "logits").
 
@@ -118,7 +157,7 @@ def lower_actor_module(
     `comm` picks Table III's lower level: ``"attention"`` (two-stage attention, HELSA), ``"mean"``
     (`MeanComm`: the neighbours' mean message, COMA+Comm) or ``"none"`` (no communication, COMA: the
     head reads the agent's own embedding and positions are not needed). `merge` ("concat" / "sum")
-    joins a message to the agent's embedding.
+    joins a message to the agent's embedding. `own_cell_skip` adds `OwnCellSkip` after the encoder.
     """
     if comm not in COMM_MODES:
         raise ValueError(f"comm must be one of {COMM_MODES}, got {comm!r}")
@@ -126,6 +165,8 @@ def lower_actor_module(
     position_key = (group, "position") if position_key is None else position_key
     mask_key = (group, "mask") if mask_key is None else mask_key
     encoder = primitive_encoder_module(fov, channels, blocks, hidden, group)
+    if own_cell_skip:
+        encoder = TensorDictSequential(encoder, _own_cell_module(hidden, group, "embedding"))
     if comm == "none":
         return TensorDictSequential(
             encoder,
@@ -182,16 +223,21 @@ def lower_critic_module(
     position_key: NestedKey | None = None,
     mask_key: NestedKey | None = None,
     out: str = "state_action_value",
+    own_cell_skip: bool = False,
 ) -> TensorDictSequential:
     """COMA critic with its own encoder: observations, (group, "action") and positions -> Q (..., n, A).
 
     Writes (group, "critic_embedding"), (group, "neighbors") and the Q rows at (group, out).
+    `own_cell_skip` adds `OwnCellSkip` after the encoder, as in `lower_actor_module`.
     """
     radius = fov // 2 if radius is None else radius
     position_key = (group, "position") if position_key is None else position_key
     mask_key = (group, "mask") if mask_key is None else mask_key
+    encoder = primitive_encoder_module(fov, channels, blocks, hidden, group, out="critic_embedding")
+    if own_cell_skip:
+        encoder = TensorDictSequential(encoder, _own_cell_module(hidden, group, "critic_embedding"))
     return TensorDictSequential(
-        primitive_encoder_module(fov, channels, blocks, hidden, group, out="critic_embedding"),
+        encoder,
         TensorDictModule(
             _Neighbors(radius, max_neighbors),
             in_keys=[position_key, mask_key],
