@@ -28,6 +28,7 @@ eval_cases: 100
 eval_scales: [40, 80, 160, 240, 320, 400]
 eval_seed: 1000000
 eval_workers: 1
+eval_greedy: true
 out_dir: null  # null: the Hydra run folder below
 
 hydra:

@@ -179,6 +179,37 @@ def test_joint_view_matches_the_parallel_env():
         np.testing.assert_array_equal(info["rewards"], [pr[a] for a in par.possible_agents])
 
 
+@pytest.mark.parametrize("level", ["primitive", "options"])
+def test_array_twins_of_reset_and_step_give_the_same_episode(level):
+    dicts = mapf_regions_env.parallel_env(level=level, **SMALL)
+    arrays = mapf_regions_env.parallel_env(level=level, **SMALL)
+    names = dicts.possible_agents
+    do, di = dicts.reset(seed=7)
+    ao, ai = arrays.reset_arrays(seed=7)
+    rng = np.random.default_rng(1)
+    for t in range(200):
+        for i, a in enumerate(names):
+            for key in ao:
+                np.testing.assert_array_equal(do[a][key], ao[key][i])
+            for key in ai:
+                assert di[a][key] == ai[key][i], (t, key)
+        # a random allowed action per agent (the options level rejects forbidden subgoals)
+        act = np.argmax(ao["action_mask"] * rng.random((len(names), 5)), axis=1)
+        do, dr, dterm, dtrunc, di = dicts.step(dict(zip(names, act.tolist())))
+        ao, ar, term, trunc, ai = arrays.step_arrays(act)
+        np.testing.assert_array_equal(ar, [dr[a] for a in names])
+        assert (term, trunc) == (dterm[names[0]], dtrunc[names[0]])
+        if term or trunc:
+            assert arrays.agents == [] and di[names[0]]["metrics"] == arrays.metrics()
+            break
+    assert term or trunc
+    with pytest.raises(RuntimeError, match="call reset"):
+        arrays.step_arrays(act)
+    arrays.reset_arrays(seed=0)
+    with pytest.raises(ValueError, match="outside the action space"):
+        arrays.step_arrays(np.full(len(names), 7))
+
+
 def test_state_and_positions():
     env = mapf_regions_env.parallel_env(**SMALL)
     env.reset(seed=0)

@@ -173,6 +173,50 @@ def test_subgoal_reward_once_per_target(once, expected):
     assert bonuses == expected
 
 
+def test_progress_reward_by_hand_in_the_corridor():
+    env = corridor_env(reward_mode="individual", progress_reward=0.5)
+    env.reset()
+    _, rew, *_ = env.step({"agent_0": RIGHT})  # (0,1) -> (0,2): one step closer to region 1
+    assert rew["agent_0"] == pytest.approx(-0.025 + 0.5) and rew["agent_1"] == 0.0
+    _, rew, *_ = env.step({"agent_0": LEFT, "agent_1": LEFT})  # both step away; agent 1 leaves its goal
+    assert rew["agent_0"] == pytest.approx(-0.025 - 0.5) and rew["agent_1"] == pytest.approx(-0.025 - 0.5)
+    _, rew, *_ = env.step({})  # staying earns nothing either way
+    assert rew == {"agent_0": pytest.approx(-0.025), "agent_1": pytest.approx(-0.025)}
+    team = corridor_env(progress_reward=0.5)
+    team.reset()
+    _, rew, *_ = team.step({"agent_0": RIGHT})
+    assert rew["agent_1"] == pytest.approx((-0.025 + 0.5) / 2)  # added before the team mean
+
+
+def test_progress_reward_follows_the_observed_heuristic_along_an_episode():
+    """The shaping term read from the cache equals +-c from the agent's own observed channels (0 when
+    it did not move), step by step, with agents colliding and crossing regions."""
+    kwargs = dict(map_size=20, num_agents=12, region_size=5, reward_mode="individual")
+    plain, shaped = (mapf_regions_env.parallel_env(**kwargs, progress_reward=c) for c in (0.0, 0.25))
+    obs, _ = plain.reset(seed=4)
+    shaped.reset(seed=4)
+    rng = np.random.default_rng(0)
+    r = plain.config.fov // 2
+    checked = 0
+    for _ in range(60):
+        actions = {a: int(rng.integers(5)) for a in plain.agents}
+        before = plain.positions()
+        nxt, rew0, *_ = plain.step(actions)
+        _, rew1, *_ = shaped.step(actions)
+        moved = (plain.positions() != before).any(axis=1)
+        for i, agent in enumerate(plain.possible_agents):
+            a = actions[agent]
+            expected = 0.0 if not moved[i] else (0.25 if obs[agent]["heuristic"][a - 1, r, r] else -0.25)
+            collided = plain.core.last_events.collided[i]
+            if not collided:
+                assert rew1[agent] - rew0[agent] == pytest.approx(expected), (agent, a)
+                checked += moved[i]
+        obs = nxt
+        if not plain.agents:
+            break
+    assert checked > 100
+
+
 def test_pluggable_meta_controller_is_called_and_checked():
     calls = []
 
@@ -204,6 +248,8 @@ def test_pluggable_meta_controller_is_called_and_checked():
         (dict(map_size=10, num_agents=81), "num_agents = 81 exceeds the 80 free cells"),
         (dict(max_episode_steps=0), "max_episode_steps"),
         (dict(reward_mode="selfish"), "reward_mode"),
+        (dict(progress_reward=float("nan")), "progress_reward must be a finite number, got nan"),
+        (dict(step_penalty="-0.1"), "step_penalty must be a finite number"),
         (dict(region="10"), r"unknown option\(s\) \['region'\]"),
         (dict(level="macro"), "level must be one of"),
         (dict(render_mode="video"), "render_mode"),

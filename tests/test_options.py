@@ -115,6 +115,24 @@ def test_needs_subgoal_exactly_when_an_option_ends_and_f_once_per_arrival():
     assert env.core.sub_dir[1] == 0
 
 
+def test_region_progress_reward_by_hand():
+    # a corridor of three 3-cell regions; agent 0 starts in the middle one, its goal in the right one
+    inst = make_instance(".........", [(0, 4), (0, 8)], [(0, 7), (0, 8)])
+    greedy = GreedyController(0, yield_prob=0, sidestep_prob=0, goal_yield_prob=0)
+    env = OptionsParallelEnv(instance=inst, region_size=3, low_level=greedy, region_progress_reward=0.5)
+    env.reset()
+    rewards = []
+    for direction in (3, 4, 4, 0):  # away (left), back, into the goal region, onto the goal vertex
+        while True:
+            _, rew, term, _, infos = env.step({"agent_0": direction, "agent_1": 0})
+            if infos["agent_0"]["needs_subgoal"] or term["agent_0"]:
+                break
+        rewards.append(rew["agent_0"])
+    assert rewards == [-0.5, 0.5, 0.5, 1.0]  # F alone on the goal vertex; agent 1 never moved
+    with pytest.raises(ValueError, match="region_progress_reward must be a finite number"):
+        OptionsParallelEnv(instance=inst, region_size=3, region_progress_reward=float("inf"))
+
+
 def test_invalid_subgoals_raise_or_fall_back():
     inst = make_instance("......", [(0, 0), (0, 5)], [(0, 4), (0, 5)])
     env = OptionsParallelEnv(instance=inst, region_size=3)

@@ -17,9 +17,11 @@ subgoal_reward: 5.0
 collision_penalty: -5.0
 subgoal_reward_once: true
 goal_approach: true
+progress_reward: 0.0          # not in the paper: opt-in dense shaping (docs/env.md); 0 = the paper's rewards
 heuristic_margin: 10
 heuristic_cache_mb: 256.0
 # options (upper) level
 region_view: 5
 extrinsic_reward: 1.0
+region_progress_reward: 0.0   # not in the paper: opt-in shaping of F (docs/options.md); 0 = the paper's F
 invalid_subgoal: raise

@@ -42,7 +42,7 @@ TARGET_UPDATES = ("soft", "hard")
 CRITIC_LOSSES = ("l2", "smooth_l1", "l1")
 COMM_MERGES = ("concat", "sum")
 META_CONTROLLERS = ("learned", "shortest_route")
-OPTIONS_ONLY_FIELDS = ("region_view", "extrinsic_reward", "invalid_subgoal")
+OPTIONS_ONLY_FIELDS = ("region_view", "extrinsic_reward", "invalid_subgoal", "region_progress_reward")
 _DEVICE = re.compile(r"^(auto|cpu|mps|cuda(:\d+)?)$")
 
 
@@ -67,11 +67,13 @@ class EnvSchema:
     collision_penalty: float = -5.0
     subgoal_reward_once: bool = True
     goal_approach: bool = True
+    progress_reward: float = 0.0  # not in the paper: dense shaping (docs/env.md, Rewards)
     heuristic_margin: int = 10
     heuristic_cache_mb: float = 256.0
     # options (upper) level only
     region_view: int = 5
     extrinsic_reward: float = 1.0
+    region_progress_reward: float = 0.0  # not in the paper: upper-level shaping (docs/options.md)
     invalid_subgoal: str = "raise"
 
 
@@ -189,6 +191,7 @@ class TrainConfig:
     eval_scales: list[int] = field(default_factory=lambda: [40, 80, 160, 240, 320, 400])
     eval_seed: int = 1_000_000  # case k of a scale uses eval_seed + k, away from training seeds
     eval_workers: int = 1  # evaluation processes (mapf_regions_env.evaluate workers)
+    eval_greedy: bool = True  # argmax moves at evaluation; false samples them (seeded per case)
     out_dir: str | None = None  # None = Hydra's run folder (see `resolve_out_dir`)
     env: EnvSchema = field(default_factory=EnvSchema)
     algorithm: AlgorithmSchema = field(default_factory=AlgorithmSchema)
@@ -333,6 +336,9 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
     from mapf_regions_env.envs.options import INVALID_SUBGOAL
 
     one_of("env.invalid_subgoal", env.invalid_subgoal, INVALID_SUBGOAL)
+    for key in ("extrinsic_reward", "region_progress_reward"):
+        if not (_is_number(env[key]) and math.isfinite(env[key])):
+            bad(f"env.{key}", env[key], "must be a finite number")
     if (
         cfg.hierarchy
         and _is_int(env.region_size)

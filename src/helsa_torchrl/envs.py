@@ -40,10 +40,12 @@ they are the episode's final ``info["metrics"]``. Pass ``metrics=False`` to leav
 COMA critic read to find neighbours; `PositionTransform` builds it from the ``row`` / ``col`` infos at
 reset and at every step (``position=False`` in the factories leaves it out).
 
-Speed: `PettingZooWrapper` works agent by agent in Python (spec indexing, encoding, one
-``torch.tensor`` per info value), about 0.6 ms per agent per step on a 2-core CPU (7 ms at 8 agents,
-77 ms at 128) against 0.04-0.3 ms for the env's whole step. Fine for the small maps; for hundreds of
-agents a vectorised `EnvBase` over the gymnasium joint view (stacked arrays) would be the fix.
+Speed: the stock `PettingZooWrapper` works agent by agent in Python (spec indexing, encoding, one
+``torch.tensor`` per agent and info value), about 10 ms per step at 8 agents on a 2-core CPU against
+~0.1 ms for the env's own step. The factories therefore build `StackedPettingZooWrapper`, a subclass
+that fills the same tensordict from the env's stacked arrays (``reset_arrays`` / ``step_arrays``),
+one copy per key: about 4x faster per TorchRL step at 8 agents, identical output (tested leaf by leaf
+against the stock wrapper).
 """
 
 from __future__ import annotations
@@ -77,6 +79,7 @@ __all__ = [
     "MaskedRandomPolicy",
     "PartialResetActionMask",
     "PositionTransform",
+    "StackedPettingZooWrapper",
     "TorchRLInfoAdapter",
     "make_batched_env",
     "make_options_env",
@@ -152,10 +155,119 @@ class TorchRLInfoAdapter(BaseParallelWrapper):
                 info.update(flat)
         return infos
 
+    # Stacked-array twins of reset/step (our envs' `reset_arrays` / `step_arrays`), same keys and values.
+    @property
+    def has_arrays(self) -> bool:
+        return hasattr(self.env, "step_arrays")
+
+    def reset_arrays(
+        self, seed: int | None = None, options: dict | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        obs, infos = self.env.reset_arrays(seed)
+        self._agents = list(self.env.possible_agents)
+        self.info_kinds = {key: _kind(value) for key, value in infos.items()}
+        return obs, self._flatten_arrays(infos, None)
+
+    def step_arrays(
+        self, actions: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], np.ndarray, bool, bool, dict[str, np.ndarray]]:
+        obs, rewards, term, trunc, infos = self.env.step_arrays(actions)
+        final = self.env.metrics() if term or trunc else None
+        if final is not None:
+            self.last_metrics = dict(final)
+        return obs, rewards, term, trunc, self._flatten_arrays(infos, final)
+
+    def _flatten_arrays(
+        self, infos: dict[str, np.ndarray], final: Mapping[str, float] | None
+    ) -> dict[str, np.ndarray]:
+        if self.include_metrics:
+            m = len(self.env.possible_agents)
+            values = final if final is not None else self.env.metrics()
+            for key, value in values.items():
+                infos[METRICS_PREFIX + key] = np.full(m, value, dtype=np.float32)
+        return infos
+
 
 def _kind(value: Any) -> str:
     kind = np.asarray(value).dtype.kind
     return "bool" if kind == "b" else "int" if kind in "iu" else "float"
+
+
+class StackedPettingZooWrapper(PettingZooWrapper):
+    """`PettingZooWrapper` that moves whole (M, ...) arrays instead of one agent at a time.
+
+    The stock wrapper encodes every agent's observation through its spec, deep-copies the observation
+    dicts and builds one ``torch.tensor`` per agent and info value: ~10 ms per step at 8 agents on a
+    2-core CPU, five times our env's own step. When the env offers ``reset_arrays`` / ``step_arrays``
+    (`TorchRLInfoAdapter` over our envs), every agent sits in one group in the env's order and no agent
+    leaves early (``use_mask=False``), this class fills the same output tensordict from the stacked
+    arrays with one copy per key; the specs, keys, dtypes and values are the stock wrapper's (tested
+    against it), and every other case falls back to the stock per-agent code.
+    """
+
+    def _init_env(self):
+        super()._init_env()
+        env = self._env
+        groups = list(self.group_map.items())
+        self._stacked = (
+            self.parallel
+            and getattr(env, "has_arrays", False)
+            and not self.use_mask
+            and self.categorical_actions
+            and len(groups) == 1
+            and list(groups[0][1]) == list(env.possible_agents)
+        )
+        if self._stacked:
+            group = self._group = groups[0][0]
+            obs_spec = self.observation_spec[group, "observation"]
+            self._obs_dtypes = {key: obs_spec[key].dtype for key in obs_spec.keys()}
+            self._action_leaf = self.input_spec["full_action_spec", group, "action"]
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if not self._stacked:
+            return super()._reset(tensordict, **kwargs)
+        if tensordict is not None:
+            reset = tensordict.get("_reset", None)
+            if reset is not None and not reset.all():
+                raise RuntimeError(f"{type(self).__name__} resets whole episodes only, got _reset={reset}")
+        obs, infos = self._env.reset_arrays(**kwargs)
+        return self._fill(self.cached_reset_output_zero.clone(), obs, infos)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if not self._stacked:
+            return super()._step(tensordict)
+        action = tensordict.get((self._group, "action")).cpu().numpy()
+        obs, rewards, term, trunc, infos = self._env.step_arrays(action)
+        out = self._fill(self.cached_step_output_zero.clone(), obs, infos)
+        group = out.get(self._group)
+        m = rewards.shape[0]
+        group.set("reward", torch.tensor(rewards, dtype=torch.float32, device=self.device).reshape(m, 1))
+        for key, value in (("done", term or trunc), ("terminated", term), ("truncated", trunc)):
+            group.set(key, torch.full((m, 1), bool(value), dtype=torch.bool, device=self.device))
+            out.set(key, torch.tensor([bool(value)], device=self.device))
+        return out
+
+    def _fill(
+        self, out: TensorDictBase, obs: dict[str, np.ndarray], infos: dict[str, np.ndarray]
+    ) -> TensorDictBase:
+        """Observations, action mask, infos (float32, as the stock info spec) and state into `out`."""
+        device = self.device
+        group = out.get(self._group)
+        observation = group.get("observation")
+        for key, value in obs.items():
+            if key == "action_mask":
+                mask = torch.tensor(value, dtype=torch.bool, device=device)
+                group.set("action_mask", mask)
+                self._action_leaf.update_mask(mask.clone())
+            else:  # torch.tensor copies: the env may reuse its buffers
+                observation.set(key, torch.tensor(value, dtype=self._obs_dtypes[key], device=device))
+        info = group.get("info", None)
+        if info is not None:
+            for key, value in infos.items():
+                info.set(key, torch.tensor(value, dtype=torch.float32, device=device))
+        if self.return_state:
+            out.set("state", torch.tensor(self.state(), device=device))
+        return out
 
 
 def wrap_parallel_env(
@@ -183,7 +295,7 @@ def wrap_parallel_env(
         "return_state": True,
         **wrapper_kwargs,
     }
-    base = PettingZooWrapper(adapter, device=device, **kwargs)  # resets the env once to read infos
+    base = StackedPettingZooWrapper(adapter, device=device, **kwargs)  # resets once to read the infos
     groups = list(base.group_map)
     casts = []
     for kind, dtype in (("bool", torch.bool), ("int", torch.int64)):

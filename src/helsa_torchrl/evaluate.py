@@ -58,8 +58,12 @@ def evaluate_checkpoint(
     env_overrides: Mapping[str, Any] | None = None,
     out_dir: str | os.PathLike | None = None,
     progress: bool = True,
+    greedy: bool = True,
 ) -> tuple[list[dict[str, Any]], str]:
     """Evaluate a checkpoint's `HELSAPolicy` on `cases` Table I cases per scale; returns (rows, table).
+
+    `greedy` False samples the controller's moves (torch seeded with each case's seed, so the rows
+    do not depend on `workers`) instead of taking the argmax.
 
     `env_overrides` replace entries of the checkpoint's env config (e.g. ``{"region_size": 8}``). With
     `out_dir`, writes ``results.csv`` and ``summary.md`` there.
@@ -78,7 +82,10 @@ def evaluate_checkpoint(
         for key, value in env_overrides.items():
             cfg.env[key] = value
     factory = CheckpointPolicyFactory(
-        str(Path(checkpoint).resolve()), name=f"helsa:{cfg.name}", processes=workers
+        str(Path(checkpoint).resolve()),
+        name=f"helsa:{cfg.name}" + ("" if greedy else ":sampled"),
+        greedy=greedy,
+        processes=workers,
     )
     # one harness call per group of scales that share env options (flat runs: one region per map side)
     groups: list[tuple[list[int], dict[str, Any]]] = []
@@ -182,6 +189,7 @@ def main(cfg: DictConfig) -> None:
         workers=int(cfg.eval_workers),
         env_overrides=_env_overrides_from_command_line(cfg),
         out_dir=out,
+        greedy=bool(cfg.eval_greedy),
     )
     print(table)
     print(f"rows: {out / 'results.csv'} ({len(rows)} cases)", file=sys.stderr)

@@ -385,4 +385,6 @@ class CheckpointPolicyFactory:
     def __call__(self, seed: int = 0) -> HELSAPolicy:
         if self.processes > 1:
             set_torch_threads(self.processes)
+        if not self.greedy:  # sampled moves draw from torch's global generator: one stream per case
+            torch.manual_seed(seed)
         return load_helsa_policy(Path(self.path), seed=seed, greedy=self.greedy)

@@ -182,9 +182,9 @@ def _grad_step(
 
 # --------------------------------------------------------------------------------------------- train
 def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
-    """Train HELSA as `cfg` says; returns the counters, the last logged scalars, the checkpoint path and
-    (with ``eval_after_train``) the evaluation rows and table. Raises `ValueError` for a bad config
-    before any work (nothing written)."""
+    """Train HELSA as `cfg` says; returns the counters, the last logged scalars, the checkpoint path, the
+    seconds spent per phase (``timing``) and (with ``eval_after_train``) the evaluation rows and table.
+    Raises `ValueError` for a bad config before any work (nothing written)."""
     validate(cfg)
 
     # ---------------------------------------------------------------- setup
@@ -322,6 +322,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
     started = time.perf_counter() - counters["train_ms"] / 1000.0
     batches: Iterator[TensorDictBase] = iter(collector)
     success_ema: float | None = None
+    timing = dict.fromkeys(("collect_s", "lower_update_s", "upper_rollout_s", "upper_update_s"), 0.0)
 
     # ------------------------------------------------------------------ the loop
     while counters["frames"] < cfg.total_frames:
@@ -339,6 +340,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
         tick = time.perf_counter()
         batch = next(batches)
         collect_s = time.perf_counter() - tick
+        timing["collect_s"] += collect_s
         counters["frames"] += batch.numel()
         lower = episode_metrics(batch)
         counters["episodes"] += int(lower.get("episodes", 0))
@@ -357,6 +359,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
                     _grad_step(loss["loss_critic"], [critic_opt], [models.critic], low.max_grad_norm)
                 coma_target.step()
                 counters["lower_updates"] += 1
+        timing["lower_update_s"] += time.perf_counter() - tick - collect_s
         for key in ("loss_actor", "loss_critic", "entropy", "advantage_std"):
             scalars[f"lower/{key}"] = float(loss[key].detach())
         scalars.update({f"lower/episode_{k}": v for k, v in lower.items() if k != "episodes"})
@@ -371,6 +374,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
             options_env.set_seed(iteration_seed(int(cfg.seed), iteration, 1))
             upper_losses: list[float] = []
             for _ in range(int(up.episodes_per_iteration)):
+                tick = time.perf_counter()
                 with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
                     traj = options_env.rollout(
                         int(cfg.env.max_episode_steps),
@@ -386,8 +390,10 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
                     {f"upper/episode_{k}": v for k, v in episode_metrics(traj).items() if k != "episodes"}
                 )
                 rb.extend(rows)
+                timing["upper_rollout_s"] += time.perf_counter() - tick
                 if len(rb) < max(int(up.learning_starts), int(up.batch_size)):
                     continue
+                tick = time.perf_counter()
                 for _ in range(rows.numel()):  # Algorithm 1: one update per stored decision
                     sample = rb.sample()
                     out_iql = iql(sample)
@@ -396,6 +402,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
                     iql_target.step()
                     counters["upper_updates"] += 1
                     upper_losses.append(float(out_iql["loss"].detach()))
+                timing["upper_update_s"] += time.perf_counter() - tick
             if upper_losses:
                 scalars["upper/loss"] = float(np.mean(upper_losses))
             scalars["upper/epsilon"] = epsilon
@@ -442,6 +449,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
         "counters": dict(counters),
         "scalars": dict(scalars),
         "checkpoint": checkpoint_path,
+        "timing": timing,  # seconds of this call (not of a resumed run's earlier part), per phase
     }
 
     # ------------------------------------------------------------- evaluation
@@ -456,6 +464,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
             workers=int(cfg.eval_workers),
             out_dir=out / "eval",
             progress=progress,
+            greedy=bool(cfg.eval_greedy),
         )
         print(table)
         result.update(rows=rows, table=table)

@@ -25,7 +25,7 @@ def parallel_env(level: str = "primitive", **kwargs: Any) -> PrimitiveParallelEn
     """The PettingZoo ParallelEnv of `level` ("primitive": one move per agent per step; "options": one
     region subgoal per decision). Keyword options as in `EnvConfig`, plus `instance`, `render_mode`,
     and `meta_controller` (primitive) or `low_level`, `region_view`, `extrinsic_reward`,
-    `invalid_subgoal` (options)."""
+    `region_progress_reward`, `invalid_subgoal` (options)."""
     if level not in LEVELS:
         raise ValueError(f"level must be one of {tuple(LEVELS)}, got {level!r}")
     return LEVELS[level](**kwargs)

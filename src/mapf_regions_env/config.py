@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import numbers
 from dataclasses import dataclass
 
@@ -25,6 +26,11 @@ class EnvConfig:
         point at the goal vertex (the option still ends on entering that region); this stops the
         border oscillation where the shortest path into the goal region leaves it again. False gives
         the literal reading: channels toward the border until the agent is inside its goal region.
+    progress_reward: reward shaping, not in the paper (0 = off, the paper's rewards): +value for a
+        move along one of the agent's heuristic channels (one step closer to its subgoal), -value for
+        any other move, 0 for staying or being sent back by a collision. That is the potential-based
+        shaping on -distance (Ng et al. 1999) except that moves keeping the distance also cost, so no
+        cycle of moves earns anything; it gives the controller a dense signal (used by the quickstart).
     heuristic_margin: extra cells around each windowed BFS (speed only; results are exact).
     heuristic_cache_mb: bound on the memory of cached heuristic maps.
     """
@@ -41,6 +47,7 @@ class EnvConfig:
     collision_penalty: float = -5.0
     subgoal_reward_once: bool = True
     goal_approach: bool = True
+    progress_reward: float = 0.0
     heuristic_margin: int = 10
     heuristic_cache_mb: float = 256.0
 
@@ -54,6 +61,10 @@ class EnvConfig:
             raise ValueError(f"obstacle_density must be in [0, 1), got {self.obstacle_density!r}")
         if self.reward_mode not in REWARD_MODES:
             raise ValueError(f"reward_mode must be one of {REWARD_MODES}, got {self.reward_mode!r}")
+        for name in ("step_penalty", "subgoal_reward", "collision_penalty", "progress_reward"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
         _check_int("heuristic_margin", self.heuristic_margin, minimum=0)
         if not self.heuristic_cache_mb > 0:
             raise ValueError(f"heuristic_cache_mb must be positive, got {self.heuristic_cache_mb!r}")

@@ -12,12 +12,15 @@ import numpy as np
 import pytest
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs.utils import check_env_specs
+from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+from torchrl.envs.utils import MarlGroupMapType, check_env_specs
 
 import mapf_regions_env
 from helsa_torchrl.envs import (
     GROUP,
     MaskedRandomPolicy,
+    StackedPettingZooWrapper,
+    TorchRLInfoAdapter,
     make_batched_env,
     make_options_env,
     make_primitive_env,
@@ -208,6 +211,44 @@ def test_tensordict_equals_pettingzoo(level):
         final = rec["next_info"]["agent_0"].get("metrics", final)
     assert final is not None
     np.testing.assert_equal(env.last_metrics, final)  # the adapter keeps the last final metrics
+
+
+@pytest.mark.parametrize("level", ["primitive", "options"])
+def test_stacked_wrapper_equals_the_stock_pettingzoo_wrapper(level):
+    """The array fast path writes exactly what TorchRL's per-agent `PettingZooWrapper` writes: same
+    specs, and leaf for leaf the same values and dtypes over episodes (crossing episode ends)."""
+    kwargs = {
+        "group_map": MarlGroupMapType.ALL_IN_ONE_GROUP,
+        "use_mask": False,
+        "done_on_any": False,
+        "categorical_actions": True,
+        "return_state": True,
+    }
+    envs = [
+        cls(TorchRLInfoAdapter(mapf_regions_env.parallel_env(level=level, **SMALL)), **kwargs)
+        for cls in (PettingZooWrapper, StackedPettingZooWrapper)
+    ]
+    assert envs[1]._stacked and envs[0].full_observation_spec == envs[1].full_observation_spec
+    trajectories = []
+    for env in envs:
+        env.set_seed(11)
+        trajectories.append(env.rollout(40, MaskedRandomPolicy(seed=2), break_when_any_done=False))
+    stock, stacked = trajectories
+    assert int(stock["next", "done"].sum()) >= 2  # several episodes, auto-reset in between
+    assert set(stock.keys(True, True)) == set(stacked.keys(True, True))
+    for key in stock.keys(True, True):
+        a, b = stock.get(key), stacked.get(key)
+        assert a.dtype == b.dtype and a.shape == b.shape, key
+        assert torch.equal(a, b), key
+    group_action = envs[1].full_action_spec[GROUP, "action"]
+    assert torch.equal(group_action.mask, envs[0].full_action_spec[GROUP, "action"].mask)
+
+
+def test_stacked_wrapper_falls_back_to_per_agent_code_with_use_mask():
+    env = make_primitive_env(SMALL, use_mask=True)
+    assert not env.base_env._stacked
+    td = env.rollout(3, MaskedRandomPolicy(seed=0))
+    assert td[GROUP, "mask"].all()
 
 
 def stack_scalar(per_agent: dict) -> np.ndarray:

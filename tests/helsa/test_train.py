@@ -124,6 +124,8 @@ def test_resumed_run_equals_an_unbroken_run(tmp_path):
         ("algorithm.lower.lr=-0.001", ["algorithm.lower.lr", "-0.001", "must be > 0"]),
         ("env.region_size=0", ["region_size", "0"]),
         ("env.num_agents=300", ["num_agents", "300", "free cells"]),
+        ("env.progress_reward=nan", ["progress_reward", "nan", "finite number"]),
+        ("env.region_progress_reward=inf", ["env.region_progress_reward", "inf", "finite number"]),
     ],
 )
 def test_bad_configs_fail_before_any_work(tmp_path, override, words):
@@ -188,6 +190,24 @@ def test_cli_train_and_evaluate(tmp_path, smoke_run):
     assert [r["collisions_agents"] for r in rows] == [r["collisions_agents"] for r in after]
     proc = run_module("helsa_torchrl.evaluate", f"hydra.run.dir={tmp_path / 'hydra3'}")
     assert proc.returncode == 2 and "checkpoint=PATH" in proc.stderr
+
+
+def test_sampled_evaluation_is_seeded_per_case(smoke_run, tmp_path):
+    """eval_greedy=false samples the moves; each case seeds torch itself, so 1 or 2 workers and a
+    rerun give the same rows, and they are labelled apart from the greedy ones."""
+    checkpoint = smoke_run[0] / "last.pt"
+    one, _ = evaluate_checkpoint(checkpoint, [40], 2, progress=False, greedy=False)
+    two, _ = evaluate_checkpoint(checkpoint, [40], 2, workers=2, progress=False, greedy=False)
+    keys = ("success", "average_steps", "makespan", "collisions_agents")
+    assert [[r[k] for k in keys] for r in one] == [[r[k] for k in keys] for r in two]
+    assert one[0]["policy"] == "helsa:smoke:sampled"
+
+
+def test_train_reports_its_time_per_phase(smoke_run):
+    timing = smoke_run[1]["timing"]
+    assert set(timing) == {"collect_s", "lower_update_s", "upper_rollout_s", "upper_update_s"}
+    assert all(v > 0 for v in timing.values())
+    assert sum(timing.values()) <= smoke_run[1]["counters"]["train_ms"] / 1000 + 1e-6
 
 
 # --------------------------------------------------------------------------------- other settings

@@ -305,10 +305,12 @@ class COMALoss(LossModule):
         last = [slice(None)] * boundary.ndim
         last[time_dim] = T - 1
         boundary[tuple(last)] = True
-        with torch.no_grad():
-            next_td = td.get("next").clone(False)
+        with torch.no_grad():  # the actor runs only at the steps where some agent needs a sample
+            rows = boundary.any(-1)  # [*B, T]
+            next_td = td.get("next")[rows]
             log_probs = self._run_actor(next_td, self.actor_network_params.data)
-            sampled = torch.distributions.Categorical(logits=log_probs).sample()  # [..., n]
+            sampled = torch.zeros_like(boundary, dtype=torch.long)
+            sampled[rows] = torch.distributions.Categorical(logits=log_probs).sample()  # [..., n]
         if action.ndim == logits_ndim and action.shape[-1] == n_actions and n_actions > 1:
             sampled = torch.nn.functional.one_hot(sampled, n_actions).to(action.dtype)
             cond = boundary.unsqueeze(-1)

@@ -177,6 +177,9 @@ class MAPFCore:
         cfg = self.config
         sim = self.sim
         old = sim.pos
+        if cfg.progress_reward:  # heuristic channels at each agent's own cell, before the move
+            centre = self.heuristic_offset + self.observer.radius
+            own = self.cache.store[self.slots, sim.row + centre[:, 0], sim.col + centre[:, 1]]
         ev = sim.step(actions)
         self.observer.move(old, sim.pos)
         region = self.regions.cell_region_flat[sim.pos]
@@ -197,6 +200,11 @@ class MAPFCore:
             else:
                 arrived = ev.arrived
             bonus = cfg.subgoal_reward * (reached.astype(np.float64) + arrived)
+        if cfg.progress_reward:
+            moved = sim.pos != old
+            closer = own[np.arange(self.num_agents), np.maximum(actions - 1, 0)] > 0
+            progress = cfg.progress_reward * np.where(moved, np.where(closer, 1.0, -1.0), 0.0)
+            bonus = progress if bonus is None else bonus + progress
         hit = ev.collisions_agents + ev.collisions_obstacles > 0
         m = self.num_agents
         if cfg.reward_mode == "team":

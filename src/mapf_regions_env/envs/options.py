@@ -11,7 +11,11 @@ Option life cycle, per agent:
    while heading for it — or the episode ends.
 4. Its reward is the extrinsic reward F (`extrinsic_reward` per arrival on its goal vertex) summed
    over the primitive steps since its last decision; `info["duration"]` is that number of steps, so
-   an SMDP learner discounts the next value by gamma ** duration.
+   an SMDP learner discounts the next value by gamma ** duration. With `region_progress_reward` = c
+   (opt-in shaping, not in the paper; default 0) an option that ends in another region adds +c when
+   that region is closer to the agent's goal region in the region graph than the region it decided
+   in, and -c otherwise (region hops change that distance by at most 1, so no cycle of options earns
+   anything); options ending on the goal vertex or at the episode's end add nothing.
 """
 
 from __future__ import annotations
@@ -61,11 +65,16 @@ class OptionsCore:
         region_view: int,
         extrinsic_reward: float,
         invalid_subgoal: str,
+        region_progress_reward: float = 0.0,
     ):
         if region_view < 1 or region_view % 2 == 0:
             raise ValueError(f"region_view must be a positive odd int, got {region_view!r}")
         if invalid_subgoal not in INVALID_SUBGOAL:
             raise ValueError(f"invalid_subgoal must be one of {INVALID_SUBGOAL}, got {invalid_subgoal!r}")
+        rewards = {"extrinsic_reward": extrinsic_reward, "region_progress_reward": region_progress_reward}
+        for name, value in rewards.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
         if low_level is not None and not callable(low_level):
             raise ValueError(f"low_level must be a callable from observations to actions, got {low_level!r}")
         self.core = core
@@ -73,6 +82,7 @@ class OptionsCore:
         self._default_low_level = low_level is None  # the built-in greedy controller, reseeded by reset
         self.region_view = region_view
         self.extrinsic_reward = extrinsic_reward
+        self.region_progress_reward = float(region_progress_reward)
         self.invalid_subgoal = invalid_subgoal
         self._observer: RegionObserver | None = None
         self.on_primitive_step: Callable[[MAPFCore], None] | None = None  # e.g. an EpisodeRecorder
@@ -88,6 +98,7 @@ class OptionsCore:
         self.pending_reward = np.zeros(m)
         self.duration = np.zeros(m, dtype=np.int64)  # primitive steps since the last decision
         self.invalid = np.zeros(m, dtype=bool)
+        self.decided_in = core.region.copy()  # the region of each agent's last decision
         return self.observe()
 
     def step(self, actions: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
@@ -105,6 +116,7 @@ class OptionsCore:
                     chosen = chosen.copy()
                     chosen[~ok] = core._meta_directions(deciding[~ok], shortest_route)
             core.set_subgoals(deciding, chosen)
+            self.decided_in[deciding] = core.region[deciding]
             self.duration[deciding] = 0
             self.pending_reward[deciding] = 0.0
         while True:
@@ -119,6 +131,12 @@ class OptionsCore:
                 break
         ended = core.needs_subgoal | core.terminated | core.truncated
         rewards = np.where(ended, self.pending_reward, 0.0)
+        if self.region_progress_reward:
+            moved = np.flatnonzero(ended & (core.region != self.decided_in))
+            closer = core.routes.distance(moved, core.region[moved]) < core.routes.distance(
+                moved, self.decided_in[moved]
+            )
+            rewards[moved] += self.region_progress_reward * np.where(closer, 1.0, -1.0)
         self.pending_reward[ended] = 0.0
         return self.observe(), rewards, self.duration.copy()
 
@@ -152,13 +170,16 @@ class OptionsParallelEnv(CoreFacade, ParallelEnv):
         region_view: int = 5,
         extrinsic_reward: float = 1.0,
         invalid_subgoal: str = "raise",
+        region_progress_reward: float = 0.0,
         render_mode: str | None = None,
         max_cycles: int | None = None,
         **options: Any,
     ):
         self.render_mode = check_render_mode(render_mode)
         core = make_core(instance, None, max_cycles, options, auto_subgoals=False)
-        self.options = OptionsCore(core, low_level, region_view, extrinsic_reward, invalid_subgoal)
+        self.options = OptionsCore(
+            core, low_level, region_view, extrinsic_reward, invalid_subgoal, region_progress_reward
+        )
         self.core = core
         self.config = core.config
         self.possible_agents = [f"agent_{i}" for i in range(core.num_agents)]
@@ -176,11 +197,8 @@ class OptionsParallelEnv(CoreFacade, ParallelEnv):
         return self.action_spaces[agent]
 
     def reset(self, seed: int | None = None, options: dict | None = None):
-        obs = self.options.reset(seed)
-        self.agents = self.possible_agents[:]
-        if seed is not None:
-            self.action_spaces[self.possible_agents[0]].seed(seed)
-        return self._per_agent(obs), self._infos(final=False)
+        obs, infos = self.reset_arrays(seed)
+        return per_agent(self.possible_agents, obs), info_dicts(self.possible_agents, infos, None)
 
     def step(self, actions: dict[str, Any]):
         if not self.agents:
@@ -190,26 +208,41 @@ class OptionsParallelEnv(CoreFacade, ParallelEnv):
         if missing.size:
             names = [self.possible_agents[i] for i in missing[:5]]
             raise ValueError(f"agents {names} need a subgoal but got no action")
-        obs, rewards, _ = self.options.step(joint)
-        term, trunc = self.core.terminated, self.core.truncated
         agents = self.agents
-        out = (
-            self._per_agent(obs),
+        obs, rewards, term, trunc, infos = self._advance(joint)
+        final = self.core.metrics() if term or trunc else None
+        return (
+            per_agent(self.possible_agents, obs),
             dict(zip(agents, rewards.tolist())),
             dict.fromkeys(agents, term),
             dict.fromkeys(agents, trunc),
-            self._infos(final=term or trunc),
+            info_dicts(self.possible_agents, infos, final),
         )
+
+    # Stacked-array twins of reset/step, as in PrimitiveParallelEnv (for vectorised wrappers).
+    def reset_arrays(self, seed: int | None = None) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """`reset` as stacked arrays: (observations, infos)."""
+        obs = self.options.reset(seed)
+        self.agents = self.possible_agents[:]
+        if seed is not None:
+            self.action_spaces[self.possible_agents[0]].seed(seed)
+        return obs, self.options.agent_info()
+
+    def step_arrays(
+        self, actions: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], np.ndarray, bool, bool, dict[str, np.ndarray]]:
+        """`step` with an (M,) subgoal array (entries of agents whose option runs are ignored), as
+        stacked arrays: (observations, rewards F (M,), terminated, truncated, infos)."""
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode; call reset() first")
+        return self._advance(self.core.check_actions(actions))
+
+    def _advance(self, joint: np.ndarray):
+        obs, rewards, _ = self.options.step(joint)
+        term, trunc = self.core.terminated, self.core.truncated
         if term or trunc:
             self.agents = []
-        return out
-
-    def _per_agent(self, obs: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
-        return per_agent(self.possible_agents, obs)
-
-    def _infos(self, final: bool) -> dict[str, dict[str, Any]]:
-        metrics = self.core.metrics() if final else None
-        return info_dicts(self.possible_agents, self.options.agent_info(), metrics)
+        return obs, rewards, term, trunc, self.options.agent_info()
 
 
 class OptionsJointEnv(CoreFacade, gymnasium.Env):
@@ -225,13 +258,16 @@ class OptionsJointEnv(CoreFacade, gymnasium.Env):
         region_view: int = 5,
         extrinsic_reward: float = 1.0,
         invalid_subgoal: str = "raise",
+        region_progress_reward: float = 0.0,
         render_mode: str | None = None,
         max_cycles: int | None = None,
         **options: Any,
     ):
         self.render_mode = check_render_mode(render_mode)
         core = make_core(instance, None, max_cycles, options, auto_subgoals=False)
-        self.options = OptionsCore(core, low_level, region_view, extrinsic_reward, invalid_subgoal)
+        self.options = OptionsCore(
+            core, low_level, region_view, extrinsic_reward, invalid_subgoal, region_progress_reward
+        )
         self.core = core
         m = core.num_agents
         self.observation_space = options_observation_space(m, region_view, stacked=m)

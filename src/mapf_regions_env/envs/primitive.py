@@ -87,34 +87,49 @@ class PrimitiveParallelEnv(CoreFacade, ParallelEnv):
         return self.action_spaces[agent]
 
     def reset(self, seed: int | None = None, options: dict | None = None):
-        obs = self.core.reset(seed)
-        self.agents = self.possible_agents[:]
-        if seed is not None:  # one Discrete(5) object serves every agent
-            self.action_spaces[self.possible_agents[0]].seed(seed)
-        return self._per_agent(obs), self._infos(final=False)
+        obs, infos = self.reset_arrays(seed)
+        return per_agent(self.possible_agents, obs), info_dicts(self.possible_agents, infos, None)
 
     def step(self, actions: dict[str, Any]):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset() first")
-        obs, rewards = self.core.step(joint_actions(actions, self.possible_agents, self._index)[0])
-        done = self.core.terminated or self.core.truncated
         agents = self.agents
-        obs_d = self._per_agent(obs)
-        rew_d = dict(zip(agents, rewards.tolist()))
-        term_d = dict.fromkeys(agents, self.core.terminated)
-        trunc_d = dict.fromkeys(agents, self.core.truncated)
-        info_d = self._infos(final=done)
-        if done:
-            self.agents = []
-        return obs_d, rew_d, term_d, trunc_d, info_d
-
-    def _per_agent(self, obs: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
-        return per_agent(self.possible_agents, obs)
-
-    def _infos(self, final: bool) -> dict[str, dict[str, Any]]:
-        return info_dicts(
-            self.possible_agents, self.core.agent_info(), self.core.metrics() if final else None
+        joint = joint_actions(actions, self.possible_agents, self._index)[0]
+        obs, rewards, term, trunc, infos = self._advance(joint)
+        final = self.core.metrics() if term or trunc else None
+        return (
+            per_agent(self.possible_agents, obs),
+            dict(zip(agents, rewards.tolist())),
+            dict.fromkeys(agents, term),
+            dict.fromkeys(agents, trunc),
+            info_dicts(self.possible_agents, infos, final),
         )
+
+    # The same episode as stacked (M, ...) arrays in agent order, for vectorised wrappers (TorchRL's, in
+    # helsa_torchrl.envs) that would otherwise take the per-agent dicts apart again.
+    def reset_arrays(self, seed: int | None = None) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """`reset` as stacked arrays: (observations, infos)."""
+        obs = self.core.reset(seed)
+        self.agents = self.possible_agents[:]
+        if seed is not None:  # one Discrete(5) object serves every agent
+            self.action_spaces[self.possible_agents[0]].seed(seed)
+        return obs, self.core.agent_info()
+
+    def step_arrays(
+        self, actions: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], np.ndarray, bool, bool, dict[str, np.ndarray]]:
+        """`step` with an (M,) action array, as stacked arrays: (observations, rewards (M,), terminated,
+        truncated, infos); the final metrics are `metrics()`."""
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode; call reset() first")
+        return self._advance(self.core.check_actions(actions))
+
+    def _advance(self, joint: np.ndarray):
+        obs, rewards = self.core.step(joint)
+        term, trunc = self.core.terminated, self.core.truncated
+        if term or trunc:
+            self.agents = []
+        return obs, rewards, term, trunc, self.core.agent_info()
 
 
 def joint_actions(
