@@ -14,6 +14,7 @@ lower:                      # COMA actor-critic over primitive moves
   gamma: 0.99               # not in the paper for the lower level
   td_lambda: 0.8            # not in the paper
   entropy_coef: 0.01        # not in the paper
+  actor_loss: sampled       # COMA's -A log pi(a) (paper); expected: every action's A, weighted by pi
   critic_loss: l2
   target_update: hard       # hard: copy every target_update_interval critic updates; soft: Polyak tau
   tau: 0.005

@@ -40,6 +40,7 @@ LOGGERS = ("csv", "tensorboard", "wandb")
 OPTIMIZERS = ("rmsprop", "adam")
 TARGET_UPDATES = ("soft", "hard")
 CRITIC_LOSSES = ("l2", "smooth_l1", "l1")
+ACTOR_LOSSES = ("sampled", "expected")
 COMM_MERGES = ("concat", "sum")
 META_CONTROLLERS = ("learned", "shortest_route")
 OPTIONS_ONLY_FIELDS = ("region_view", "extrinsic_reward", "invalid_subgoal", "region_progress_reward")
@@ -95,6 +96,7 @@ class LowerLevelSchema:
     gamma: float = 0.99
     td_lambda: float = 0.8
     entropy_coef: float = 0.01
+    actor_loss: str = "sampled"  # COMA's -A log pi(a); "expected": all-action estimator (not in the paper)
     critic_loss: str = "l2"
     target_update: str = "hard"
     tau: float = 0.005
@@ -363,6 +365,7 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
     within("algorithm.lower.td_lambda", low.td_lambda, 0, 1, lo_open=False, hi_open=False)
     if not (_is_number(low.entropy_coef) and low.entropy_coef >= 0):
         bad("algorithm.lower.entropy_coef", low.entropy_coef, "must be >= 0")
+    one_of("algorithm.lower.actor_loss", low.actor_loss, ACTOR_LOSSES)
     one_of("algorithm.lower.critic_loss", low.critic_loss, CRITIC_LOSSES)
     one_of("algorithm.lower.target_update", low.target_update, TARGET_UPDATES)
     within("algorithm.lower.tau", low.tau, 0, 1, lo_open=True, hi_open=False)

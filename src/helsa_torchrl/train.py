@@ -37,15 +37,18 @@ the same counters and, in-process (``num_workers <= 1``), the same parameters as
 Units: a *frame* is one step of the collector's primitive env (all agents). ``total_frames`` counts
 those; the options env's primitive steps are counted separately (``upper_frames``).
 
-Learning speed (measured on 2 CPU cores, small maps): from scratch the COMA critic needs on the order
-of a thousand updates before its counterfactual advantages rank moves, and until then the actor
-follows the critic's noise. With the paper's RMSProp (lr 1e-3, which without bias correction takes
-~10x larger first steps) the actor collapses onto a deterministic policy within tens of updates, and
-a deterministic policy's advantage is exactly 0, so it never recovers. What helped, all config:
-``algorithm.lower.critic_warmup_frames`` (critic-only updates first), many cheap updates per frame
-(``minibatch_size`` < ``frames_per_batch``, ``num_epochs`` > 1: an update costs ~25 ms whatever its
-size), a smaller actor lr or Adam, a shorter horizon (``gamma``), and ``model.own_cell_skip``. See
-``tests/helsa/test_train.py::test_lower_level_training_raises_the_subgoal_success_rate``.
+Learning speed on 2 CPU cores (docs/helsa.md, section 6, has the measurements): with the paper's
+RMSProp (lr 1e-3, which without bias correction takes ~10x larger first steps) the actor collapses
+onto a deterministic policy, mostly "stay", within tens of updates, and a deterministic policy's
+counterfactual advantage is exactly 0, so it never recovers. At 40x40 / 8 a lower actor lr, the
+all-action estimator (``algorithm.lower.actor_loss=expected``), dense shaping (``env.progress_reward``),
+many cheap updates per frame (``minibatch_size`` < ``frames_per_batch``, ``num_epochs`` > 1),
+``critic_warmup_frames`` and ``model.own_cell_skip`` keep it learning (slowly) to follow the
+heuristic through the quickstart's four minutes; faster settings reach the point where agents block
+one another, the collisions surge and the policy collapses as well. No setting tried solves episodes
+in minutes. The learning test
+(``tests/helsa/test_train.py::test_lower_level_training_raises_the_subgoal_success_rate``) pins the
+part that does learn on a small map.
 """
 
 from __future__ import annotations
@@ -206,6 +209,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
         models.critic,
         loss_critic_type=low.critic_loss,
         entropy_coef=low.entropy_coef,
+        actor_loss=low.actor_loss,
         delay_critic=True,
     )
     coma.make_value_estimator(ValueEstimators.TDLambda, gamma=low.gamma, lmbda=low.td_lambda)

@@ -164,6 +164,23 @@ def test_coma_counterfactual_advantage_and_losses():
     assert not out["advantage_mean"].requires_grad
 
 
+def test_coma_expected_actor_loss_gradient_by_hand():
+    """actor_loss="expected": -sum_i sum_a' pi_i(a') A_i(a') / n. Its value is 0 (the baseline is the
+    pi-weighted mean of Q) but its gradient on agent i's logits is -pi_i * A_i / n, the expectation of
+    the sampled estimator. Agent 0: pi (.5, .25, .25), Q (1, 2, 3), b 1.75, A (-.75, .25, 1.25);
+    agent 1: pi (.25, .25, .5), Q (4, 0, 1), b 1.5, A (2.5, -1.5, -.5)."""
+    loss = coma_pair(actor_loss="expected")
+    out = loss(coma_pair_batch())
+    assert out["loss_actor"].item() == pytest.approx(0.0, abs=1e-6)
+    out["loss_actor"].backward()
+    grad = loss.actor_network_params["module", "logits"].grad
+    advantage = torch.tensor([[-0.75, 0.25, 1.25], [2.5, -1.5, -0.5]])
+    expected = -PROBS * advantage / 2
+    assert torch.allclose(grad, expected, atol=1e-6)
+    with pytest.raises(ValueError, match="actor_loss must be 'sampled' or 'expected'"):
+        coma_pair(actor_loss="mean")
+
+
 def test_coma_entropy_bonus():
     # H(pi_0) = H(pi_1) = 1/2 ln2 + 2 * 1/4 ln4 = 1.5 ln2; loss_entropy = -0.1 * 1.5 ln2
     out = coma_pair(entropy_coef=0.1)(coma_pair_batch())

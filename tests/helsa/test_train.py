@@ -281,7 +281,7 @@ LEARN = [
 def test_lower_level_training_raises_the_subgoal_success_rate(tmp_path):
     """Fixed seeds; fails if training does not lift the controller clearly above the untrained one.
 
-    Measured on the 2-core dev machine (deterministic in-process): untrained 0.158, trained 0.325
+    Measured on the 2-core dev machine (deterministic in-process): untrained 0.158, trained 0.317
     (greedy policies, 120 agent-episodes, first subgoal within 6 steps); about 90 s."""
     cfg = load_config([*LEARN, "total_frames=6144"])
     seeds, window = range(10_000, 10_040), 6

@@ -34,7 +34,11 @@ What the loss computes (per live agent ``i``, ``m`` = number of live (agent, ste
 * ``pi_i`` = (masked) softmax of the actor logits;
 * counterfactual baseline ``b_i = sum_a' pi_i(a') Q(s, (a_-i, a'))`` and advantage ``A_i = Q_i - b_i``
   (eq. 8), both computed without gradient (critic values and ``pi`` detached);
-* ``loss_actor = -sum_i A_i log pi_i(a_i) / m``;
+* ``loss_actor = -sum_i A_i log pi_i(a_i) / m`` (``actor_loss="sampled"``, COMA's and the paper's);
+  ``actor_loss="expected"`` (opt-in, not in the paper) uses every action's counterfactual advantage,
+  ``-sum_i sum_a' pi_i(a') A_i(a') / m`` with ``A_i(a') = Q(s, (a_-i, a')) - b_i`` detached: the same
+  expected gradient without the sampling noise of the taken action (the "all-action" or mean
+  actor-critic estimator, Allen et al. 2017);
 * critic target ``y_i``: TD(lambda) return (TorchRL value estimator, default
   :class:`~torchrl.objectives.value.TDLambdaEstimator`) bootstrapped from the TARGET critic at the next
   state and next joint action: ``Q'(s_{t+1}, a_{t+1})``; ``loss_critic = sum_i d(Q_i, y_i) / m`` with
@@ -118,6 +122,8 @@ class COMALoss(LossModule):
             Defaults to ``True``. With ``False`` the targets use the (detached) online critic.
         time_dim (int, optional): time dimension of the input tensordict; defaults to the dimension
             named ``"time"``, else the last one.
+        actor_loss (str): ``"sampled"`` (default: ``-A_i log pi_i(a_i)`` at the taken action) or
+            ``"expected"`` (``-sum_a' pi_i(a') A_i(a')`` over every action; see the module docstring).
         reduction (str): ``"mean"`` (default: sums divided by the number of live agent-steps) or
             ``"sum"``.
 
@@ -183,8 +189,12 @@ class COMALoss(LossModule):
         delay_critic: bool = True,
         time_dim: int | None = None,
         reduction: str = "mean",
+        actor_loss: str = "sampled",
     ) -> None:
         super().__init__()
+        if actor_loss not in ("sampled", "expected"):
+            raise ValueError(f"actor_loss must be 'sampled' or 'expected', got {actor_loss!r}")
+        self.actor_loss = actor_loss
         if loss_critic_type not in _LOSS_FUNCTIONS:
             raise ValueError(f"loss_critic_type must be one of {_LOSS_FUNCTIONS}, got {loss_critic_type!r}")
         if reduction not in ("mean", "sum"):
@@ -380,8 +390,12 @@ class COMALoss(LossModule):
         # counterfactual advantage, eq. 8 (no gradient)
         probs = log_probs.exp()
         advantage, _, baseline = counterfactual_advantage(q_all.detach(), probs.detach(), a_idx)
-        log_pi_taken = log_probs.gather(-1, a_idx.unsqueeze(-1))  # [..., n, 1]
-        loss_actor = self._reduce(-(advantage * log_pi_taken), mask, count)
+        if self.actor_loss == "expected":  # every action's advantage, weighted by pi (with gradient)
+            every = q_all.detach() - baseline
+            loss_actor = self._reduce(-(probs * every).sum(-1, keepdim=True), mask, count)
+        else:
+            log_pi_taken = log_probs.gather(-1, a_idx.unsqueeze(-1))  # [..., n, 1]
+            loss_actor = self._reduce(-(advantage * log_pi_taken), mask, count)
         entropy = -(probs * log_probs).sum(-1, keepdim=True)  # [..., n, 1]
 
         out = TensorDict({"loss_actor": loss_actor, "loss_critic": loss_critic}, [])
