@@ -41,11 +41,11 @@ COMA critic read to find neighbours; `PositionTransform` builds it from the ``ro
 reset and at every step (``position=False`` in the factories leaves it out).
 
 Speed: the stock `PettingZooWrapper` works agent by agent in Python (spec indexing, encoding, one
-``torch.tensor`` per agent and info value), about 10 ms per step at 8 agents on a 2-core CPU against
-~0.1 ms for the env's own step. The factories therefore build `StackedPettingZooWrapper`, a subclass
+``torch.tensor`` per agent and info value), about 6-10 ms per step at 8 agents on a 2-core CPU against
+~0.2 ms for the env's own step. The factories therefore build `StackedPettingZooWrapper`, a subclass
 that fills the same tensordict from the env's stacked arrays (``reset_arrays`` / ``step_arrays``),
-one copy per key: about 4x faster per TorchRL step at 8 agents, identical output (tested leaf by leaf
-against the stock wrapper).
+one copy per key: 4-5x faster per TorchRL step at 8 agents (6.4 -> 1.3 ms at the primitive level,
+docs/benchmarks.md), identical output (tested leaf by leaf against the stock wrapper).
 """
 
 from __future__ import annotations
@@ -165,8 +165,9 @@ class TorchRLInfoAdapter(BaseParallelWrapper):
     ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         obs, infos = self.env.reset_arrays(seed)
         self._agents = list(self.env.possible_agents)
+        infos = self._flatten_arrays(infos, None)
         self.info_kinds = {key: _kind(value) for key, value in infos.items()}
-        return obs, self._flatten_arrays(infos, None)
+        return obs, infos
 
     def step_arrays(
         self, actions: np.ndarray
@@ -198,7 +199,7 @@ class StackedPettingZooWrapper(PettingZooWrapper):
 
     The stock wrapper encodes every agent's observation through its spec, deep-copies the observation
     dicts and builds one ``torch.tensor`` per agent and info value: ~10 ms per step at 8 agents on a
-    2-core CPU, five times our env's own step. When the env offers ``reset_arrays`` / ``step_arrays``
+    2-core CPU, far more than our env's own step. When the env offers ``reset_arrays`` / ``step_arrays``
     (`TorchRLInfoAdapter` over our envs), every agent sits in one group in the env's order and no agent
     leaves early (``use_mask=False``), this class fills the same output tensordict from the stacked
     arrays with one copy per key; the specs, keys, dtypes and values are the stock wrapper's (tested
