@@ -32,8 +32,8 @@ from ..controllers import GreedyController, shortest_route
 from ..instances import Instance
 from ..observations import RegionObserver
 from .core import MAPFCore
-from .facade import RENDER_MODES, CoreFacade, check_render_mode, info_dicts, per_agent
-from .primitive import joint_actions, make_core
+from .facade import RENDER_MODES, CoreFacade, ParallelFacade, check_render_mode
+from .primitive import make_core
 
 LowLevelFn = Callable[[dict[str, np.ndarray]], np.ndarray]
 INVALID_SUBGOAL = ("raise", "shortest_route")
@@ -158,7 +158,7 @@ class OptionsCore:
         return info
 
 
-class OptionsParallelEnv(CoreFacade, ParallelEnv):
+class OptionsParallelEnv(ParallelFacade, ParallelEnv):
     """Region subgoals as PettingZoo actions, with a low-level controller underneath (see module doc)."""
 
     metadata = {"name": "mapf_regions_env_options_v0", "render_modes": RENDER_MODES, "render_fps": 4}
@@ -190,59 +190,23 @@ class OptionsParallelEnv(CoreFacade, ParallelEnv):
         act = spaces.Discrete(5)
         self.action_spaces = dict.fromkeys(self.possible_agents, act)
 
-    def observation_space(self, agent: str) -> spaces.Space:
-        return self.observation_spaces[agent]
+    def _start(self, seed: int | None) -> dict[str, np.ndarray]:
+        return self.options.reset(seed)
 
-    def action_space(self, agent: str) -> spaces.Space:
-        return self.action_spaces[agent]
+    def _run(self, joint: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """Subgoals for the deciding agents (other entries are ignored), then primitive steps until an
+        option ends; the rewards are the F of the options that ended."""
+        obs, rewards, _ = self.options.step(joint)
+        return obs, rewards
 
-    def reset(self, seed: int | None = None, options: dict | None = None):
-        obs, infos = self.reset_arrays(seed)
-        return per_agent(self.possible_agents, obs), info_dicts(self.possible_agents, infos, None)
+    def _agent_info(self) -> dict[str, np.ndarray]:
+        return self.options.agent_info()
 
-    def step(self, actions: dict[str, Any]):
-        if not self.agents:
-            raise RuntimeError("step() called on a finished episode; call reset() first")
-        joint, given = joint_actions(actions, self.possible_agents, self._index)
+    def _check_given(self, given: np.ndarray) -> None:
         missing = np.flatnonzero(self.core.needs_subgoal & ~given)
         if missing.size:
             names = [self.possible_agents[i] for i in missing[:5]]
             raise ValueError(f"agents {names} need a subgoal but got no action")
-        agents = self.agents
-        obs, rewards, term, trunc, infos = self._advance(joint)
-        final = self.core.metrics() if term or trunc else None
-        return (
-            per_agent(self.possible_agents, obs),
-            dict(zip(agents, rewards.tolist())),
-            dict.fromkeys(agents, term),
-            dict.fromkeys(agents, trunc),
-            info_dicts(self.possible_agents, infos, final),
-        )
-
-    # Stacked-array twins of reset/step, as in PrimitiveParallelEnv (for vectorised wrappers).
-    def reset_arrays(self, seed: int | None = None) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-        """`reset` as stacked arrays: (observations, infos)."""
-        obs = self.options.reset(seed)
-        self.agents = self.possible_agents[:]
-        if seed is not None:
-            self.action_spaces[self.possible_agents[0]].seed(seed)
-        return obs, self.options.agent_info()
-
-    def step_arrays(
-        self, actions: np.ndarray
-    ) -> tuple[dict[str, np.ndarray], np.ndarray, bool, bool, dict[str, np.ndarray]]:
-        """`step` with an (M,) subgoal array (entries of agents whose option runs are ignored), as
-        stacked arrays: (observations, rewards F (M,), terminated, truncated, infos)."""
-        if not self.agents:
-            raise RuntimeError("step() called on a finished episode; call reset() first")
-        return self._advance(self.core.check_actions(actions))
-
-    def _advance(self, joint: np.ndarray):
-        obs, rewards, _ = self.options.step(joint)
-        term, trunc = self.core.terminated, self.core.truncated
-        if term or trunc:
-            self.agents = []
-        return obs, rewards, term, trunc, self.options.agent_info()
 
 
 class OptionsJointEnv(CoreFacade, gymnasium.Env):
