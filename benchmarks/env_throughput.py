@@ -64,6 +64,7 @@ APIS = ("pettingzoo", "joint", "gymnasium-make")
 # The same scales, warm-up and memory reading as the POGEMA script (which imports nothing of ours).
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from pogema_throughput import SCALES, WARMUP_STEPS, _peak_rss_mb  # noqa: E402
+from policy_decision_time import cpu_model  # noqa: E402
 
 
 def measure_once(map_size: int, api: str, steps: int, seed: int) -> dict:
@@ -217,17 +218,6 @@ def pogema_versions(python: str) -> dict | None:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
-
-
 def src_fingerprint() -> str | None:
     """sha256 over the package's sources as imported by the workers (to catch edits mid-run)."""
     import mapf_regions_env
@@ -277,7 +267,7 @@ def machine_facts(pogema_python: str | None) -> dict:
 
     facts = {
         "platform": platform.platform(),
-        "cpu": _cpu_model(),
+        "cpu": cpu_model(),
         "nproc": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
         "cpu_count": os.cpu_count(),
         "python": platform.python_version(),

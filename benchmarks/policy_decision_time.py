@@ -40,10 +40,8 @@ issue's target: decision time (lower + upper) < 50 ms per step at 400x400 / 800 
 
 Ablations (``--variants``), Table III's lower levels: ``helsa`` = COMA+Comm+Attention, ``coma_comm`` =
 COMA+Comm (the neighbours' mean message, no attention), ``coma`` = COMA (no communication, the head on
-the encoder's features). When ``lower_actor_module`` has the ``comm`` switch (``"attention"`` /
-``"mean"`` / ``"none"``) the variants are the project's own modules (``"variants_source": "modules"``
-in the JSON); with an older ``lower_actor_module`` without it they are built here from the module
-pieces, ``coma_comm`` then being a local stand-in of the same shape (``"benchmark"``).
+the encoder's features), all built by the project's ``lower_actor_module`` through its ``comm``
+switch (``"attention"`` / ``"mean"`` / ``"none"``; ``"variants_source": "modules"`` in the JSON).
 ``--size-sweep`` replays the largest scale's recorded observations through lower actors of other
 sizes (channels x blocks x hidden x K) to show what fits the budget.
 
@@ -67,7 +65,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import inspect
 import json
 import os
 import platform
@@ -127,56 +124,15 @@ def model_sizes(overrides: list[str]) -> tuple[dict, dict]:
     return OmegaConf.to_container(cfg.env, resolve=True), OmegaConf.to_container(cfg.model, resolve=True)
 
 
-def _torch_classes():
-    """Benchmark-only modules, defined after torch is imported (the worker imports it lazily)."""
-    import torch
-    from torch import nn
-
-    from helsa_torchrl.modules import gather_neighbors, neighbors_within
-
-    class MeanNeighborComm(nn.Module):
-        """PROXY for COMA+Comm (no module for it in the code base): [h_i, mean_j relu(W_v h_j)] over the
-        K nearest neighbours within `radius`; no LSTM, no hard or soft attention."""
-
-        def __init__(self, dim: int, radius: float, max_neighbors: int):
-            super().__init__()
-            self.radius = radius
-            self.max_neighbors = max_neighbors
-            self.value = nn.Linear(dim, dim)
-
-        def forward(self, h, position, agent_mask=None):
-            neighbors = neighbors_within(position, self.radius, self.max_neighbors, agent_mask)
-            values = gather_neighbors(torch.relu(self.value(h)), neighbors)  # (..., n, K, D)
-            filled = (neighbors >= 0).unsqueeze(-1).to(h.dtype)
-            message = (values * filled).sum(-2) / filled.sum(-2).clamp(min=1.0)
-            return torch.cat([h, message], dim=-1), neighbors
-
-    return MeanNeighborComm
-
-
 COMM_OF = {"helsa": "attention", "coma_comm": "mean", "coma": "none"}
-
-
-def has_comm_switch() -> bool:
-    """Whether `lower_actor_module` takes Table III's `comm` switch."""
-    from helsa_torchrl.modules import lower_actor_module
-
-    return "comm" in inspect.signature(lower_actor_module).parameters
 
 
 def build_lower_actor(variant: str, env: dict, model: dict, *, sizes: tuple | None = None):
     """The lower-level ProbabilisticActor of `variant` (see the module docstring)."""
-    from tensordict.nn import TensorDictModule, TensorDictSequential
+    from helsa_torchrl.modules import lower_actor
 
-    from helsa_torchrl.modules import (
-        GROUP,
-        MaskedLogitsHead,
-        NeighborComm,
-        TwoStageAttention,
-        lower_actor,
-        primitive_encoder_module,
-    )
-
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}")
     fov = env["fov"]
     channels, blocks, hidden, k = sizes or (
         model["encoder_channels"],
@@ -184,59 +140,17 @@ def build_lower_actor(variant: str, env: dict, model: dict, *, sizes: tuple | No
         model["encoder_hidden"],
         model["max_neighbors"],
     )
-    radius = fov // 2 if model["comm_radius"] is None else model["comm_radius"]
-    pos_key, mask_key = (GROUP, "position"), (GROUP, "mask")
-    if variant not in VARIANTS:
-        raise ValueError(f"unknown variant {variant!r}")
-    if has_comm_switch():  # the project's own ablation switch
-        return lower_actor(
-            fov=fov,
-            channels=channels,
-            blocks=blocks,
-            hidden=hidden,
-            max_neighbors=k,
-            radius=radius,
-            tau=model["gumbel_tau"],
-            comm=COMM_OF[variant],
-            merge=model["comm_merge"],
-        )
-    if variant == "helsa" and model["comm_merge"] == "concat":  # an older factory without the switch
-        return lower_actor(
-            fov=fov,
-            channels=channels,
-            blocks=blocks,
-            hidden=hidden,
-            max_neighbors=k,
-            radius=radius,
-            tau=model["gumbel_tau"],
-        )
-    encoder = primitive_encoder_module(fov, channels, blocks, hidden, GROUP)
-    if variant == "helsa":  # comm_merge = "sum": the factory cannot pass it, build the same chain
-        comm = TwoStageAttention(hidden, k, model["gumbel_tau"], merge=model["comm_merge"])
-        comm_module, out_dim = NeighborComm(comm, radius), comm.out_dim
-    elif variant == "coma_comm":
-        comm_module, out_dim = _torch_classes()(hidden, radius, k), 2 * hidden
-    else:  # coma
-        comm_module, out_dim = None, hidden
-    parts = [encoder]
-    features = (GROUP, "embedding")
-    if comm_module is not None:
-        parts.append(
-            TensorDictModule(
-                comm_module,
-                in_keys=[(GROUP, "embedding"), pos_key, mask_key],
-                out_keys=[(GROUP, "comm_embedding"), (GROUP, "neighbors")],
-            )
-        )
-        features = (GROUP, "comm_embedding")
-    parts.append(
-        TensorDictModule(
-            MaskedLogitsHead(out_dim, 5, hidden),
-            in_keys=[features, (GROUP, "action_mask")],
-            out_keys=[(GROUP, "logits")],
-        )
+    return lower_actor(
+        fov=fov,
+        channels=channels,
+        blocks=blocks,
+        hidden=hidden,
+        max_neighbors=k,
+        radius=fov // 2 if model["comm_radius"] is None else model["comm_radius"],
+        tau=model["gumbel_tau"],
+        comm=COMM_OF[variant],
+        merge=model["comm_merge"],
     )
-    return lower_actor(TensorDictSequential(*parts))
 
 
 def build_upper_actor(env: dict, model: dict, num_agents: int):
@@ -246,22 +160,13 @@ def build_upper_actor(env: dict, model: dict, num_agents: int):
 
     from helsa_torchrl.modules import GROUP, upper_qnet_module, upper_qvalue_actor
 
-    kwargs = {}
-    if "stream_hidden" in inspect.signature(upper_qnet_module).parameters:
-        kwargs["stream_hidden"] = model["dueling_hidden"]
-    elif model["upper_encoder_hidden"] != model["dueling_hidden"]:
-        print(
-            "note: this DuelingQNet uses one `hidden` for the encoder and the streams; "
-            f"using upper_encoder_hidden={model['upper_encoder_hidden']}",
-            file=sys.stderr,
-        )
     qnet = upper_qnet_module(
         view=env["region_view"],
         n_actions=5,
         hidden=model["upper_encoder_hidden"],
         channels=model["upper_encoder_channels"],
         blocks=model["upper_encoder_blocks"],
-        **kwargs,
+        stream_hidden=model["dueling_hidden"],
     )
     spec = Composite(
         {
@@ -694,7 +599,7 @@ def worker(args) -> dict:
         "retain_freed_memory_applied": retained,
         "threads": args.threads,
         "torch_threads": torch.get_num_threads(),
-        "variants_source": "modules" if has_comm_switch() else "benchmark",
+        "variants_source": "modules",
         "rows": rows,
         "env_config": env_cfg,
         "model_config": model,

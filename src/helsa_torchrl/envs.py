@@ -41,11 +41,12 @@ COMA critic read to find neighbours; `PositionTransform` builds it from the ``ro
 reset and at every step (``position=False`` in the factories leaves it out).
 
 Speed: the stock `PettingZooWrapper` works agent by agent in Python (spec indexing, encoding, one
-``torch.tensor`` per agent and info value), about 6-10 ms per step at 8 agents on a 2-core CPU against
+``torch.tensor`` per agent and info value), about 5-8 ms per step at 8 agents on a 2-core CPU against
 ~0.2 ms for the env's own step. The factories therefore build `StackedPettingZooWrapper`, a subclass
 that fills the same tensordict from the env's stacked arrays (``reset_arrays`` / ``step_arrays``),
-one copy per key: 4-5x faster per TorchRL step at 8 agents (6.4 -> 1.3 ms at the primitive level,
-docs/benchmarks.md), identical output (tested leaf by leaf against the stock wrapper).
+one copy per key: 3.5-4.5x faster per TorchRL step at 8 agents (5.4 -> 1.2 ms at the primitive
+level, `benchmarks/torchrl_wrapper_step.py`), identical output (tested leaf by leaf against the
+stock wrapper).
 """
 
 from __future__ import annotations
