@@ -127,15 +127,16 @@ def test_reset_seed_draws_the_instance_and_a_fixed_instance_is_kept():
     assert env.instance is fixed and env.config.max_episode_steps == 128
 
 
-def test_final_step_carries_metrics_and_clears_agents():
+def test_infos_keep_their_keys_metrics_come_from_the_env_and_the_final_step_clears_agents():
     env = mapf_regions_env.parallel_env(map_size=20, num_agents=3, max_episode_steps=5)
-    env.reset(seed=0)
-    for t in range(5):
+    _, infos = env.reset(seed=0)
+    keys = set(infos["agent_0"])
+    for _ in range(5):
         obs, rew, term, trunc, infos = env.step({a: 0 for a in env.agents})
-        assert ("metrics" in infos["agent_0"]) == (t == 4)
+        assert all(set(info) == keys for info in infos.values())  # no key appears at the episode end
     assert all(trunc.values()) and not any(term.values())
     assert env.agents == []
-    m = infos["agent_1"]["metrics"]
+    m = env.metrics()
     assert set(m) >= {
         "success",
         "average_steps",
@@ -145,7 +146,7 @@ def test_final_step_carries_metrics_and_clears_agents():
         "average_steps_lb",
         "makespan_lb",
     }
-    assert m == env.metrics() and m["success"] == 0.0 and m["steps"] == 5.0
+    assert m["success"] == 0.0 and m["steps"] == 5.0
     with pytest.raises(RuntimeError, match="reset"):
         env.step({})
 
@@ -158,8 +159,8 @@ def test_terminates_when_all_agents_are_on_their_goals():
     env.reset()
     _, _, term, trunc, infos = env.step({"agent_0": 4})
     assert all(term.values()) and not any(trunc.values())
-    assert infos["agent_0"]["metrics"]["success"] == 1.0
-    assert infos["agent_0"]["metrics"]["makespan"] == 1.0
+    assert env.metrics()["success"] == 1.0
+    assert env.metrics()["makespan"] == 1.0
 
 
 def test_joint_view_matches_the_parallel_env():
@@ -200,7 +201,7 @@ def test_array_twins_of_reset_and_step_give_the_same_episode(level):
         np.testing.assert_array_equal(ar, [dr[a] for a in names])
         assert (term, trunc) == (dterm[names[0]], dtrunc[names[0]])
         if term or trunc:
-            assert arrays.agents == [] and di[names[0]]["metrics"] == arrays.metrics()
+            assert arrays.agents == [] and dicts.metrics() == arrays.metrics()
             break
     assert term or trunc
     with pytest.raises(RuntimeError, match="call reset"):

@@ -87,7 +87,7 @@ def test_option_bookkeeping_is_exact(seed, size):
     durations, rewards, trace, infos = _run(env, ShortestRoutePolicy(seed), seed=seed)
     length = env.core.sim.t
     assert all(d == length for d in durations.values())  # durations sum to the episode length
-    assert infos["agent_0"]["metrics"]["steps"] == length
+    assert env.metrics()["steps"] == length and "metrics" not in infos["agent_0"]
     assert [rewards[a] for a in env.possible_agents] == arrivals.tolist()  # F once per arrival
     assert arrivals.sum() >= 1
 
@@ -135,7 +135,7 @@ def test_region_progress_reward_by_hand():
 
 def test_invalid_subgoals_raise_or_fall_back():
     inst = make_instance("......", [(0, 0), (0, 5)], [(0, 4), (0, 5)])
-    env = OptionsParallelEnv(instance=inst, region_size=3)
+    env = OptionsParallelEnv(instance=inst, region_size=3, invalid_subgoal="raise")
     env.reset()
     with pytest.raises(ValueError, match="subgoal direction 3 for agent 0 in region 0 is not allowed"):
         env.step({"agent_0": 3, "agent_1": 0})
@@ -143,10 +143,14 @@ def test_invalid_subgoals_raise_or_fall_back():
         env.step({"agent_1": 0})
     with pytest.raises(ValueError, match="outside the action space"):
         env.step({"agent_0": 7, "agent_1": 0})
-    env = OptionsParallelEnv(instance=inst, region_size=3, invalid_subgoal="shortest_route")
-    env.reset()
+    env = OptionsParallelEnv(instance=inst, region_size=3)  # the default: the shortest-route fallback
+    assert env.options.config.invalid_subgoal == "shortest_route"
+    _, infos = env.reset()
+    assert not infos["agent_0"]["invalid_subgoal"]  # the flag is there from the reset on
     _, _, _, _, infos = env.step({"agent_0": 3, "agent_1": 0})
     assert infos["agent_0"]["invalid_subgoal"] and not infos["agent_1"]["invalid_subgoal"]
+    # the fallback (right, the only edge of region 0) ran: the option ended on entering region 1
+    assert infos["agent_0"]["region"] == 1 and infos["agent_0"]["needs_subgoal"]
     for kwargs, match in [
         (dict(region_view=4), "region_view"),
         (dict(invalid_subgoal="ignore"), "invalid_subgoal"),
@@ -205,7 +209,7 @@ def test_options_determinism_and_builtin_policies_finish_small_cases():
             obs, _, term, trunc, info = env.step(policy(obs))
             trace.append(env.positions().copy())
             done = term or trunc
-        return np.array(trace), info["metrics"]
+        return np.array(trace), env.metrics()
 
     for cls in (ShortestRoutePolicy, CongestionAwarePolicy):
         a, ma = episode(1, cls)

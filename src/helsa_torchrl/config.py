@@ -335,7 +335,7 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
     errors += env_errors
     if env.region_view < 1 or env.region_view % 2 == 0:
         bad("env.region_view", env.region_view, "must be a positive odd int")
-    from mapf_regions_env.envs.options import INVALID_SUBGOAL
+    from mapf_regions_env.config import INVALID_SUBGOAL
 
     one_of("env.invalid_subgoal", env.invalid_subgoal, INVALID_SUBGOAL)
     for key in ("extrinsic_reward", "region_progress_reward"):

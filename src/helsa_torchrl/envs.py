@@ -34,7 +34,7 @@ set: that is the N of the SMDP target ``F + gamma ** N * max Q``.
 
 ``metrics_<name>`` are the paper's metrics of the episode so far (``env.metrics()``: ``success``,
 ``average_steps``, ``makespan``, ``collisions_agents``, ...), the same for every agent; on a done step
-they are the episode's final ``info["metrics"]``. Pass ``metrics=False`` to leave them out.
+they are the episode's final metrics. Pass ``metrics=False`` to leave them out.
 
 ``("agents", "position")`` holds each agent's (row, col) cell, which the communication modules and the
 COMA critic read to find neighbours; `PositionTransform` builds it from the ``row`` / ``col`` infos at
@@ -96,12 +96,10 @@ class TorchRLInfoAdapter(BaseParallelWrapper):
     """A PettingZoo ParallelEnv wrapper that makes our infos and terminal step readable by TorchRL.
 
     TorchRL 0.14.1's `PettingZooWrapper` builds its info spec from the infos returned by ``reset``
-    (one float32 ``Unbounded`` leaf per key) and writes every step's info value with ``torch.tensor``.
-    Our last step adds a nested ``metrics`` dict to every info, which fails there with
-    ``RuntimeError: Could not infer dtype of dict`` (and a key missing at reset would be a KeyError).
-    This adapter removes ``metrics`` and, with ``metrics=True``, puts its entries into every info as
-    flat floats ``metrics_<name>`` on *every* step (the running `env.metrics()`, cheap), so the info
-    keys never change; the last episode's final metrics are also kept in `last_metrics`.
+    (one float32 ``Unbounded`` leaf per key) and writes every step's info value with ``torch.tensor``,
+    so the keys must never change and the values must be flat numbers (our envs' infos are). With
+    ``metrics=True`` this adapter adds the running `env.metrics()` to every info as flat floats
+    ``metrics_<name>`` on *every* step; the last episode's final metrics are kept in `last_metrics`.
 
     It also reports `agents` as the agents of the last returned observation. PettingZoo empties
     ``env.agents`` on the final step, and TorchRL reads ``agents`` as "who is alive": it would then
@@ -140,10 +138,8 @@ class TorchRLInfoAdapter(BaseParallelWrapper):
         obs, rewards, terminations, truncations, infos = self.env.step(actions)
         self._agents = list(obs)
         final = None
-        for info in infos.values():
-            final = info.pop("metrics", final)
-        if final is not None:
-            self.last_metrics = dict(final)
+        if any(terminations.values()) or any(truncations.values()):
+            final = self.last_metrics = self.env.metrics()
         return obs, rewards, terminations, truncations, self._flatten(infos, final)
 
     def _flatten(
@@ -174,9 +170,9 @@ class TorchRLInfoAdapter(BaseParallelWrapper):
         self, actions: np.ndarray
     ) -> tuple[dict[str, np.ndarray], np.ndarray, bool, bool, dict[str, np.ndarray]]:
         obs, rewards, term, trunc, infos = self.env.step_arrays(actions)
-        final = self.env.metrics() if term or trunc else None
-        if final is not None:
-            self.last_metrics = dict(final)
+        final = None
+        if term or trunc:
+            final = self.last_metrics = self.env.metrics()
         return obs, rewards, term, trunc, self._flatten_arrays(infos, final)
 
     def _flatten_arrays(

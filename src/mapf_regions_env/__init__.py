@@ -12,7 +12,7 @@ from typing import Any
 
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from .config import EnvConfig
+from .config import EnvConfig, OptionsConfig
 from .envs import MAPFCore, OptionsJointEnv, OptionsParallelEnv, PrimitiveJointEnv, PrimitiveParallelEnv
 from .instances import TABLE_I, Instance, generate_instance
 from .movingai import load_movingai, save_movingai
@@ -24,8 +24,7 @@ LEVELS = {"primitive": PrimitiveParallelEnv, "options": OptionsParallelEnv}
 def parallel_env(level: str = "primitive", **kwargs: Any) -> PrimitiveParallelEnv | OptionsParallelEnv:
     """The PettingZoo ParallelEnv of `level` ("primitive": one move per agent per step; "options": one
     region subgoal per decision). Keyword options as in `EnvConfig`, plus `instance`, `render_mode`,
-    and `meta_controller` (primitive) or `low_level`, `region_view`, `extrinsic_reward`,
-    `region_progress_reward`, `invalid_subgoal` (options)."""
+    and `meta_controller` (primitive) or `low_level` and the `OptionsConfig` fields (options)."""
     if level not in LEVELS:
         raise ValueError(f"level must be one of {tuple(LEVELS)}, got {level!r}")
     return LEVELS[level](**kwargs)
@@ -73,6 +72,7 @@ __all__ = [
     "EnvConfig",
     "Instance",
     "MAPFCore",
+    "OptionsConfig",
     "OptionsJointEnv",
     "OptionsParallelEnv",
     "PrimitiveJointEnv",

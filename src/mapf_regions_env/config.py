@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from .instances import TABLE_I, Instance, as_shape
 
 REWARD_MODES = ("team", "individual")
+INVALID_SUBGOAL = ("shortest_route", "raise")
 
 
 @dataclass
@@ -62,9 +63,7 @@ class EnvConfig:
         if self.reward_mode not in REWARD_MODES:
             raise ValueError(f"reward_mode must be one of {REWARD_MODES}, got {self.reward_mode!r}")
         for name in ("step_penalty", "subgoal_reward", "collision_penalty", "progress_reward"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
-                raise ValueError(f"{name} must be a finite number, got {value!r}")
+            _check_finite(name, getattr(self, name))
         _check_int("heuristic_margin", self.heuristic_margin, minimum=0)
         if not self.heuristic_cache_mb > 0:
             raise ValueError(f"heuristic_cache_mb must be positive, got {self.heuristic_cache_mb!r}")
@@ -100,6 +99,44 @@ class EnvConfig:
         fields = dict(self.__dict__)
         fields.update(map_size=shape, num_agents=agents, region_size=region, max_episode_steps=steps)
         return EnvConfig(**fields)
+
+
+@dataclass
+class OptionsConfig:
+    """The options level's own options, on top of `EnvConfig` (see docs/options.md).
+
+    region_view: side (odd) of the v x v window of regions each agent observes.
+    extrinsic_reward: F per arrival on the goal vertex.
+    region_progress_reward: opt-in shaping of F, not in the paper (0 = off): +c for an option that
+        ends in a region closer to the goal region, -c for one that ends farther or as far.
+    invalid_subgoal: what a subgoal direction the region graph does not allow does (the action space
+        is Discrete(5) for every agent, `action_mask` tells the valid ones): "shortest_route" takes
+        the env's shortest-route direction instead and flags it in `info["invalid_subgoal"]`;
+        "raise" raises a ValueError (strict).
+    """
+
+    region_view: int = 5
+    extrinsic_reward: float = 1.0
+    region_progress_reward: float = 0.0
+    invalid_subgoal: str = "shortest_route"
+
+    def check(self) -> OptionsConfig:
+        """Raise a ValueError naming the first bad field; returns self."""
+        view = self.region_view
+        if isinstance(view, bool) or not isinstance(view, numbers.Integral) or view < 1 or view % 2 == 0:
+            raise ValueError(f"region_view must be a positive odd int, got {self.region_view!r}")
+        for name in ("extrinsic_reward", "region_progress_reward"):
+            _check_finite(name, getattr(self, name))
+        if self.invalid_subgoal not in INVALID_SUBGOAL:
+            raise ValueError(
+                f"invalid_subgoal must be one of {INVALID_SUBGOAL}, got {self.invalid_subgoal!r}"
+            )
+        return self
+
+
+def _check_finite(name: str, value: object) -> None:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
 
 
 def _check_int(name: str, value: object, minimum: int) -> int:

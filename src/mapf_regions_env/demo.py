@@ -28,10 +28,10 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     first = env.render()
     done = False
     while not done:
-        obs, _, terminated, truncated, info = env.step(controller(obs))
+        obs, _, terminated, truncated, _ = env.step(controller(obs))
         done = terminated or truncated
     last = env.render()
-    metrics = info["metrics"]
+    metrics = env.metrics()
     gap = np.full((first.shape[0], 8, 3), 255, dtype=np.uint8)
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "episode.png"

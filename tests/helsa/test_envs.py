@@ -155,15 +155,17 @@ def replay_pettingzoo(level: str, seed: int, actions: torch.Tensor) -> list[dict
     obs, infos = env.reset(seed=seed)
     records = []
     for joint in actions.tolist():
-        state = env.state()
+        state, metrics = env.state(), env.metrics()
         nxt, rewards, terms, truncs, next_infos = env.step(dict(zip(env.possible_agents, joint)))
         records.append(
             {
                 "obs": obs,
                 "info": infos,
+                "metrics": metrics,
                 "state": state,
                 "next_obs": nxt,
                 "next_info": next_infos,
+                "next_metrics": env.metrics(),
                 "next_state": env.state(),
                 "reward": rewards,
                 "terminated": terms,
@@ -183,9 +185,9 @@ def test_tensordict_equals_pettingzoo(level):
     assert td["next", "done"].any()  # the comparison crosses an episode boundary
     final = None
     for t, rec in enumerate(records):
-        for prefix, obs, info, state in (
-            ((), rec["obs"], rec["info"], rec["state"]),
-            (("next",), rec["next_obs"], rec["next_info"], rec["next_state"]),
+        for prefix, obs, info, metrics, state in (
+            ((), rec["obs"], rec["info"], rec["metrics"], rec["state"]),
+            (("next",), rec["next_obs"], rec["next_info"], rec["next_metrics"], rec["next_state"]),
         ):
             sub = td[t][(*prefix, GROUP)]
             for key in sub["observation"].keys():
@@ -195,20 +197,19 @@ def test_tensordict_equals_pettingzoo(level):
                 t,
                 prefix,
             )
-            for key, value in next(iter(info.values())).items():
-                if key == "metrics":
-                    for name, metric in value.items():
-                        got = sub["info", f"metrics_{name}"].numpy()
-                        np.testing.assert_allclose(got, np.full(got.shape, metric), rtol=1e-6, equal_nan=True)
-                else:
-                    assert np.array_equal(sub["info", key].numpy(), stack(info, key)), (t, prefix, key)
+            for key in next(iter(info.values())):
+                assert np.array_equal(sub["info", key].numpy(), stack(info, key)), (t, prefix, key)
+            for name, metric in metrics.items():  # the adapter's running metrics, on every step
+                got = sub["info", f"metrics_{name}"].numpy()
+                np.testing.assert_allclose(got, np.full(got.shape, metric), rtol=1e-6, equal_nan=True)
             assert np.array_equal(td[t][(*prefix, "state")].numpy(), state)
         nxt = td[t]["next", GROUP]
         np.testing.assert_allclose(nxt["reward"].squeeze(-1).numpy(), stack_scalar(rec["reward"]), rtol=1e-6)
         assert np.array_equal(nxt["terminated"].squeeze(-1).numpy(), stack_scalar(rec["terminated"]))
         assert np.array_equal(nxt["truncated"].squeeze(-1).numpy(), stack_scalar(rec["truncated"]))
-        assert td[t]["next", "done"].item() == ("metrics" in rec["next_info"]["agent_0"])
-        final = rec["next_info"]["agent_0"].get("metrics", final)
+        done = rec["terminated"]["agent_0"] or rec["truncated"]["agent_0"]
+        assert td[t]["next", "done"].item() == done
+        final = rec["next_metrics"] if done else final
     assert final is not None
     np.testing.assert_equal(env.last_metrics, final)  # the adapter keeps the last final metrics
 

@@ -16,6 +16,7 @@ from ..heuristics import HeuristicCache
 from ..instances import Instance, generate_instance
 from ..observations import FovObserver
 from ..regions import RegionRoutes, Regions
+from ..rewards import IntrinsicReward
 from ..simulator import Simulator, StepEvents
 
 MetaControllerFn = Callable[["MAPFCore", np.ndarray], np.ndarray]
@@ -41,6 +42,7 @@ class MAPFCore:
                 f"meta_controller must be a callable (core, agents) -> directions, got {meta_controller!r}"
             )
         self.config = config.resolve(instance)
+        self.reward = IntrinsicReward(self.config)
         self.fixed_instance = instance
         self.meta_controller = meta_controller or shortest_route
         self.auto_subgoals = auto_subgoals
@@ -102,9 +104,7 @@ class MAPFCore:
         self.heuristic_offset = np.zeros((m, 2), dtype=np.int64)
         self.last_events: StepEvents | None = None
         self.rewards = np.zeros(m, dtype=np.float64)
-        if cfg.subgoal_reward_once:
-            self._paid_region = np.zeros((m, self.regions.num_regions), dtype=bool)
-            self._paid_goal = np.zeros(m, dtype=bool)
+        self.reward.reset(m, self.regions.num_regions)
         everyone = np.arange(m)
         if self.auto_subgoals:
             self.set_subgoals(
@@ -177,9 +177,10 @@ class MAPFCore:
         cfg = self.config
         sim = self.sim
         old = sim.pos
+        channels = None
         if cfg.progress_reward:  # heuristic channels at each agent's own cell, before the move
             centre = self.heuristic_offset + self.observer.radius
-            own = self.cache.store[self.slots, sim.row + centre[:, 0], sim.col + centre[:, 1]]
+            channels = self.cache.store[self.slots, sim.row + centre[:, 0], sim.col + centre[:, 1]]
         ev = sim.step(actions)
         self.observer.move(old, sim.pos)
         region = self.regions.cell_region_flat[sim.pos]
@@ -188,39 +189,19 @@ class MAPFCore:
         any_arrived = np.count_nonzero(ev.arrived) > 0
 
         # Intrinsic reward (II-B.3): step penalty off the goal, bonus per accomplished subgoal.
-        bonus = None
-        if any_changed or any_arrived:
-            reached = changed & (region == self.sub_target)
-            if cfg.subgoal_reward_once:
-                ids = np.flatnonzero(reached)
-                reached[ids] = ~self._paid_region[ids, region[ids]]
-                self._paid_region[ids, region[ids]] = True
-                arrived = ev.arrived & ~self._paid_goal
-                self._paid_goal |= ev.arrived
-            else:
-                arrived = ev.arrived
-            bonus = cfg.subgoal_reward * (reached.astype(np.float64) + arrived)
-        if cfg.progress_reward:
-            moved = sim.pos != old
-            closer = own[np.arange(self.num_agents), np.maximum(actions - 1, 0)] > 0
-            progress = cfg.progress_reward * np.where(moved, np.where(closer, 1.0, -1.0), 0.0)
-            bonus = progress if bonus is None else bonus + progress
-        hit = ev.collisions_agents + ev.collisions_obstacles > 0
-        m = self.num_agents
-        if cfg.reward_mode == "team":
-            if hit:
-                value = cfg.collision_penalty
-            else:
-                value = cfg.step_penalty * (m - sim.num_on_goal) / m
-                if bonus is not None:
-                    value += bonus.sum() / m
-            rewards = np.full(m, value)
-        else:
-            rewards = cfg.step_penalty * ~sim.on_goal
-            if bonus is not None:
-                rewards += bonus
-            if hit:
-                rewards[ev.collided] = cfg.collision_penalty
+        events = any_changed or any_arrived
+        rewards = self.reward(
+            changed & (region == self.sub_target) if events else None,
+            region,
+            ev.arrived if events else None,
+            channels,
+            actions,
+            sim.pos != old if cfg.progress_reward else None,
+            ev.collisions_agents + ev.collisions_obstacles > 0,
+            ev.collided,
+            sim.on_goal,
+            sim.num_on_goal,
+        )
         self.rewards = rewards
         self.last_events = ev
 

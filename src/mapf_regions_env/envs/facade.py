@@ -27,13 +27,9 @@ def per_agent(names: list[str], arrays: dict[str, np.ndarray]) -> dict[str, dict
     return {name: dict(zip(keys, rows)) for name, rows in zip(names, zip(*arrays.values()))}
 
 
-def info_dicts(names: list[str], arrays: dict[str, np.ndarray], metrics: dict | None) -> dict[str, dict]:
-    """Per-agent infos of plain Python scalars, with the final `metrics` in each when given."""
-    infos = per_agent(names, {k: v.tolist() for k, v in arrays.items()})
-    if metrics is not None:
-        for info in infos.values():
-            info["metrics"] = metrics
-    return infos
+def info_dicts(names: list[str], arrays: dict[str, np.ndarray]) -> dict[str, dict]:
+    """Per-agent infos of plain Python scalars, the same keys at every step (metrics: `metrics()`)."""
+    return per_agent(names, {k: v.tolist() for k, v in arrays.items()})
 
 
 class CoreFacade:
@@ -103,7 +99,7 @@ class ParallelFacade(CoreFacade):
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         obs, infos = self.reset_arrays(seed)
-        return per_agent(self.possible_agents, obs), info_dicts(self.possible_agents, infos, None)
+        return per_agent(self.possible_agents, obs), info_dicts(self.possible_agents, infos)
 
     def step(self, actions: dict[str, Any]):
         self._check_running()
@@ -111,13 +107,12 @@ class ParallelFacade(CoreFacade):
         joint, given = joint_actions(actions, self.possible_agents, self._index)
         self._check_given(given)
         obs, rewards, term, trunc, infos = self._advance(joint)
-        final = self.core.metrics() if term or trunc else None
         return (
             per_agent(self.possible_agents, obs),
             dict(zip(agents, rewards.tolist())),
             dict.fromkeys(agents, term),
             dict.fromkeys(agents, trunc),
-            info_dicts(self.possible_agents, infos, final),
+            info_dicts(self.possible_agents, infos),
         )
 
     def reset_arrays(self, seed: int | None = None) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
@@ -132,7 +127,7 @@ class ParallelFacade(CoreFacade):
         self, actions: np.ndarray
     ) -> tuple[dict[str, np.ndarray], np.ndarray, bool, bool, dict[str, np.ndarray]]:
         """`step` with an (M,) action array, as stacked arrays: (observations, rewards (M,), terminated,
-        truncated, infos); the final metrics are `metrics()`."""
+        truncated, infos); the episode's metrics are `metrics()`."""
         self._check_running()
         return self._advance(self.core.check_actions(actions))
 

@@ -1,7 +1,7 @@
 """The gymnasium joint view: one Env whose observation stacks every agent's arrays (no dicts per agent).
 
-Reward: the team reward (the mean of the per-agent rewards, which in team mode are all equal); the
-per-agent rewards are in `info["rewards"]`.
+Reward: `rewards.team_reward`, the mean of the per-agent rewards (in team mode they are all equal),
+as at the options level; the per-agent rewards are in `info["rewards"]`.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ import numpy as np
 from gymnasium import spaces
 
 from ..instances import Instance
+from ..rewards import team_reward
 from .core import MetaControllerFn
 from .facade import RENDER_MODES, CoreFacade, check_render_mode
 from .primitive import make_core
@@ -55,19 +56,16 @@ class PrimitiveJointEnv(CoreFacade, gymnasium.Env):
         if seed is not None:
             self.action_space.seed(seed)
         obs = self.core.reset(seed)
-        return obs, self._info(final=False)
+        return obs, self._info(np.zeros(self.core.num_agents))
 
     def step(self, action):
         if self.core.instance is None:
             raise RuntimeError("call reset() before step()")
         obs, rewards = self.core.step(self.core.check_actions(action))
-        terminated, truncated = self.core.terminated, self.core.truncated
-        info = self._info(final=terminated or truncated)
-        info["rewards"] = rewards
-        return obs, float(rewards.mean()), terminated, truncated, info
+        return obs, team_reward(rewards), self.core.terminated, self.core.truncated, self._info(rewards)
 
-    def _info(self, final: bool) -> dict[str, Any]:
-        info: dict[str, Any] = dict(self.core.agent_info())
-        if final:
-            info["metrics"] = self.core.metrics()
+    def _info(self, rewards: np.ndarray) -> dict[str, np.ndarray]:
+        """The same keys at every step (metrics: `metrics()`); the per-agent rewards in `rewards`."""
+        info = self.core.agent_info()
+        info["rewards"] = rewards
         return info

@@ -5,7 +5,9 @@ Option life cycle, per agent:
 1. The agent needs a subgoal (at reset, or when its previous option ended): `needs_subgoal` is set.
 2. `step(actions)` applies its action: 0 = head for the goal vertex (only in its goal region),
    1..4 = the neighbouring region up/down/left/right (only along region-graph edges).
-   Actions of agents whose option is still running are ignored.
+   Actions of agents whose option is still running are ignored. A direction that `action_mask`
+   forbids is replaced by the shortest-route direction and flagged in `info["invalid_subgoal"]`
+   (`invalid_subgoal="raise"`: a ValueError instead).
 3. The low-level controller drives everyone, one primitive step at a time, until at least one agent's
    option ends — it enters another region (normally the target), or it arrives on its goal vertex
    while heading for it — or the episode ends.
@@ -21,6 +23,7 @@ Option life cycle, per agent:
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import fields
 from typing import Any
 
 import gymnasium
@@ -28,15 +31,27 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from ..config import OptionsConfig
 from ..controllers import GreedyController, shortest_route
 from ..instances import Instance
 from ..observations import RegionObserver
+from ..rewards import extrinsic_reward, region_progress, team_reward
 from .core import MAPFCore
 from .facade import RENDER_MODES, CoreFacade, ParallelFacade, check_render_mode
 from .primitive import make_core
 
 LowLevelFn = Callable[[dict[str, np.ndarray]], np.ndarray]
-INVALID_SUBGOAL = ("raise", "shortest_route")
+OPTIONS_FIELDS = tuple(f.name for f in fields(OptionsConfig))
+
+
+def make_options_core(
+    instance: Instance | None, low_level: LowLevelFn | None, max_cycles: int | None, options: dict[str, Any]
+) -> OptionsCore:
+    """The options loop from keyword options: `OptionsConfig` fields for the level, the rest `EnvConfig`."""
+    level = OptionsConfig(**{k: v for k, v in options.items() if k in OPTIONS_FIELDS})
+    env_options = {k: v for k, v in options.items() if k not in OPTIONS_FIELDS}
+    core = make_core(instance, None, max_cycles, env_options, auto_subgoals=False, also_valid=OPTIONS_FIELDS)
+    return OptionsCore(core, low_level, level)
 
 
 def options_observation_space(m: int, view: int, stacked: int | None = None) -> spaces.Dict:
@@ -58,32 +73,13 @@ def options_observation_space(m: int, view: int, stacked: int | None = None) -> 
 class OptionsCore:
     """Array-level options loop shared by the PettingZoo and gymnasium facades."""
 
-    def __init__(
-        self,
-        core: MAPFCore,
-        low_level: LowLevelFn | None,
-        region_view: int,
-        extrinsic_reward: float,
-        invalid_subgoal: str,
-        region_progress_reward: float = 0.0,
-    ):
-        if region_view < 1 or region_view % 2 == 0:
-            raise ValueError(f"region_view must be a positive odd int, got {region_view!r}")
-        if invalid_subgoal not in INVALID_SUBGOAL:
-            raise ValueError(f"invalid_subgoal must be one of {INVALID_SUBGOAL}, got {invalid_subgoal!r}")
-        rewards = {"extrinsic_reward": extrinsic_reward, "region_progress_reward": region_progress_reward}
-        for name, value in rewards.items():
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-                raise ValueError(f"{name} must be a finite number, got {value!r}")
+    def __init__(self, core: MAPFCore, low_level: LowLevelFn | None, config: OptionsConfig):
         if low_level is not None and not callable(low_level):
             raise ValueError(f"low_level must be a callable from observations to actions, got {low_level!r}")
         self.core = core
         self.low_level = low_level
         self._default_low_level = low_level is None  # the built-in greedy controller, reseeded by reset
-        self.region_view = region_view
-        self.extrinsic_reward = extrinsic_reward
-        self.region_progress_reward = float(region_progress_reward)
-        self.invalid_subgoal = invalid_subgoal
+        self.config = config.check()
         self._observer: RegionObserver | None = None
         self.on_primitive_step: Callable[[MAPFCore], None] | None = None  # e.g. an EpisodeRecorder
 
@@ -93,7 +89,7 @@ class OptionsCore:
         if self._default_low_level and (self.low_level is None or seed is not None):
             self.low_level = GreedyController(seed=seed)
         if self._observer is None or self._observer.regions is not core.regions:
-            self._observer = RegionObserver(core.regions, self.region_view)
+            self._observer = RegionObserver(core.regions, self.config.region_view)
         m = core.num_agents
         self.pending_reward = np.zeros(m)
         self.duration = np.zeros(m, dtype=np.int64)  # primitive steps since the last decision
@@ -108,7 +104,7 @@ class OptionsCore:
         self.invalid[:] = False
         if deciding.size:
             chosen = np.asarray(actions)[deciding]
-            if self.invalid_subgoal == "shortest_route":
+            if self.config.invalid_subgoal == "shortest_route":
                 ok = core.valid_directions(deciding)[np.arange(deciding.size), np.clip(chosen, 0, 4)]
                 ok &= (chosen >= 0) & (chosen <= 4)
                 if not ok.all():
@@ -126,17 +122,16 @@ class OptionsCore:
             self.duration += 1
             if self.on_primitive_step is not None:
                 self.on_primitive_step(core)
-            self.pending_reward += self.extrinsic_reward * core.last_events.arrived
+            self.pending_reward += extrinsic_reward(self.config, core.last_events.arrived)
             if core.needs_subgoal.any() or core.terminated or core.truncated:
                 break
         ended = core.needs_subgoal | core.terminated | core.truncated
         rewards = np.where(ended, self.pending_reward, 0.0)
-        if self.region_progress_reward:
+        if self.config.region_progress_reward:
             moved = np.flatnonzero(ended & (core.region != self.decided_in))
-            closer = core.routes.distance(moved, core.region[moved]) < core.routes.distance(
-                moved, self.decided_in[moved]
+            rewards[moved] += region_progress(
+                self.config, core.routes, moved, core.region[moved], self.decided_in[moved]
             )
-            rewards[moved] += self.region_progress_reward * np.where(closer, 1.0, -1.0)
         self.pending_reward[ended] = 0.0
         return self.observe(), rewards, self.duration.copy()
 
@@ -167,20 +162,14 @@ class OptionsParallelEnv(ParallelFacade, ParallelEnv):
         self,
         instance: Instance | None = None,
         low_level: LowLevelFn | None = None,
-        region_view: int = 5,
-        extrinsic_reward: float = 1.0,
-        invalid_subgoal: str = "raise",
-        region_progress_reward: float = 0.0,
         render_mode: str | None = None,
         max_cycles: int | None = None,
         **options: Any,
     ):
         self.render_mode = check_render_mode(render_mode)
-        core = make_core(instance, None, max_cycles, options, auto_subgoals=False)
-        self.options = OptionsCore(
-            core, low_level, region_view, extrinsic_reward, invalid_subgoal, region_progress_reward
-        )
-        self.core = core
+        self.options = make_options_core(instance, low_level, max_cycles, options)
+        self.core = core = self.options.core
+        region_view = self.options.config.region_view
         self.config = core.config
         self.possible_agents = [f"agent_{i}" for i in range(core.num_agents)]
         self.agents: list[str] = []
@@ -211,7 +200,8 @@ class OptionsParallelEnv(ParallelFacade, ParallelEnv):
 
 class OptionsJointEnv(CoreFacade, gymnasium.Env):
     """The options level as one gymnasium Env: stacked region triads, `MultiDiscrete([5] * M)` actions
-    (entries of agents whose option is running are ignored); reward = the sum of the agents' F."""
+    (entries of agents whose option is running are ignored); reward = `team_reward`, the mean of the
+    agents' F (as the primitive joint view), the per-agent F in `info["rewards"]`."""
 
     metadata = {"render_modes": RENDER_MODES, "render_fps": 4}
 
@@ -219,20 +209,14 @@ class OptionsJointEnv(CoreFacade, gymnasium.Env):
         self,
         instance: Instance | None = None,
         low_level: LowLevelFn | None = None,
-        region_view: int = 5,
-        extrinsic_reward: float = 1.0,
-        invalid_subgoal: str = "raise",
-        region_progress_reward: float = 0.0,
         render_mode: str | None = None,
         max_cycles: int | None = None,
         **options: Any,
     ):
         self.render_mode = check_render_mode(render_mode)
-        core = make_core(instance, None, max_cycles, options, auto_subgoals=False)
-        self.options = OptionsCore(
-            core, low_level, region_view, extrinsic_reward, invalid_subgoal, region_progress_reward
-        )
-        self.core = core
+        self.options = make_options_core(instance, low_level, max_cycles, options)
+        self.core = core = self.options.core
+        region_view = self.options.config.region_view
         m = core.num_agents
         self.observation_space = options_observation_space(m, region_view, stacked=m)
         self.action_space = spaces.MultiDiscrete([5] * m)
@@ -242,7 +226,7 @@ class OptionsJointEnv(CoreFacade, gymnasium.Env):
         if seed is not None:
             self.action_space.seed(seed)
         obs = self.options.reset(seed)
-        return obs, self.options.agent_info()
+        return obs, self._info(np.zeros(self.core.num_agents))
 
     def step(self, action):
         if self.core.instance is None:
@@ -255,9 +239,10 @@ class OptionsJointEnv(CoreFacade, gymnasium.Env):
         if (a < 0).any() or (a > 4).any():
             raise ValueError("actions must be in [0, 5)")
         obs, rewards, _ = self.options.step(a)
-        term, trunc = self.core.terminated, self.core.truncated
+        return obs, team_reward(rewards), self.core.terminated, self.core.truncated, self._info(rewards)
+
+    def _info(self, rewards: np.ndarray) -> dict[str, np.ndarray]:
+        """The same keys at every step (metrics: `metrics()`); the per-agent F in `rewards`."""
         info = self.options.agent_info()
         info["rewards"] = rewards
-        if term or trunc:
-            info["metrics"] = self.core.metrics()
-        return obs, float(rewards.sum()), term, trunc, info
+        return info

@@ -33,8 +33,10 @@ def make_core(
     max_cycles: int | None,
     options: dict[str, Any],
     auto_subgoals: bool = True,
+    also_valid: tuple[str, ...] = (),
 ) -> MAPFCore:
-    """Build the core from keyword options; `max_cycles` is PettingZoo's name for the step limit."""
+    """Build the core from keyword options; `max_cycles` is PettingZoo's name for the step limit.
+    `also_valid`: the caller's own option names, listed in the unknown-option error."""
     if max_cycles is not None:
         if options.get("max_episode_steps") not in (None, max_cycles):
             raise ValueError("give max_episode_steps or max_cycles, not both")
@@ -42,7 +44,7 @@ def make_core(
     known = EnvConfig.__dataclass_fields__
     unknown = sorted(set(options) - set(known))
     if unknown:
-        raise ValueError(f"unknown option(s) {unknown}; valid options: {sorted(known)}")
+        raise ValueError(f"unknown option(s) {unknown}; valid options: {sorted([*known, *also_valid])}")
     return MAPFCore(EnvConfig(**options), instance, meta_controller, auto_subgoals=auto_subgoals)
 
 

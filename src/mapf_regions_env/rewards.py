@@ -1,0 +1,103 @@
+"""Every reward of both levels, vectorised over agents; `MAPFCore` and `OptionsCore` call these.
+
+Primitive level (paper II-B.3, `EnvConfig`): the intrinsic reward, a step penalty off the goal plus
+`subgoal_reward` per accomplished subgoal (entering the subgoal region, arriving on the goal vertex),
+`collision_penalty` on a collision, and the opt-in `progress_reward` shaping. Options level (paper
+II-A, `OptionsConfig`): the extrinsic reward F per arrival on the goal vertex and the opt-in
+`region_progress_reward` shaping. A joint (gymnasium) view's scalar reward is `team_reward`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .config import EnvConfig, OptionsConfig
+from .regions import RegionRoutes
+
+
+class IntrinsicReward:
+    """The primitive level's per-agent rewards; holds the "paid once" bookkeeping of an episode."""
+
+    def __init__(self, config: EnvConfig):
+        self.config = config
+
+    def reset(self, num_agents: int, num_regions: int) -> None:
+        if self.config.subgoal_reward_once:
+            self._paid_region = np.zeros((num_agents, num_regions), dtype=bool)
+            self._paid_goal = np.zeros(num_agents, dtype=bool)
+
+    def __call__(
+        self,
+        entered: np.ndarray | None,
+        region: np.ndarray,
+        arrived: np.ndarray | None,
+        channels: np.ndarray | None,
+        actions: np.ndarray,
+        moved: np.ndarray | None,
+        hit: bool,
+        collided: np.ndarray,
+        on_goal: np.ndarray,
+        num_on_goal: int,
+    ) -> np.ndarray:
+        """(M,) rewards of one primitive step.
+
+        entered: agents that entered their subgoal region this step, `region` their region now;
+        arrived: agents that arrived on their goal vertex (None for neither, the common step);
+        channels: with `progress_reward`, the (M, 4) heuristic channels at each agent's cell before
+        the move (a move is closer to the subgoal where its channel is set); actions: the moves;
+        moved: who changed cell; hit: any collision; collided: who collided.
+        """
+        cfg = self.config
+        bonus = None
+        if entered is not None:
+            if cfg.subgoal_reward_once:
+                ids = np.flatnonzero(entered)
+                entered[ids] = ~self._paid_region[ids, region[ids]]
+                self._paid_region[ids, region[ids]] = True
+                paid = arrived & ~self._paid_goal
+                self._paid_goal |= arrived
+                arrived = paid
+            bonus = cfg.subgoal_reward * (entered.astype(np.float64) + arrived)
+        if cfg.progress_reward:
+            closer = channels[np.arange(actions.size), np.maximum(actions - 1, 0)] > 0
+            progress = cfg.progress_reward * np.where(moved, np.where(closer, 1.0, -1.0), 0.0)
+            bonus = progress if bonus is None else bonus + progress
+        m = on_goal.size
+        if cfg.reward_mode == "team":
+            if hit:
+                value = cfg.collision_penalty
+            else:
+                value = cfg.step_penalty * (m - num_on_goal) / m
+                if bonus is not None:
+                    value += bonus.sum() / m
+            return np.full(m, value)
+        rewards = cfg.step_penalty * ~on_goal
+        if bonus is not None:
+            rewards += bonus
+        if hit:
+            rewards[collided] = cfg.collision_penalty
+        return rewards
+
+
+def extrinsic_reward(config: OptionsConfig, arrived: np.ndarray) -> np.ndarray:
+    """(M,) F of one primitive step: `extrinsic_reward` per arrival on the goal vertex."""
+    return config.extrinsic_reward * arrived
+
+
+def region_progress(
+    config: OptionsConfig,
+    routes: RegionRoutes,
+    agents: np.ndarray,
+    region: np.ndarray,
+    decided_in: np.ndarray,
+) -> np.ndarray:
+    """(k,) shaping of the options of `agents` that ended in `region`, another region than the one they
+    decided in: +c where it is closer to the agent's goal region in the region graph, else -c."""
+    closer = routes.distance(agents, region) < routes.distance(agents, decided_in)
+    return config.region_progress_reward * np.where(closer, 1.0, -1.0)
+
+
+def team_reward(rewards: np.ndarray) -> float:
+    """The scalar reward of a joint view: the mean of the per-agent rewards (at the primitive level in
+    team mode every agent already gets this value; at the options level it is the mean F)."""
+    return float(rewards.mean())
