@@ -1,6 +1,7 @@
 # The paper's training environment (IV-B): 40x40 map, 8 agents, obstacle density 0.2, FoV 11x11,
-# 10x10 regions, at most 256 steps. Options: docs/env.md (num_agents / max_episode_steps: null take
-# Table I's values for map_size).
+# 10x10 regions, at most 256 steps. The keys and their defaults are mapf_regions_env's EnvConfig and
+# OptionsConfig (docs/env.md, docs/options.md); these values equal those defaults, with Table I's
+# values for the 40x40 map written out where EnvConfig says null (tests/helsa/test_config.py pins it).
 defaults:
   - base_env
   - _self_
@@ -24,4 +25,4 @@ heuristic_cache_mb: 256.0
 region_view: 5
 extrinsic_reward: 1.0
 region_progress_reward: 0.0   # not in the paper: opt-in shaping of F (docs/options.md); 0 = the paper's F
-invalid_subgoal: raise
+invalid_subgoal: shortest_route  # a direction action_mask forbids -> the shortest-route one, flagged

@@ -27,13 +27,16 @@ from __future__ import annotations
 import datetime as _dt
 import math
 import re
+import types
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields, is_dataclass
+from dataclasses import dataclass, field, fields, is_dataclass, make_dataclass
 from pathlib import Path
-from typing import Any, get_type_hints
+from typing import Any, Optional, Union, get_args, get_origin, get_type_hints
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
+
+from mapf_regions_env.config import INVALID_SUBGOAL, EnvConfig, OptionsConfig
 
 CONFIG_NAME = "config"
 LOGGERS = ("csv", "tensorboard", "wandb")
@@ -43,39 +46,41 @@ CRITIC_LOSSES = ("l2", "smooth_l1", "l1")
 ACTOR_LOSSES = ("sampled", "expected")
 COMM_MERGES = ("concat", "sum")
 META_CONTROLLERS = ("learned", "shortest_route")
-OPTIONS_ONLY_FIELDS = ("region_view", "extrinsic_reward", "invalid_subgoal", "region_progress_reward")
+OPTIONS_ONLY_FIELDS = tuple(f.name for f in fields(OptionsConfig))
 _DEVICE = re.compile(r"^(auto|cpu|mps|cuda(:\d+)?)$")
 
 
 # --------------------------------------------------------------------------------------------- schemas
-@dataclass
-class EnvSchema:
-    """`mapf_regions_env.EnvConfig` options (see docs/env.md), square maps, plus the options level's.
+def _schema_type(hint: Any) -> Any:
+    """OmegaConf takes Optional but no other Union: `int | tuple[int, int] | None` -> Optional[int]
+    (the schema holds square sizes)."""
+    if get_origin(hint) not in (Union, types.UnionType):
+        return hint
+    args = get_args(hint)
+    base = next(a for a in args if a is not type(None) and get_origin(a) is None)
+    return Optional[base] if type(None) in args else base  # noqa: UP045 (a runtime type object)
 
-    Defaults are the paper's training setting (IV-B): 40x40, 8 agents, density 0.2, FoV 11, 10x10
-    regions, 256 steps. `num_agents` / `max_episode_steps` = None take Table I's values for the map.
-    """
 
-    map_size: int = 40
-    num_agents: int | None = 8
-    obstacle_density: float = 0.2
-    fov: int = 11
-    region_size: int = 10
-    max_episode_steps: int | None = 256
-    reward_mode: str = "team"
-    step_penalty: float = -0.025
-    subgoal_reward: float = 5.0
-    collision_penalty: float = -5.0
-    subgoal_reward_once: bool = True
-    goal_approach: bool = True
-    progress_reward: float = 0.0  # not in the paper: dense shaping (docs/env.md, Rewards)
-    heuristic_margin: int = 10
-    heuristic_cache_mb: float = 256.0
-    # options (upper) level only
-    region_view: int = 5
-    extrinsic_reward: float = 1.0
-    region_progress_reward: float = 0.0  # not in the paper: upper-level shaping (docs/options.md)
-    invalid_subgoal: str = "raise"
+def _derive_schema(name: str, doc: str, *sources: type) -> type:
+    """A ConfigStore dataclass with the fields, types (mapped by `_schema_type`) and defaults of
+    `sources`, so the env's own config dataclasses stay the one source of the env defaults."""
+    specs = []
+    for source in sources:
+        hints = get_type_hints(source)
+        specs += [(f.name, _schema_type(hints[f.name]), field(default=f.default)) for f in fields(source)]
+    schema = make_dataclass(name, specs)
+    schema.__module__, schema.__doc__ = __name__, doc
+    return schema
+
+
+# `mapf_regions_env.EnvConfig` plus `OptionsConfig` (the options level's): the env's fields, types and
+# defaults (None = Table I's value for the map); conf/env/default.yaml holds the paper's values.
+EnvSchema = _derive_schema(
+    "EnvSchema",
+    "The env options (`mapf_regions_env.EnvConfig` + `OptionsConfig`, docs/env.md), square maps.",
+    EnvConfig,
+    OptionsConfig,
+)
 
 
 @dataclass
@@ -335,8 +340,6 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
     errors += env_errors
     if env.region_view < 1 or env.region_view % 2 == 0:
         bad("env.region_view", env.region_view, "must be a positive odd int")
-    from mapf_regions_env.config import INVALID_SUBGOAL
-
     one_of("env.invalid_subgoal", env.invalid_subgoal, INVALID_SUBGOAL)
     for key in ("extrinsic_reward", "region_progress_reward"):
         if not (_is_number(env[key]) and math.isfinite(env[key])):
@@ -452,14 +455,10 @@ def _is_number(value: Any) -> bool:
 
 def _env_config_fields(env: DictConfig) -> dict[str, Any]:
     """The `mapf_regions_env.EnvConfig` keyword arguments held in the `env` group."""
-    from mapf_regions_env.config import EnvConfig
-
     return {f.name: env[f.name] for f in fields(EnvConfig)}
 
 
 def _env_errors(kwargs: dict[str, Any], prefix: str) -> list[str]:
-    from mapf_regions_env.config import EnvConfig
-
     try:
         EnvConfig(**kwargs).resolve(None)
     except ValueError as err:
@@ -482,7 +481,7 @@ def env_kwargs(cfg: DictConfig, level: str = "primitive", map_size: int | None =
     if map_size is not None:
         kwargs.update(map_size=int(map_size), num_agents=None, max_episode_steps=None)
     if not cfg.hierarchy:
-        kwargs["region_size"] = int(kwargs["map_size"])
+        kwargs["region_size"] = max(EnvConfig(**kwargs).resolve(None).map_size)
     if level == "options":
         kwargs.update({key: cfg.env[key] for key in OPTIONS_ONLY_FIELDS})
     return kwargs

@@ -21,7 +21,7 @@ from helsa_torchrl.config import (
     load_config,
     validate,
 )
-from mapf_regions_env.config import EnvConfig
+from mapf_regions_env.config import EnvConfig, OptionsConfig
 
 REPO = Path(__file__).resolve().parents[2]
 EXPERIMENTS = sorted(p.stem for p in (conf_dir() / "experiment").glob("*.yaml"))
@@ -231,13 +231,21 @@ def test_validate_accepts_the_dataclass_itself():
     validate(TrainConfig())
 
 
-def test_env_schema_covers_every_env_option():
+def test_env_yaml_schema_and_env_config_agree():
+    """One source of env defaults: the schema is EnvConfig + OptionsConfig (fields and defaults), and
+    conf/env/default.yaml holds the same values, spelling out what EnvConfig leaves to Table I."""
+    env = {f.name: f.default for f in (*fields(EnvConfig), *fields(OptionsConfig))}
     schema = {f.name: f.default for f in fields(EnvSchema)}
-    env = {f.name: f.default for f in fields(EnvConfig)}
-    assert set(env) <= set(schema)
-    paper = {"map_size": 40, "num_agents": 8, "max_episode_steps": 256}  # explicit where EnvConfig says None
+    assert schema == env
+    yaml = OmegaConf.load(conf_dir() / "env" / "default.yaml")
+    values = {k: v for k, v in OmegaConf.to_container(yaml).items() if k != "defaults"}
+    assert list(values) == list(env)  # every option, in the dataclasses' order
+    resolved = EnvConfig().resolve(None)  # the None defaults: Table I's values for the default map
+    table = {"map_size": resolved.map_size[0], "num_agents": 8, "max_episode_steps": 256}
+    assert (resolved.num_agents, resolved.max_episode_steps) == (8, 256)
     for name, default in env.items():
-        assert schema[name] == paper.get(name, default), name
+        assert values[name] == (table[name] if default is None else default), name
+    assert OmegaConf.to_container(load_config([]).env) == values  # what the composed config holds
 
 
 def test_env_kwargs_build_both_levels():
