@@ -76,7 +76,7 @@ def test_movingai_folder(tmp_path):
     )
     (row,) = read_rows(tmp_path / "o" / "results.csv")
     assert (
-        row["scale"] == "random-32-32-20"
+        row["scale"] == "random-32-32-20/12"
         and row["num_agents"] == "12"
         and row["case"] == "random-32-32-20-random-1"
     )
@@ -84,6 +84,38 @@ def test_movingai_folder(tmp_path):
     (folder / "random-32-32-20.map").unlink()
     with pytest.raises(SystemExit):
         main(["--instances", str(folder), "--out", str(tmp_path / "o2")])
+
+
+@pytest.mark.skipif(not DATA.exists(), reason=f"MovingAI files not found at {DATA}")
+def test_instance_folder_summary_has_one_row_per_map_size_and_agents_or_benchmark_map(tmp_path):
+    from mapf_regions_env import generate_instance, save_movingai
+
+    folder = tmp_path / "maps"
+    folder.mkdir()
+    for k in range(3):  # our own files, one scale: one summary row, with the paper's rows beside it
+        save_movingai(generate_instance(40, 8, seed=k), folder / f"inst{k}.map", folder / f"inst{k}.scen")
+    shutil.copy(DATA / "random-32-32-20.map", folder)
+    for k in (1, 2):  # a MovingAI benchmark map: grouped by its name
+        shutil.copy(DATA / "random-32-32-20-random-1.scen", folder / f"random-32-32-20-random-{k}.scen")
+    main(["--instances", str(folder), "--num-agents", "8", "--out", str(tmp_path / "o"), "--no-progress"])
+    rows = read_rows(tmp_path / "o" / "results.csv")
+    assert [(r["scale"], r["case"]) for r in rows] == [  # the per-case rows stay in the CSV
+        ("40x40/8", "inst0"),
+        ("40x40/8", "inst1"),
+        ("40x40/8", "inst2"),
+        ("random-32-32-20/8", "random-32-32-20-random-1"),
+        ("random-32-32-20/8", "random-32-32-20-random-2"),
+    ]
+    lines = (tmp_path / "o" / "summary.md").read_text().splitlines()
+    ours = [line for line in lines if "(ours)" in line]
+    assert [line.split(" | ")[:3] for line in ours] == [
+        ["| 40x40/8", "greedy (ours)", "3"],
+        ["| random-32-32-20/8", "greedy (ours)", "2"],
+    ]
+    paper = [line for line in lines if "(paper)" in line]
+    assert paper and all(line.startswith("| 40x40/8 |") for line in paper)  # once, for the size group
+    sr = np.mean([float(r["success"]) for r in rows[:3]])
+    assert ours[0].split(" | ")[3] == f"{sr:.2f}"
 
 
 def test_recording_writes_an_animation_and_a_frame(tmp_path):

@@ -18,6 +18,7 @@ import argparse
 import csv
 import importlib
 import io
+import re
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -102,9 +103,15 @@ def load_policy(spec: PolicySpec) -> Callable[[int], Any]:
     return factory
 
 
+# MovingAI benchmark scenarios are named `<map>-random-<k>.scen` / `<map>-even-<k>.scen`
+BENCHMARK_SCEN = re.compile(r"^(?P<map>.+)-(?:random|even)-\d+$")
+
+
 @dataclass(frozen=True)
 class Case:
-    """One evaluation episode: a generated Table I-style instance (seed) or a MovingAI file pair."""
+    """One evaluation episode: a generated Table I-style instance (seed) or a MovingAI file pair.
+    `scale` is the summary's group: `HxW/M` (map size and agents), or `<map>/M` for a MovingAI
+    benchmark map."""
 
     scale: str
     map_size: tuple[int, int]
@@ -145,7 +152,8 @@ def table_i_cases(
 
 
 def movingai_cases(folder: str | Path, num_agents: int | None, seed: int) -> list[Case]:
-    """One case per `.scen` in `folder`, with the map its scenario names (which must be there too)."""
+    """One case per `.scen` in `folder`, with the map its scenario names (which must be there too),
+    grouped by map size and agent count, or by map name and agent count for a benchmark scenario."""
     folder = Path(folder)
     if not folder.is_dir():
         raise ValueError(f"--instances {str(folder)!r} is not a folder")
@@ -160,7 +168,9 @@ def movingai_cases(folder: str | Path, num_agents: int | None, seed: int) -> lis
             raise ValueError(f"{scen.name} names the map {entries.map_names[0]!r}, which is not in {folder}")
         k = len(entries) if num_agents is None else num_agents
         h, w = int(entries.heights[0]), int(entries.widths[0])
-        out.append(Case(map_path.stem, (h, w), k, None, seed, str(map_path), str(scen)))
+        bench = BENCHMARK_SCEN.match(scen.stem)
+        group = map_path.stem if bench and bench["map"] == map_path.stem else f"{h}x{w}"
+        out.append(Case(f"{group}/{k}", (h, w), k, None, seed, str(map_path), str(scen)))
     return out
 
 
@@ -260,7 +270,8 @@ def paper_table() -> list[dict[str, str]]:
 
 
 def summary_markdown(rows: Sequence[dict[str, Any]]) -> str:
-    """Means per scale (ours) with the paper's Table II rows for the same map size and agents."""
+    """One row of means per scale (the cases' group: map size and agents, or a benchmark map's name
+    and agents), with the paper's Table II rows beside a size group of the same map size and agents."""
     paper = paper_table()
     out = [
         "| scale | model | cases | SR | AS | MS | CA | CO | AS/LB | MS/LB | wall s |",
@@ -280,9 +291,9 @@ def summary_markdown(rows: Sequence[dict[str, Any]]) -> str:
             f"{mean('collisions_obstacles'):.2f} | {mean('average_steps_ratio'):.2f} | "
             f"{mean('makespan_ratio'):.2f} | {mean('wall_s'):.1f} |"
         )
-        h, w, m = group[0]["map_height"], group[0]["map_width"], group[0]["num_agents"]
+        h, w, m = int(group[0]["map_height"]), int(group[0]["map_width"]), int(group[0]["num_agents"])
         for p in paper:
-            if h == w and int(p["map_size"]) == h and int(p["n_agents"]) == m:
+            if scale == f"{h}x{w}/{m}" and h == w and int(p["map_size"]) == h and int(p["n_agents"]) == m:
                 out.append(
                     f"| {scale} | {p['model']} (paper) | 100 | {p['SR']} | {p['AS']} | {p['MS']} | "
                     f"{p['CA']} | {p['CO']} | | | |"
