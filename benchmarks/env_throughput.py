@@ -56,7 +56,7 @@ import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 POGEMA_SCRIPT = os.path.join(HERE, "pogema_throughput.py")
-DEFAULT_POGEMA_PYTHON = "/work/pogema-venv/bin/python"
+DEFAULT_POGEMA_PYTHON = os.path.join(os.path.dirname(HERE), ".pogema-venv", "bin", "python")
 DEFAULT_JSON = os.path.join("benchmarks", "results", "env_throughput.json")
 GYM_ID = "mapf_regions_env/MAPF-v0"
 
@@ -246,7 +246,6 @@ def git_state() -> dict:
 
     status = git("status", "--porcelain")
     return {
-        "package_dir": where,
         "commit": git("rev-parse", "HEAD"),
         "dirty": None if status is None else [line[3:] for line in status.splitlines()],
     }
@@ -277,7 +276,6 @@ def machine_facts(pogema_python: str | None) -> dict:
         "mapf_regions_env": mapf_regions_env.__version__,
     }
     if pogema_python:
-        facts["pogema_python"] = pogema_python
         facts["pogema_env"] = pogema_versions(pogema_python)
     return facts
 
@@ -335,6 +333,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="import mapf_regions_env from this directory (e.g. a `git archive` export of a commit) "
         "instead of the installed package, so edits to the checkout during the run cannot leak in",
     )
+    p.add_argument(
+        "--commit",
+        default=None,
+        help="the commit that --src exports (a `git archive` has no git metadata); recorded in the JSON",
+    )
     p.add_argument("--json", dest="json_path", default=DEFAULT_JSON, help="write results here")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--api", default="joint", help=argparse.SUPPRESS)
@@ -370,7 +373,8 @@ def main(argv: list[str] | None = None) -> None:
 
     date = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     machine = machine_facts(args.pogema_python)
-    source = {"git": git_state(), "src_sha256_start": src_fingerprint()}
+    git = {"commit": args.commit, "dirty": []} if args.commit else git_state()
+    source = {"git": git, "src_sha256_start": src_fingerprint()}
     rows: list[dict] = []
     for map_size in args.scales:
         ours = []

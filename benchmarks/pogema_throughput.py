@@ -3,7 +3,7 @@
 Runs only under the separate POGEMA venv (it does not import our package)::
 
     bash benchmarks/setup_pogema_venv.sh && \\
-        /work/pogema-venv/bin/python benchmarks/pogema_throughput.py \\
+        .pogema-venv/bin/python benchmarks/pogema_throughput.py \\
         --json benchmarks/results/pogema.json
 
 For every scale (map side / agents / max_episode_steps) it builds a random map

@@ -17,7 +17,8 @@ SCALES = ["40x40/8", "80x80/32", "160x160/128", "240x240/288", "320x320/512", "4
 def throughput() -> str:
     data = json.loads((RESULTS / "env_throughput.json").read_text())
     lines = [
-        f"Measured {data['date']} on {data['machine']['cpu']} ({data['machine']['nproc']} cores), "
+        f"Measured {data['date']} at commit {(data['source']['git']['commit'] or 'unknown')[:7]} on "
+        f"{data['machine']['cpu']} ({data['machine']['nproc']} cores), "
         f"numpy {data['machine']['numpy']}; medians of {data['results'][0]['repeats']} fresh processes, "
         f"{data['results'][0]['steps']} random-action steps after 10 warm-up steps.",
         "",

@@ -6,10 +6,10 @@
 # environment: POGEMA 1.4.0 pins gymnasium==0.28.1 (it breaks on gymnasium
 # 1.x), numpy<=1.26.4 and pydantic<=1.9.1.
 #
-# Usage: bash benchmarks/setup_pogema_venv.sh [VENV_PATH]   (default /work/pogema-venv)
+# Usage: bash benchmarks/setup_pogema_venv.sh [VENV_PATH]   (default .pogema-venv in the repository root)
 set -euo pipefail
 
-VENV="${1:-/work/pogema-venv}"
+VENV="${1:-$(cd "$(dirname "$0")/.." && pwd)/.pogema-venv}"
 PYTHON="${PYTHON:-python3}"
 
 if [ ! -x "$VENV/bin/python" ]; then

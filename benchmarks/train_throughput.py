@@ -20,7 +20,7 @@ the IQL updates), and the rates:
 
 * ``collect_agent_steps_per_s``: agent-steps per second of collection alone;
 * ``agent_steps_per_s``: agent-steps collected **and learned** per second of training wall time
-  (frames x agents / the whole loop's time, every phase included): the issue's figure;
+  (frames x agents / the whole loop's time, every phase included), the headline figure;
 * ``lower_updates_per_s`` and ``upper_updates_per_s``.
 
 Extra Hydra overrides for every variant: ``--override key=value`` (repeatable). Output: a markdown

@@ -1,4 +1,4 @@
-# Sized for a 2-core CPU (shared/notes/cpu-budget.md: 16 channels x 2 blocks ~ 1.4 MMAC per agent;
+# Sized for a 2-core CPU (16 channels x 2 blocks ~ 1.4 MMAC per agent;
 # measured: the whole lower actor ~24-36 ms per step for 800 agents, see docs/helsa.md). The paper
 # gives no channel counts. GPU runs: model=large.
 defaults:

@@ -1,5 +1,5 @@
 # For a GPU: 64 channels x 2 blocks is ~18 MMAC per agent (~200 ms per step for 800 agents on 2 CPU
-# cores, see shared/notes/cpu-budget.md). Use with `model=large`.
+# cores). Use with `model=large`.
 defaults:
   - default
   - _self_

@@ -152,7 +152,7 @@ class AlgorithmSchema:
 @dataclass
 class ModelSchema:
     """Network sizes. The paper gives no channel counts; the defaults fit a 2-core CPU
-    (shared/notes/cpu-budget.md: 16 channels x 2 blocks = 1.4 MMAC per agent).
+    (16 channels x 2 blocks = 1.4 MMAC per agent).
 
     comm / attention are Table III's ablations: COMA (both off), COMA+Comm (comm), COMA+Comm+Attention
     (both; HELSA). attention needs comm. comm_radius: Chebyshev radius of the neighbourhood (None =

@@ -32,6 +32,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .animation import EpisodeRecorder
+from .config import EnvConfig
 from .controllers import CongestionAwarePolicy, GreedyController, ShortestRoutePolicy
 from .envs.options import OptionsJointEnv
 from .instances import TABLE_I, generate_instance
@@ -326,8 +327,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     parser.add_argument("--map-size", type=int, help="a custom square scale (with --num-agents)")
     parser.add_argument("--num-agents", type=int, help="agents for --map-size, or the first k of each .scen")
     parser.add_argument("--max-episode-steps", type=int)
-    parser.add_argument("--region-size", type=int, default=10)
-    parser.add_argument("--fov", type=int, default=11)
+    parser.add_argument("--region-size", type=int, default=EnvConfig.region_size)
+    parser.add_argument("--fov", type=int, default=EnvConfig.fov)
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--record", type=int, default=0, help="record the first N cases as animations")
     parser.add_argument("--record-format", choices=["gif", "mp4"], default="gif")

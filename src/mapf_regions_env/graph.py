@@ -35,7 +35,8 @@ def bfs_lengths(obstacles: np.ndarray, starts: np.ndarray, goals: np.ndarray) ->
     """Each agent's 4-connected shortest start->goal length (moves), as an (M,) int64 array.
 
     One `breadth_first_order` per agent, then a walk up the predecessor tree from the goal: O(H*W)
-    memory at a time (never an M x H*W distance block) and ~5x faster than unweighted `shortest_path`.
+    memory at a time (never an M x H*W distance block) and faster than unweighted `shortest_path`
+    (docs/benchmarks.md, "Measurements behind the code").
     Raises ValueError if a cell is off the map or blocked, or a goal is unreachable from its start.
     """
     obstacles = np.asarray(obstacles, dtype=bool)

@@ -1,9 +1,8 @@
 """Opt-in glibc malloc tuning that keeps freed tensor memory in the process instead of unmapping it.
 
-On the 2-core VMs, large tensors come from fresh mmap pages whose page faults can cost more than the
-arithmetic: an unchunked 800-agent encoder pass measured 31-41 ms before and 14-18 ms after, a naive
-(per-edge matmul) communication pass 40-480 ms before and 12-15 ms after; the chunked encoder and the
-edge-list communication here gain less (~20-40%). Call once at program start; process-wide, not undone.
+On small CPU machines, large tensors come from fresh mmap pages whose page faults can cost more than
+the arithmetic; keeping freed memory avoids them (figures in docs/benchmarks.md, "Measurements behind
+the code"). Call once at program start; process-wide, not undone.
 """
 
 from __future__ import annotations

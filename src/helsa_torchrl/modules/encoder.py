@@ -1,8 +1,8 @@
 """Residual CNN observation encoder shared by both levels (paper III-B.1, III-A), and channel stacking.
 
-Default size: 16 channels, 2 residual blocks, 128 hidden units (~1.4 MMAC per agent). For 800 agents on
-the 2-core CPU it measured 16-24 ms per forward (budget note: ~14 ms) against 50-90 ms for 32 channels
-(note: ~48 ms), which would leave no room for communication (~15-25 ms at K = 8) in a 50 ms step.
+Default size: 16 channels, 2 residual blocks, 128 hidden units (~1.4 MMAC per agent), the largest that
+leaves room for communication in a 50 ms decision step for 800 agents on a 2-core CPU (measurements in
+docs/benchmarks.md, "Measurements behind the code").
 """
 
 from __future__ import annotations
@@ -52,8 +52,8 @@ class ResidualEncoder(nn.Module):
 
     Takes (..., C, H, W) with any leading dims (e.g. batch, agents) and any dtype; returns (..., hidden).
     `view` is the side H = W of the observation (11 = FoV at the lower level, 5 regions at the upper).
-    Images run `chunk` at a time in channels-last layout: on 2 CPU cores one 800-image NCHW pass measured
-    30-270 ms against 16-24 ms in chunks of 256 (oneDNN's NHWC convs; smaller, reusable allocations).
+    Images run `chunk` at a time in channels-last layout (oneDNN's NHWC convs; smaller, reusable
+    allocations), much faster on CPU than one NCHW pass (docs/benchmarks.md).
     """
 
     def __init__(
@@ -83,7 +83,7 @@ class ResidualEncoder(nn.Module):
         return torch.cat([self._encode(part) for part in flat.split(self.chunk)]).reshape(*lead, self.hidden)
 
     def _encode(self, x: torch.Tensor) -> torch.Tensor:
-        x = x.float().contiguous(memory_format=torch.channels_last)  # oneDNN convs ~4x faster in NHWC
+        x = x.float().contiguous(memory_format=torch.channels_last)  # oneDNN's convs are faster in NHWC
         x = self.blocks(self.stem(x))
         x = torch.relu(self.squeeze(torch.relu(x)))
         return torch.relu(self.fc(x.flatten(1)))
