@@ -51,6 +51,9 @@ def test_gymnasium_vector_envs_sync_and_async_give_the_same_episodes(level):
             assert all(info[f"_{k}"].all() for k in keys)
             trace.append((obs["agents"].copy(), rew.copy()))
             ends += int((term | trunc).sum())
+            if trunc.any():  # the episode's metrics, read before the next step's auto-reset
+                metrics = envs.call("metrics")
+                assert all(metrics[i]["steps"] == STEPS for i in np.flatnonzero(trunc))
         envs.close()
         return trace, ends, keys
 
