@@ -217,3 +217,27 @@ def test_options_determinism_and_builtin_policies_finish_small_cases():
         np.testing.assert_array_equal(a, b)
         assert ma == mb
         assert ma["success"] == 1.0 and ma["average_steps"] <= 2 * ma["average_steps_lb"]
+
+
+def test_both_joint_views_report_the_mean_team_reward():
+    """`rewards.team_reward` is each joint view's scalar: the mean of the per-agent rewards that the
+    PettingZoo env of the same level pays (F with region-progress shaping at the options level)."""
+    from mapf_regions_env import PrimitiveJointEnv
+    from mapf_regions_env.rewards import team_reward
+
+    options = dict(SMALL, region_progress_reward=0.5)
+    for level, joint in (("primitive", PrimitiveJointEnv(**SMALL)), ("options", OptionsJointEnv(**options))):
+        par = mapf_regions_env.parallel_env(level=level, **(options if level == "options" else SMALL))
+        obs, _ = joint.reset(seed=2)
+        par.reset(seed=2)
+        rng = np.random.default_rng(0)
+        paid = []
+        for _ in range(30):
+            act = np.argmax(obs["action_mask"] * rng.random((5, 5)), axis=1)
+            obs, reward, term, trunc, info = joint.step(act)
+            _, rewards, *_ = par.step(dict(zip(par.possible_agents, act.tolist())))
+            assert reward == team_reward(info["rewards"]) == pytest.approx(np.mean(list(rewards.values())))
+            paid.append(reward)
+            if term or trunc:
+                break
+        assert np.count_nonzero(paid) >= 3, level
