@@ -3,11 +3,12 @@ files, write one CSV row per case and a markdown summary beside the paper's Tabl
 
 A policy is a meta controller (options-level observations -> region directions) plus a low-level
 controller (primitive observations -> moves), both on stacked (M, ...) arrays. Built-in names:
-`greedy` (shortest region route + greedy moves) and `congestion` (congestion-aware route + greedy
-moves). Any `module:callable` works too: `callable(seed=...)` must return an object with `meta` and
-`low_level` callables (see `Policy`). From Python, `evaluate` also takes such a factory object itself
-(picklable for `workers` > 1, e.g. `functools.partial(load, path)`); its `name` attribute, if any,
-fills the CSV's `policy` column.
+`greedy` (shortest region route + greedy moves), `congestion` (congestion-aware route + greedy
+moves) and `pibt` (shortest region route + PIBT moves); `--region-size map` makes each case's whole
+map one region ("flat": no region subgoals). Any `module:callable` works too: `callable(seed=...)`
+must return an object with `meta` and `low_level` callables (see `Policy`). From Python, `evaluate`
+also takes such a factory object itself (picklable for `workers` > 1, e.g.
+`functools.partial(load, path)`); its `name` attribute, if any, fills the CSV's `policy` column.
 
 Every case is seeded on its own (`--seed` + case index), so 1 or N `--workers` give the same rows.
 """
@@ -35,6 +36,7 @@ from .controllers import CongestionAwarePolicy, GreedyController, ShortestRouteP
 from .envs.options import OptionsJointEnv
 from .instances import TABLE_I, generate_instance
 from .movingai import load_movingai, read_scen
+from .planners import PIBTController
 
 METRICS = (
     "success",
@@ -62,7 +64,10 @@ class Policy:
 BUILTIN_POLICIES: dict[str, Callable[[int], Policy]] = {
     "greedy": lambda seed: Policy(ShortestRoutePolicy(seed), GreedyController(seed)),
     "congestion": lambda seed: Policy(CongestionAwarePolicy(seed), GreedyController(seed)),
+    "pibt": lambda seed: Policy(ShortestRoutePolicy(seed), PIBTController(seed)),
 }
+
+WHOLE_MAP = "map"  # env_options["region_size"] = WHOLE_MAP: each case's map is one region (flat)
 
 
 PolicySpec = str | Callable[..., Any]
@@ -174,6 +179,8 @@ def run_case(
     else:
         instance = generate_instance(case.map_size, case.num_agents, seed=case.seed)
     options = dict(env_options)
+    if options.get("region_size") == WHOLE_MAP:
+        options["region_size"] = case.map_size
     if case.max_episode_steps is not None:
         options.setdefault("max_episode_steps", case.max_episode_steps)
     policy = load_policy(policy_spec)(seed=case.seed)
@@ -297,6 +304,18 @@ def _int_list(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
+def _region_size(text: str) -> int | str:
+    if text == WHOLE_MAP:
+        return WHOLE_MAP
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an int >= 1 or {WHOLE_MAP!r}, got {text!r}")
+    return value
+
+
 def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     parser = argparse.ArgumentParser(
         prog="python -m mapf_regions_env.evaluate", description=__doc__.split("\n")[0]
@@ -315,7 +334,12 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     parser.add_argument("--map-size", type=int, help="a custom square scale (with --num-agents)")
     parser.add_argument("--num-agents", type=int, help="agents for --map-size, or the first k of each .scen")
     parser.add_argument("--max-episode-steps", type=int)
-    parser.add_argument("--region-size", type=int, default=10)
+    parser.add_argument(
+        "--region-size",
+        type=_region_size,
+        default=10,
+        help=f"region side (an int >= 1), or {WHOLE_MAP!r}: the whole map is one region (flat)",
+    )
     parser.add_argument("--fov", type=int, default=11)
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--record", type=int, default=0, help="record the first N cases as animations")

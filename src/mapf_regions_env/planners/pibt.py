@@ -1,0 +1,279 @@
+"""PIBT (priority inheritance with backtracking, Okumura et al. 2022) over the environment's own
+observations: a decentralised low-level controller and a one-step collision shield (CS-PIBT style).
+
+`pibt_moves` is the one-step core: agents plan in decreasing priority; an agent that wants a cell
+another (undecided) agent stands on pushes it, and the pushed agent plans next with the pusher's cell
+forbidden (no swaps); a pushed agent that finds no cell stays and its pusher tries its next choice.
+The result has no vertex and no swap conflict, so the simulator executes every move unreverted
+(following and rotations of three or more are allowed there).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..regions import DELTAS, OPPOSITE
+
+_BLOCKED = -1  # the cell id of a masked candidate: permanently reserved, so never taken
+
+
+def _check_shape(name: str, value: np.ndarray, shape: tuple[int, ...]) -> None:
+    if value.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {value.shape}")
+
+
+def pibt_moves(
+    preferences: np.ndarray,
+    positions: np.ndarray,
+    action_mask: np.ndarray,
+    priority: np.ndarray,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """(M,) int64 conflict-free actions: each agent tries its actions by decreasing `preferences`
+    (M, 5) (masked ones never, stay always allowed), higher `priority` (M,) first, ties by `rng`."""
+    prefs = np.asarray(preferences, dtype=np.float64)
+    pos = np.asarray(positions)
+    if pos.ndim != 2 or pos.shape[1] != 2 or pos.dtype.kind not in "iu":
+        raise ValueError(f"positions must be an (M, 2) integer array, got {pos.dtype} {pos.shape}")
+    m = pos.shape[0]
+    _check_shape("preferences", prefs, (m, 5))
+    mask = np.asarray(action_mask)
+    _check_shape("action_mask", mask, (m, 5))
+    prio = np.asarray(priority, dtype=np.float64)
+    _check_shape("priority", prio, (m,))
+    if np.isnan(prefs).any():
+        raise ValueError("preferences must not hold NaN")
+    if np.isnan(prio).any():
+        raise ValueError("priority must not hold NaN")
+    if m == 0:
+        return np.zeros(0, dtype=np.int64)
+    allowed = mask.astype(bool)
+    allowed[:, 0] = True
+    # Cells as ints on a grid padded by one (a neighbour may lie just outside the positions' box).
+    pos = pos.astype(np.int64)
+    width = int(pos[:, 1].max()) + 3
+    cell = (pos[:, 0] + 1) * width + pos[:, 1] + 1
+    step = DELTAS[:, 0] * width + DELTAS[:, 1]
+    if len(np.unique(cell)) != m:
+        raise ValueError("positions must be distinct cells")
+    # Candidate order per agent: preference descending, ties at random; masked actions go last.
+    keys = np.where(allowed, prefs, -np.inf)
+    order = np.lexsort((rng.random((m, 5)), -keys), axis=1)
+    ranked_allowed = np.take_along_axis(allowed, order, axis=1)
+    targets = cell[:, None] + step[order]
+    targets[~ranked_allowed] = _BLOCKED
+    agents_order = np.lexsort((rng.random(m), -prio))
+
+    # Fast path, exactly PIBT: an agent whose first choice is a cell no other agent stands on or may
+    # enter ends up there whatever the order (nobody can reserve it, and taking it pushes nobody).
+    cand = targets[ranked_allowed]
+    owner = np.repeat(np.arange(m), ranked_allowed.sum(axis=1))
+    lo = int(cand.min())
+    claim = np.empty(int(cand.max()) - lo + 1, dtype=np.int64)
+    claim[cand - lo] = owner
+    contested = np.zeros(claim.size, dtype=bool)
+    contested[cand[claim[cand - lo] != owner] - lo] = True
+    first = targets[:, 0]
+    free_first = ~contested[first - lo]
+    nxt = np.where(free_first, first, -1)
+
+    slow = np.flatnonzero(~free_first)
+    if slow.size:
+        _plan(agents_order[~free_first[agents_order]], targets, cell, nxt)
+    return _actions(cell, nxt, width)
+
+
+def _plan(agents: np.ndarray, targets: np.ndarray, cell: np.ndarray, nxt: np.ndarray) -> None:
+    """The sequential PIBT recursion (as an explicit stack) for the agents not settled yet, in
+    priority order; fills `nxt` (next cell per agent, -1 = undecided) in place."""
+    cand = targets.tolist()
+    here = cell.tolist()
+    nx = nxt.tolist()
+    occ_now = dict(zip(here, range(len(here))))
+    occ_next: dict[int, int] = {_BLOCKED: -1}
+    for root in agents.tolist():
+        if nx[root] >= 0:
+            continue
+        stack = [[root, -1, 0]]  # agent, its pusher, index of its next candidate
+        while stack:
+            frame = stack[-1]
+            a, pusher, k = frame
+            options = cand[a]
+            forbidden = here[pusher] if pusher >= 0 else _BLOCKED
+            status = 0  # 0: no cell left, 1: pushed someone, 2: settled
+            while k < 5:
+                u = options[k]
+                k += 1
+                if u in occ_next or u == forbidden:
+                    continue
+                occ_next[u] = a
+                nx[a] = u
+                b = occ_now.get(u, -1)
+                if b >= 0 and nx[b] < 0:  # push the undecided agent standing there
+                    frame[2] = k
+                    stack.append([b, a, 0])
+                    status = 1
+                else:
+                    status = 2
+                break
+            if status == 2:  # so is every agent below it (their reservations stand)
+                break
+            if status == 0:  # stay; the pusher (if any) tries its next candidate
+                occ_next[here[a]] = a
+                nx[a] = here[a]
+                stack.pop()
+    nxt[:] = nx
+
+
+def _actions(cell: np.ndarray, nxt: np.ndarray, width: int) -> np.ndarray:
+    diff = nxt - cell
+    actions = np.zeros(cell.size, dtype=np.int64)
+    for a, d in enumerate((-width, width, -1, 1), start=1):
+        actions[diff == d] = a
+    return actions
+
+
+def _check_obs(obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(positions, heuristic, action_mask) of the stacked observations, or a ValueError."""
+    for key in ("position", "heuristic", "action_mask"):
+        if key not in obs:
+            raise ValueError(
+                f"observations must hold {key!r} (stacked arrays plus 'position'), got {sorted(obs)}"
+            )
+    pos = np.asarray(obs["position"])
+    if pos.ndim != 2 or pos.shape[1] != 2 or pos.dtype.kind not in "iu":
+        raise ValueError(f"obs['position'] must be an (M, 2) integer array, got {pos.dtype} {pos.shape}")
+    m = pos.shape[0]
+    heuristic = np.asarray(obs["heuristic"])
+    if heuristic.ndim != 4 or heuristic.shape[:2] != (m, 4) or heuristic.shape[2] != heuristic.shape[3]:
+        raise ValueError(f"obs['heuristic'] must have shape ({m}, 4, l, l), got {heuristic.shape}")
+    if heuristic.shape[-1] < 3 or heuristic.shape[-1] % 2 == 0:
+        raise ValueError(f"PIBT needs an odd field of view of at least 3, got {heuristic.shape[-1]}")
+    mask = np.asarray(obs["action_mask"])
+    _check_shape("obs['action_mask']", mask, (m, 5))
+    return pos, heuristic, mask
+
+
+class _Priorities:
+    """PIBT priorities kept across calls: 1 + steps since the agent's last new subgoal + a random
+    fraction fixed per episode; just the fraction on its goal vertex (distance 0: it yields to all).
+
+    A new subgoal shows as heuristic channels in the agent's view that differ from those the
+    previous observation showed for the same cells (a change that leaves every shared cell's
+    channels as they were is not seen, and changes nothing the agent could read); a new episode
+    shows as a change of M or of the view, or as a jump of any agent."""
+
+    def __init__(self, rng: np.random.Generator):
+        self.rng = rng
+        self.reset()
+
+    def reset(self) -> None:
+        self._pos: np.ndarray | None = None
+
+    def __call__(self, pos: np.ndarray, heuristic: np.ndarray) -> np.ndarray:
+        m, f = pos.shape[0], heuristic.shape[-1]
+        c = f // 2
+        pos = pos.astype(np.int64)
+        at_goal = ~heuristic[:, :, c, c].any(axis=1)
+        h = heuristic.astype(np.uint8, copy=False)
+        packed = h[:, 0] | (h[:, 1] << 1) | (h[:, 2] << 2) | (h[:, 3] << 3)  # (M, l, l) nibbles
+        prev = self._pos
+        delta = None
+        if prev is not None and prev.shape == pos.shape and self._packed.shape == packed.shape:
+            delta = pos - prev
+            if (np.abs(delta).sum(axis=1) > 1).any():
+                delta = None
+        if delta is None:  # a new episode
+            self.elapsed = np.zeros(m, dtype=np.int64)
+            self.fraction = self.rng.random(m)
+        else:
+            changed = np.zeros(m, dtype=bool)
+            code = (delta[:, 0] + 1) * 3 + delta[:, 1] + 1
+            for dr, dc in DELTAS.tolist():  # the view's cell (i, j) was (i + dr, j + dc) before
+                g = np.flatnonzero(code == (dr + 1) * 3 + dc + 1)
+                if g.size:
+                    r0, r1, c0, c1 = max(0, -dr), f - max(0, dr), max(0, -dc), f - max(0, dc)
+                    now = packed[g, r0:r1, c0:c1]
+                    before = self._packed[g, r0 + dr : r1 + dr, c0 + dc : c1 + dc]
+                    changed[g] = (now != before).reshape(g.size, -1).any(axis=1)
+            self.elapsed += 1
+            self.elapsed[changed] = 0
+        self.elapsed[at_goal] = 0
+        self._pos = pos
+        self._packed = packed
+        return np.where(at_goal, 0.0, 1.0 + self.elapsed) + self.fraction
+
+
+def distance_preferences(
+    heuristic: np.ndarray, agents: np.ndarray | None = None, obstacles: np.ndarray | None = None
+) -> np.ndarray:
+    """(M, 5) preferences = minus the exact change of the distance to the subgoal for each move
+    (stay 0), read from the heuristic bits at the agent's cell (the neighbour is one closer) and at
+    each neighbour pointing back (one farther). Tie-breaks below one distance step: with `agents`
+    (M, l, l) a cell another agent stands on ranks below an equally good free one (PIBT's usual
+    rule); with `obstacles` (M, l, l) a cell with fewer free neighbours ranks higher, so that an agent
+    pushed aside steps into a side pocket rather than along the pusher's corridor, and staying ranks
+    above a move that keeps the distance."""
+    c = heuristic.shape[-1] // 2
+    m = heuristic.shape[0]
+    prefs = np.zeros((m, 5))
+    free = None
+    if obstacles is not None and c >= 2:
+        free = 1.0 - obstacles[:, c - 2 : c + 3, c - 2 : c + 3]
+    for k in range(1, 5):
+        dr, dc = DELTAS[k]
+        closer = heuristic[:, k - 1, c, c]
+        farther = heuristic[:, OPPOSITE[k] - 1, c + dr, c + dc]
+        prefs[:, k] = closer.astype(np.float64) - farther
+        if agents is not None:
+            prefs[:, k] -= 0.25 * agents[:, c + dr, c + dc]
+        if free is not None:
+            r, q = 2 + dr, 2 + dc
+            degree = free[:, r - 1, q] + free[:, r + 1, q] + free[:, r, q - 1] + free[:, r, q + 1]
+            prefs[:, k] -= 0.05 * degree
+    return prefs
+
+
+class PIBTController:
+    """Decentralised low-level controller: PIBT over each agent's own heuristic channels.
+
+    Reads the stacked primitive observations plus `obs["position"]` (M, 2), as the options level
+    passes them; works as `low_level` there and in the primitive env with any meta controller.
+    Priorities are kept across calls (see `_Priorities`); a new episode is detected from the
+    positions, and `reset()` forces one."""
+
+    def __init__(self, seed: int | None = 0):
+        self.rng = np.random.default_rng(seed)
+        self._priorities = _Priorities(self.rng)
+
+    def reset(self) -> None:
+        self._priorities.reset()
+
+    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        pos, heuristic, mask = _check_obs(obs)
+        grids = {}
+        for key in ("agents", "obstacles"):
+            if key in obs:
+                grids[key] = np.asarray(obs[key])
+                _check_shape(f"obs[{key!r}]", grids[key], (pos.shape[0], *heuristic.shape[2:]))
+        prefs = distance_preferences(heuristic, grids.get("agents"), grids.get("obstacles"))
+        return pibt_moves(prefs, pos, mask, self._priorities(pos, heuristic), self.rng)
+
+
+class PIBTShield:
+    """One-step collision shield: any policy's per-agent action preferences (probabilities, logits)
+    become conflict-free moves with `pibt_moves`, priorities as in `PIBTController`. An agent's top
+    preference is kept whenever no other agent can contest its cell."""
+
+    def __init__(self, seed: int | None = 0):
+        self.rng = np.random.default_rng(seed)
+        self._priorities = _Priorities(self.rng)
+
+    def reset(self) -> None:
+        self._priorities.reset()
+
+    def __call__(self, preferences: np.ndarray, obs: dict[str, np.ndarray]) -> np.ndarray:
+        pos, heuristic, mask = _check_obs(obs)
+        prefs = np.asarray(preferences, dtype=np.float64)
+        _check_shape("preferences", prefs, (pos.shape[0], 5))
+        return pibt_moves(prefs, pos, mask, self._priorities(pos, heuristic), self.rng)

@@ -1,0 +1,263 @@
+"""PIBT: exact one-step moves on hand-built cases, never a conflict on random instances, the
+controller as a low level (options env, harness) and the one-step shield."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import make_instance
+from mapf_regions_env.config import EnvConfig
+from mapf_regions_env.controllers import ShortestRoutePolicy
+from mapf_regions_env.envs.core import MAPFCore
+from mapf_regions_env.envs.options import OptionsJointEnv
+from mapf_regions_env.evaluate import BUILTIN_POLICIES, WHOLE_MAP, evaluate, main, table_i_cases
+from mapf_regions_env.instances import generate_instance
+from mapf_regions_env.planners import PIBTController, PIBTShield, pibt_moves
+from mapf_regions_env.regions import DELTAS
+from mapf_regions_env.simulator import Simulator
+
+CORRIDOR = """
+@@@@@@@@@
+@.......@
+@@@@.@@@@
+@@@@@@@@@
+"""
+NOTCH = (2, 4)
+
+
+def one_hot(actions, low=0.0) -> np.ndarray:
+    prefs = np.full((len(actions), 5), low)
+    prefs[np.arange(len(actions)), actions] = 1.0
+    return prefs
+
+
+def mask_of(sim: Simulator) -> np.ndarray:
+    return (~sim.blocked.reshape(-1, 5)[sim.pos]).astype(np.int8)
+
+
+def step_checked(sim: Simulator, actions: np.ndarray) -> None:
+    """Step and assert that no conflict happened and every chosen move was executed."""
+    expected = sim.positions() + DELTAS[actions]
+    ev = sim.step(actions)
+    assert ev.collisions_agents == 0 and ev.collisions_obstacles == 0
+    np.testing.assert_array_equal(sim.positions(), expected)
+
+
+def run_episode(instance, seed: int, steps: int = 60) -> tuple[MAPFCore, list[np.ndarray]]:
+    """A flat episode driven by PIBTController, each step checked; returns the core and positions."""
+    core = MAPFCore(EnvConfig(region_size=instance.shape, max_episode_steps=steps), instance)
+    obs = core.reset(seed)
+    ctl = PIBTController(seed)
+    seen = [core.positions()]
+    while not (core.terminated or core.truncated):
+        actions = ctl({**obs, "position": core.positions()})
+        expected = core.positions() + DELTAS[actions]
+        obs, _ = core.step(actions)
+        assert core.last_events.collisions_agents == 0 and core.last_events.collisions_obstacles == 0
+        np.testing.assert_array_equal(core.positions(), expected)
+        seen.append(core.positions())
+    return core, seen
+
+
+def test_push_into_the_detour_cell_exact():
+    """The higher agent takes the lower one's cell; the lower one may neither swap nor stay, and
+    goes into the side cell (its third choice)."""
+    pos = np.array([[1, 3], [1, 4]])  # A left of B, B above the notch
+    prefs = np.array([[0, 0, 0, 0, 1.0], [0.5, 0, 0.2, 1.0, 0]])  # A: right; B: left > stay > down
+    inst = make_instance(CORRIDOR, pos, [(1, 7), (1, 1)])
+    sim = Simulator(inst)
+    actions = pibt_moves(prefs, pos, mask_of(sim), np.array([2.0, 1.0]), np.random.default_rng(0))
+    np.testing.assert_array_equal(actions, [4, 2])
+    step_checked(sim, actions)
+    # with the priorities the other way round, B moves left and pushes A back
+    actions = pibt_moves(prefs, pos, mask_of(Simulator(inst)), np.array([1.0, 2.0]), np.random.default_rng(0))
+    np.testing.assert_array_equal(actions, [3, 3])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_corridor_swap_needs_the_detour_cell(seed):
+    inst = make_instance(CORRIDOR, [(1, 2), (1, 6)], [(1, 6), (1, 2)])
+    core, seen = run_episode(inst, seed)
+    assert core.terminated and core.metrics()["makespan"] <= 12
+    assert any((p == NOTCH).all(axis=1).any() for p in seen)  # one of them waited in the side cell
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_agent_parked_on_its_goal_lets_another_pass(seed):
+    inst = make_instance(CORRIDOR, [(1, 1), (1, 4)], [(1, 7), (1, 4)])
+    core, seen = run_episode(inst, seed)
+    assert core.terminated and core.metrics()["makespan"] == 6  # A: 6 moves; B: aside and back
+    assert seen[3][1].tolist() == list(NOTCH)
+
+
+@pytest.mark.parametrize("agents", [3, 4])
+def test_rotation_around_a_block(agents):
+    """Clockwise around a 2x2 block: 3 agents follow into the free cell, 4 rotate; all move."""
+    text = """
+    @@@@
+    @..@
+    @..@
+    @@@@
+    """
+    cycle = [(1, 1), (1, 2), (2, 2), (2, 1)]
+    moves = [4, 2, 3, 1]  # right, down, left, up: each to the next cell of the cycle
+    starts = cycle[:agents]
+    inst = make_instance(text, starts, starts)
+    sim = Simulator(inst)
+    prefs = one_hot(moves[:agents])
+    for prio in (np.arange(agents, dtype=float), np.arange(agents, dtype=float)[::-1]):
+        actions = pibt_moves(prefs, np.array(starts), mask_of(sim), prio, np.random.default_rng(1))
+        np.testing.assert_array_equal(actions, moves[:agents])
+    step_checked(sim, actions)
+    assert sim.positions().tolist() == [list(c) for c in (cycle + cycle)[1 : agents + 1]]
+
+
+def test_random_instances_never_conflict():
+    """Random preferences and priorities on dense small maps: every move executes, uncontested
+    first choices are always kept."""
+    rng = np.random.default_rng(0)
+    for k in range(40):
+        side = int(rng.integers(5, 13))
+        m = int(rng.integers(2, side * side // 4 + 3))
+        inst = generate_instance((side, side), m, obstacle_density=0.2, seed=k)
+        sim = Simulator(inst)
+        for _ in range(15):
+            prefs = rng.normal(size=(m, 5))
+            prefs[rng.random((m, 5)) < 0.1] = prefs.max()  # some exact ties
+            mask = mask_of(sim)
+            actions = pibt_moves(prefs, sim.positions(), mask, rng.random(m), rng)
+            allowed = mask.astype(bool)
+            allowed[:, 0] = True
+            assert actions.dtype == np.int64 and allowed[np.arange(m), actions].all()
+            keys = np.where(allowed, prefs, -np.inf)
+            top = keys.argmax(axis=1)
+            strict = (keys == keys.max(axis=1, keepdims=True)).sum(axis=1) == 1
+            counts = np.bincount(sim.next_cell[(sim.pos[:, None] * 5 + np.arange(5))[allowed]])
+            uncontested = strict & (counts[sim.next_cell[sim.pos * 5 + top]] == 1)
+            np.testing.assert_array_equal(actions[uncontested], top[uncontested])
+            step_checked(sim, actions)
+
+
+def test_controller_as_options_low_level_reaches_the_goals():
+    inst = generate_instance((30, 30), 12, seed=3)
+    env = OptionsJointEnv(instance=inst, low_level=PIBTController(0), region_size=10, max_episode_steps=200)
+    obs, _ = env.reset(seed=0)
+    meta = ShortestRoutePolicy(0)
+    done = False
+    while not done:
+        obs, _, term, trunc, _ = env.step(meta(obs))
+        done = term or trunc
+    m = env.metrics()
+    assert term and m["collisions_agents"] == 0 and m["collisions_obstacles"] == 0
+
+
+def test_harness_pibt_policy_flat_and_hierarchy(tmp_path):
+    assert "pibt" in BUILTIN_POLICIES
+    cases = table_i_cases([40], 3, seed=0)
+    for region_size in (WHOLE_MAP, 10):
+        rows = evaluate(cases, "pibt", {"region_size": region_size}, progress=False)
+        assert [r["success"] for r in rows] == [1.0] * 3
+        assert all(r["collisions_agents"] == 0 and r["collisions_obstacles"] == 0 for r in rows)
+        if region_size == WHOLE_MAP:
+            assert max(r["makespan_ratio"] for r in rows) <= 1.05
+    rows = main(["--policy", "pibt", "--scales", "40", "--cases", "1", "--region-size", "map",
+                 "--out", str(tmp_path), "--no-progress"])  # fmt: skip
+    assert rows[0]["success"] == 1.0
+
+
+@pytest.mark.parametrize("bad", ["0", "-3", "flat"])
+def test_harness_rejects_a_bad_region_size(bad, capsys):
+    with pytest.raises(SystemExit):
+        main(["--policy", "pibt", "--region-size", bad, "--no-progress"])
+    assert f"expected an int >= 1 or 'map', got {bad!r}" in capsys.readouterr().err
+
+
+def test_controller_detects_a_new_episode():
+    inst = generate_instance((20, 20), 6, seed=1)
+    core = MAPFCore(EnvConfig(region_size=20, max_episode_steps=100), inst)
+    ctl = PIBTController(0)
+    obs = core.reset(0)
+    for _ in range(3):
+        obs, _ = core.step(ctl({**obs, "position": core.positions()}))
+    elapsed = ctl._priorities.elapsed.copy()
+    assert elapsed.max() == 2  # 3 calls, same subgoals: 2 steps since the first
+    other = MAPFCore(EnvConfig(map_size=20, num_agents=6, region_size=20), None)
+    obs = other.reset(5)  # another episode: agents jump
+    ctl({**obs, "position": other.positions()})
+    assert ctl._priorities.elapsed.max() == 0
+
+
+def test_priority_resets_on_a_new_subgoal():
+    """Under the hierarchy, an agent's elapsed time restarts exactly when its subgoal changes."""
+    inst = generate_instance((40, 40), 16, seed=2)
+    core = MAPFCore(EnvConfig(region_size=10, max_episode_steps=60), inst)
+    ctl = PIBTController(0)
+    obs = core.reset(0)
+    resets = 0
+    keys = before = None
+    for _ in range(40):
+        actions = ctl({**obs, "position": core.positions()})
+        after = ctl._priorities.elapsed.copy()
+        if keys is not None:
+            changed = core.keys != keys
+            off_goal = ~core.sim.on_goal
+            assert (after[changed] == 0).all()
+            np.testing.assert_array_equal(after[~changed & off_goal], before[~changed & off_goal] + 1)
+            resets += changed.sum()
+        keys, before = core.keys.copy(), after
+        obs, _ = core.step(actions)
+    assert resets > 5
+
+
+def test_shield_resolves_conflicting_argmax_and_keeps_uncontested_choices():
+    text = """
+    @@@@@@@@@@
+    @........@
+    @........@
+    @@@@@@@@@@
+    """
+    # 0 and 1 want to swap; 2 (down) and 3 (left) both want (2, 4); 4's cell below is uncontested
+    starts = [(1, 1), (1, 2), (1, 4), (2, 5), (1, 8)]
+    argmax = [4, 3, 2, 3, 2]
+    inst = make_instance(text, starts, [(1, 6), (1, 1), (1, 3), (2, 1), (2, 8)])
+    core = MAPFCore(EnvConfig(region_size=inst.shape), inst)
+    obs = core.reset(0)
+    shield = PIBTShield(0)
+    actions = shield(one_hot(argmax, low=0.1), {**obs, "position": core.positions()})
+    expected = core.positions() + DELTAS[actions]
+    core.step(actions)
+    assert core.last_events.collisions_agents == 0
+    np.testing.assert_array_equal(core.positions(), expected)
+    assert actions[4] == 2  # uncontested top preference kept
+    assert not (actions[0] == 4 and actions[1] == 3)  # no swap
+    assert not (actions[2] == 2 and actions[3] == 3)  # not both onto (2, 4)
+    assert (actions[[0, 1]] == [4, 3]).sum() == 1 and (actions[[2, 3]] == [2, 3]).sum() == 1
+    core.reset(0)  # unshielded, the same argmax collides twice
+    core.step(np.array(argmax))
+    assert core.last_events.collisions_agents == 2
+
+
+def test_bad_shapes_raise():
+    rng = np.random.default_rng(0)
+    pos, mask, prio = np.array([[0, 0], [0, 1]]), np.ones((2, 5), np.int8), np.zeros(2)
+    with pytest.raises(ValueError, match=r"preferences must have shape \(2, 5\), got \(2, 4\)"):
+        pibt_moves(np.zeros((2, 4)), pos, mask, prio, rng)
+    with pytest.raises(ValueError, match="positions must be an \\(M, 2\\) integer array"):
+        pibt_moves(np.zeros((2, 5)), pos.astype(float), mask, prio, rng)
+    with pytest.raises(ValueError, match=r"priority must have shape \(2,\), got \(3,\)"):
+        pibt_moves(np.zeros((2, 5)), pos, mask, np.zeros(3), rng)
+    with pytest.raises(ValueError, match="action_mask must have shape"):
+        pibt_moves(np.zeros((2, 5)), pos, mask[:1], prio, rng)
+    with pytest.raises(ValueError, match="NaN"):
+        pibt_moves(np.full((2, 5), np.nan), pos, mask, prio, rng)
+    with pytest.raises(ValueError, match="distinct"):
+        pibt_moves(np.zeros((2, 5)), np.array([[0, 0], [0, 0]]), mask, prio, rng)
+    core = MAPFCore(EnvConfig(map_size=20, num_agents=4, region_size=20), None)
+    obs = core.reset(0)
+    with pytest.raises(ValueError, match="'position'"):
+        PIBTController(0)(obs)
+    with pytest.raises(ValueError, match=r"preferences must have shape \(4, 5\), got \(5, 5\)"):
+        PIBTShield(0)(np.zeros((5, 5)), {**obs, "position": core.positions()})
+    with pytest.raises(ValueError, match="obs\\['heuristic'\\] must have shape"):
+        PIBTController(0)({**obs, "heuristic": obs["heuristic"][:2], "position": core.positions()})
