@@ -204,22 +204,15 @@ class _Priorities:
         return np.where(at_goal, 0.0, 1.0 + self.elapsed) + self.fraction
 
 
-def distance_preferences(
-    heuristic: np.ndarray, agents: np.ndarray | None = None, obstacles: np.ndarray | None = None
-) -> np.ndarray:
+def distance_preferences(heuristic: np.ndarray, agents: np.ndarray | None = None) -> np.ndarray:
     """(M, 5) preferences = minus the exact change of the distance to the subgoal for each move
     (stay 0), read from the heuristic bits at the agent's cell (the neighbour is one closer) and at
-    each neighbour pointing back (one farther). Tie-breaks below one distance step: with `agents`
-    (M, l, l) a cell another agent stands on ranks below an equally good free one (PIBT's usual
-    rule); with `obstacles` (M, l, l) a cell with fewer free neighbours ranks higher, so that an agent
-    pushed aside steps into a side pocket rather than along the pusher's corridor, and staying ranks
-    above a move that keeps the distance."""
+    each neighbour pointing back (one farther). With `agents` (M, l, l), a cell another agent stands
+    on ranks just below an equally good free one (PIBT's usual tie-break); other ties stay exact, for
+    the random tie-break of `pibt_moves` (a fixed rule there, e.g. "side pockets first", can lock
+    two agents into a cycle that random ties leave)."""
     c = heuristic.shape[-1] // 2
-    m = heuristic.shape[0]
-    prefs = np.zeros((m, 5))
-    free = None
-    if obstacles is not None and c >= 2:
-        free = 1.0 - obstacles[:, c - 2 : c + 3, c - 2 : c + 3]
+    prefs = np.zeros((heuristic.shape[0], 5))
     for k in range(1, 5):
         dr, dc = DELTAS[k]
         closer = heuristic[:, k - 1, c, c]
@@ -227,10 +220,6 @@ def distance_preferences(
         prefs[:, k] = closer.astype(np.float64) - farther
         if agents is not None:
             prefs[:, k] -= 0.25 * agents[:, c + dr, c + dc]
-        if free is not None:
-            r, q = 2 + dr, 2 + dc
-            degree = free[:, r - 1, q] + free[:, r + 1, q] + free[:, r, q - 1] + free[:, r, q + 1]
-            prefs[:, k] -= 0.05 * degree
     return prefs
 
 
@@ -251,12 +240,11 @@ class PIBTController:
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         pos, heuristic, mask = _check_obs(obs)
-        grids = {}
-        for key in ("agents", "obstacles"):
-            if key in obs:
-                grids[key] = np.asarray(obs[key])
-                _check_shape(f"obs[{key!r}]", grids[key], (pos.shape[0], *heuristic.shape[2:]))
-        prefs = distance_preferences(heuristic, grids.get("agents"), grids.get("obstacles"))
+        agents = obs.get("agents")
+        if agents is not None:
+            agents = np.asarray(agents)
+            _check_shape("obs['agents']", agents, (pos.shape[0], *heuristic.shape[2:]))
+        prefs = distance_preferences(heuristic, agents)
         return pibt_moves(prefs, pos, mask, self._priorities(pos, heuristic), self.rng)
 
 
