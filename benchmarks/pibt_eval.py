@@ -10,11 +10,12 @@ Per scale, `mapf_regions_env.evaluate.evaluate` runs the `pibt` policy (shortest
 240/320/400 by default) in two modes: `flat` (`region_size="map"`: the whole map is one region, so
 the subgoal is the goal vertex from the start: plain PIBT) and `hierarchy` (10x10 regions, the
 environment's default). Reported: SR, AS/LB, MS/LB, CA, CO (means over cases) and the controller's
-wall time per call (one call per primitive step, `time.perf_counter` around `PIBTController`
-alone: the env's step and observations are not in it), mean / median / p90 over every step of every
-case. `--flat-scales` defaults to 40..240: a flat reset at 320 and 400 precomputes one goal-vertex
-heuristic map over the whole map per agent (about a minute and 11 GB at 400), too much for this
-machine until the region maps shrink.
+time per call (one call per primitive step, around `PIBTController` alone: the env's step and
+observations are not in it) over every step of every case: this thread's CPU time
+(`time.thread_time`, mean / median / p90; on a shared machine the wall time also counts the time
+the process waits for a core) and the wall time's median. `--flat-scales` defaults to 40..240: a
+flat reset at 320 and 400 precomputes one goal-vertex heuristic map over the whole map per agent
+(about a minute and 11 GB at 400), too much for this machine until the region maps shrink.
 
 Output: a markdown table on stdout and `--json` with `date`, `machine`, `settings`, `summary` (one
 entry per mode and scale) and `rows` (the harness's CSV rows).
@@ -38,19 +39,19 @@ from policy_decision_time import cpu_model, git_state
 
 SCALES = [40, 80, 160, 240, 320, 400]
 CASES = {40: 20, 80: 20, 160: 20, 240: 5, 320: 5, 400: 5}
-STEP_TIMES: list[float] = []  # seconds per controller call, filled by TimedPIBT (one process)
+STEP_TIMES: list[tuple[float, float]] = []  # (wall, thread CPU) s per controller call, one process
 
 
 class TimedController:
-    """`PIBTController` with a stopwatch around each call."""
+    """`PIBTController` with a stopwatch (wall and this thread's CPU time) around each call."""
 
     def __init__(self, seed: int):
         self.controller = PIBTController(seed)
 
     def __call__(self, obs):
-        start = time.perf_counter()
+        wall, cpu = time.perf_counter(), time.thread_time()
         actions = self.controller(obs)
-        STEP_TIMES.append(time.perf_counter() - start)
+        STEP_TIMES.append((time.perf_counter() - wall, time.thread_time() - cpu))
         return actions
 
 
@@ -62,11 +63,11 @@ def timed_pibt(seed: int) -> Policy:
 timed_pibt.name = "pibt"
 
 
-def summarise(mode: str, side: int, rows: list[dict], times: list[float]) -> dict:
+def summarise(mode: str, side: int, rows: list[dict], times: list[tuple[float, float]]) -> dict:
     def mean(key: str) -> float:
         return float(np.nanmean([float(r[key]) for r in rows]))
 
-    ms = np.asarray(times) * 1e3
+    wall_ms, cpu_ms = (np.asarray(times) * 1e3).T
     return {
         "mode": mode,
         "scale": rows[0]["scale"],
@@ -81,25 +82,28 @@ def summarise(mode: str, side: int, rows: list[dict], times: list[float]) -> dic
         "AS": mean("average_steps"),
         "MS": mean("makespan"),
         "wall_s": mean("wall_s"),
-        "steps": int(ms.size),
-        "controller_ms_mean": float(ms.mean()),
-        "controller_ms_median": float(np.median(ms)),
-        "controller_ms_p90": float(np.percentile(ms, 90)),
+        "steps": int(cpu_ms.size),
+        "controller_cpu_ms_mean": float(cpu_ms.mean()),
+        "controller_cpu_ms_median": float(np.median(cpu_ms)),
+        "controller_cpu_ms_p90": float(np.percentile(cpu_ms, 90)),
+        "controller_wall_ms_mean": float(wall_ms.mean()),
+        "controller_wall_ms_median": float(np.median(wall_ms)),
+        "controller_wall_ms_p90": float(np.percentile(wall_ms, 90)),
     }
 
 
 def markdown(summary: list[dict]) -> str:
     lines = [
         "| mode | scale | cases | SR | AS/LB | MS/LB (max) | CA | CO |"
-        " controller ms/step mean / median / p90 | wall s/case |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        " controller CPU ms/step mean / median / p90 | wall ms/step median | s/case |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in summary:
         lines.append(
             f"| {s['mode']} | {s['scale']} | {s['cases']} | {s['SR']:.2f} | {s['AS_LB']:.3f} | "
             f"{s['MS_LB']:.3f} ({s['MS_LB_max']:.3f}) | {s['CA']:.2f} | {s['CO']:.2f} | "
-            f"{s['controller_ms_mean']:.2f} / {s['controller_ms_median']:.2f} / "
-            f"{s['controller_ms_p90']:.2f} | "
+            f"{s['controller_cpu_ms_mean']:.2f} / {s['controller_cpu_ms_median']:.2f} / "
+            f"{s['controller_cpu_ms_p90']:.2f} | {s['controller_wall_ms_median']:.2f} | "
             f"{s['wall_s']:.1f} |"
         )
     return "\n".join(lines)
@@ -125,6 +129,7 @@ def main() -> None:
     args = parser.parse_args()
 
     load_before = os.getloadavg()
+    git = git_state()  # the code that runs (edits made during the run do not count)
     started = time.perf_counter()
     summary, rows_all = [], []
     for mode, scales, region_size in (
@@ -153,7 +158,7 @@ def main() -> None:
             "numpy": np.__version__,
             "load_before": load_before,
             "load_after": os.getloadavg(),
-            "git": git_state(),
+            "git": git,
         },
         "settings": {
             "flat_scales": args.flat_scales,

@@ -10,6 +10,7 @@ from conftest import make_instance
 from mapf_regions_env.config import EnvConfig
 from mapf_regions_env.controllers import ShortestRoutePolicy
 from mapf_regions_env.envs.core import MAPFCore
+from mapf_regions_env.envs.joint import PrimitiveJointEnv
 from mapf_regions_env.envs.options import OptionsJointEnv
 from mapf_regions_env.evaluate import BUILTIN_POLICIES, WHOLE_MAP, evaluate, main, table_i_cases
 from mapf_regions_env.instances import generate_instance
@@ -162,6 +163,25 @@ def test_controller_as_options_low_level_reaches_the_goals():
     assert term and m["collisions_agents"] == 0 and m["collisions_obstacles"] == 0
 
 
+def test_controller_in_the_primitive_env_with_another_meta_controller():
+    """A random region route (any valid direction): PIBT's moves still all execute, conflict-free."""
+
+    def random_route(core, agents):
+        valid = core.valid_directions(agents)[:, 1:]
+        return np.argmax(np.where(valid, core.np_random.random(valid.shape), -1.0), axis=1) + 1
+
+    env = PrimitiveJointEnv(map_size=40, num_agents=24, region_size=10, meta_controller=random_route)
+    obs, _ = env.reset(seed=4)
+    ctl = PIBTController(4)
+    for _ in range(60):
+        actions = ctl({**obs, "position": env.positions()})
+        expected = env.positions() + DELTAS[actions]
+        obs, _, _, _, info = env.step(actions)
+        np.testing.assert_array_equal(env.positions(), expected)
+        assert not info["collided"].any()
+    assert env.metrics()["collisions_agents"] == 0
+
+
 def test_harness_pibt_policy_flat_and_hierarchy(tmp_path):
     assert "pibt" in BUILTIN_POLICIES
     cases = table_i_cases([40], 3, seed=0)
@@ -246,6 +266,15 @@ def test_shield_resolves_conflicting_argmax_and_keeps_uncontested_choices():
     core.reset(0)  # unshielded, the same argmax collides twice
     core.step(np.array(argmax))
     assert core.last_events.collisions_agents == 2
+
+
+def test_masked_actions_are_never_taken_whatever_their_preference():
+    pos = np.array([[0, 0], [2, 2]])
+    mask = np.array([[1, 0, 1, 0, 1], [1, 1, 0, 0, 0]], np.int8)  # 0: down or right; 1: up
+    prefs = np.array([[-np.inf, np.inf, 0.0, np.inf, -np.inf], [-np.inf] * 5])
+    for seed in range(10):
+        actions = pibt_moves(prefs, pos, mask, np.zeros(2), np.random.default_rng(seed))
+        assert actions[0] == 2 and actions[1] in (0, 1)
 
 
 def test_bad_shapes_raise():

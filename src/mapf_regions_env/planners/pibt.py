@@ -57,8 +57,7 @@ def pibt_moves(
     if len(np.unique(cell)) != m:
         raise ValueError("positions must be distinct cells")
     # Candidate order per agent: preference descending, ties at random; masked actions go last.
-    keys = np.where(allowed, prefs, -np.inf)
-    order = np.lexsort((rng.random((m, 5)), -keys), axis=1)
+    order = np.lexsort((rng.random((m, 5)), -prefs, ~allowed), axis=1)
     ranked_allowed = np.take_along_axis(allowed, order, axis=1)
     targets = cell[:, None] + step[order]
     targets[~ranked_allowed] = _BLOCKED
