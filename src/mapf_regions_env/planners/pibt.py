@@ -76,8 +76,7 @@ def pibt_moves(
     free_first = ~contested[first - lo]
     nxt = np.where(free_first, first, -1)
 
-    slow = np.flatnonzero(~free_first)
-    if slow.size:
+    if not free_first.all():
         _plan(agents_order[~free_first[agents_order]], targets, cell, nxt)
     return _actions(cell, nxt, width)
 
@@ -207,9 +206,9 @@ def distance_preferences(heuristic: np.ndarray, agents: np.ndarray | None = None
     """(M, 5) preferences = minus the exact change of the distance to the subgoal for each move
     (stay 0), read from the heuristic bits at the agent's cell (the neighbour is one closer) and at
     each neighbour pointing back (one farther). With `agents` (M, l, l), a cell another agent stands
-    on ranks just below an equally good free one (PIBT's usual tie-break); other ties stay exact, for
-    the random tie-break of `pibt_moves` (a fixed rule there, e.g. "side pockets first", can lock
-    two agents into a cycle that random ties leave)."""
+    on ranks just below an equally good free one (PIBT's usual tie-break); other ties stay exact for
+    the random tie-break of `pibt_moves` (a fixed rule can lock agents into a cycle that random
+    ties leave)."""
     c = heuristic.shape[-1] // 2
     prefs = np.zeros((heuristic.shape[0], 5))
     for k in range(1, 5):
@@ -227,8 +226,8 @@ class PIBTController:
 
     Reads the stacked primitive observations plus `obs["position"]` (M, 2), as the options level
     passes them; works as `low_level` there and in the primitive env with any meta controller.
-    Priorities are kept across calls (see `_Priorities`); a new episode is detected from the
-    positions, and `reset()` forces one."""
+    Priorities are kept across calls (see `_Priorities`): call it once per env step (it counts the
+    steps by its calls); a new episode is detected from the positions, and `reset()` forces one."""
 
     def __init__(self, seed: int | None = 0):
         self.rng = np.random.default_rng(seed)
@@ -249,8 +248,9 @@ class PIBTController:
 
 class PIBTShield:
     """One-step collision shield: any policy's per-agent action preferences (probabilities, logits)
-    become conflict-free moves with `pibt_moves`, priorities as in `PIBTController`. An agent's top
-    preference is kept whenever no other agent can contest its cell."""
+    become conflict-free moves with `pibt_moves`, priorities as in `PIBTController` (so `obs` needs
+    `position`, `heuristic` and `action_mask`; one call per env step). An agent's top preference is
+    kept whenever no other agent can contest its cell."""
 
     def __init__(self, seed: int | None = 0):
         self.rng = np.random.default_rng(seed)
