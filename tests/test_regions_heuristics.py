@@ -46,8 +46,7 @@ def test_edges_only_where_an_agent_can_cross():
 
 
 def test_region_routes_use_only_the_goal_component():
-    # Two components: the left column pocket and the rest. The pocket's agent routes only along
-    # the pocket's own crossings.
+    # Two components: the left column pocket and the rest; routes never mix them.
     obstacles = grid(
         """
         .@....
@@ -59,58 +58,68 @@ def test_region_routes_use_only_the_goal_component():
     comps = connected_components(obstacles)
     reg = Regions(obstacles, 2, comps)
     goals = np.array([3 * 6 + 0, 3 * 6 + 5])  # (3,0) pocket, (3,5) main
-    routes = RegionRoutes(reg, goals, comps)
-    # region 0 holds (0,0) of the pocket: its only edge is down
-    assert routes.edge_mask(np.array([0]), np.array([0]))[0].tolist() == [False, False, True, False, False]
-    # the main-component agent can cross region 0 -> 1 at row 0/1? region 0 cols 0-1: col 1 blocked
-    assert not routes.edge_mask(np.array([1]), np.array([0]))[0, 4]
-    assert routes.distance(np.array([0]), np.array([0])).tolist() == [1]
+    routes = RegionRoutes(reg, goals)
+    pocket = reg.cell_part[0]
+    assert reg.part_edges[pocket].tolist() == [False, False, True, False, False]  # only down
+    assert routes.distance(np.array([0]), np.array([pocket])).tolist() == [1]
     # regions: 0 1 2 / 3 4 5; the main goal (3, 5) is in region 5
-    assert routes.distance(np.array([1, 1, 1]), np.array([1, 2, 5])).tolist() == [2, 1, 0]
-    assert routes.distance(np.array([1]), np.array([3])).tolist() == [UNREACHABLE]  # no main cell in 3
+    assert routes.region_distance(np.array([1, 1, 1]), np.array([1, 2, 5])).tolist() == [2, 1, 0]
+    assert routes.region_distance(np.array([1]), np.array([3])).tolist() == [UNREACHABLE]  # pocket only
+    assert routes.distance(np.array([1]), np.array([pocket])).tolist() == [UNREACHABLE]
 
 
-def test_subgoal_reachable_only_by_leaving_the_region():
+def test_a_wall_splits_a_region_into_parts_and_maps_stay_inside_the_part():
     obstacles = grid(DETOUR_MAP)
     comps = connected_components(obstacles)
     reg = Regions(obstacles, 3, comps)
-    for margin in (0, 10):
-        cache = HeuristicCache(obstacles, comps, reg, fov=3, margin=margin)
-        key = 0 * 5 + 4  # region 0 -> right
-        slot = cache.slots(np.array([key]))[0]
-        dist = plain_bfs(obstacles, [(0, 3)])
-        assert dist[2, 2] == 7  # down, right, right, up, up, left, up
-        view = cache.window_view(3)
-        for r, c in [(2, 0), (2, 1), (2, 2), (0, 0)]:
-            got = view[slot, r - 0, c - 0]
-            assert np.array_equal(got, plain_channels(dist, (r, c), 3)), (margin, r, c)
-        # at (2, 2) only "down" lowers the distance (the path leaves region 0)
-        assert view[slot, 2, 2][:, 1, 1].tolist() == [0, 1, 0, 0]
+    top, bottom = reg.cell_part[0], reg.cell_part[2 * 6]
+    assert top != bottom and reg.part_region[[top, bottom]].tolist() == [0, 0]
+    assert reg.edges[0, 4] and reg.part_edges[top, 4] and not reg.part_edges[bottom, 4]
+    assert reg.part_edges[bottom].tolist() == [False, False, True, False, False]
+    assert reg.crossing_cells(0, 4).tolist() == [3]
+    cache = HeuristicCache(obstacles, comps, reg, fov=3)
+    (edge,) = np.flatnonzero((reg.edge_src == top) & (reg.edge_dir == 4))
+    assert reg.edge_cells(edge).tolist() == [3]
+    slot = cache.slots(np.array([edge]))[0]
+    view = cache.window_view(3)
+    dist = plain_bfs(obstacles | ~cache.domain(edge), [(0, 3)])
+    assert dist[0, 0] == 3 and np.isinf(dist[2, 2])  # measured inside the top part only
+    for r, c in [(0, 0), (0, 1), (0, 2), (2, 2)]:
+        assert np.array_equal(view[slot, r, c], plain_channels(dist, (r, c), 3)), (r, c)
 
 
 @pytest.mark.parametrize(
-    "shape, density, region, fov",
-    [((40, 40), 0.2, 10, 11), ((33, 47), 0.3, (6, 9), 7), ((25, 25), 0.35, 5, 9), ((30, 20), 0.1, 7, 5)],
+    "shape, density, region, fov, reach",
+    [
+        ((40, 40), 0.2, 10, 11, True),
+        ((33, 47), 0.3, (6, 9), 7, False),
+        ((25, 25), 0.35, 5, 9, True),
+        ((30, 20), 0.1, 7, 5, True),
+        ((30, 30), 0.2, 30, 7, False),  # one region: scipy's BFS over the whole map
+        ((12, 80), 0.2, (6, 70), 5, True),  # regions wider than a word: scipy's BFS per domain
+    ],
 )
-def test_every_subgoal_matches_plain_bfs(shape, density, region, fov):
+def test_every_subgoal_matches_plain_bfs(shape, density, region, fov, reach):
     inst = generate_instance(shape, num_agents=5, obstacle_density=density, seed=sum(shape))
     reg = Regions(inst.obstacles, region, inst.components)
-    cache = HeuristicCache(inst.obstacles, inst.components, reg, fov=fov, margin=2)
+    reach = max(reg.region_shape) if reach else 0
+    cache = HeuristicCache(inst.obstacles, inst.components, reg, fov=fov, reach=reach)
     free = np.flatnonzero(~inst.obstacles.ravel())
-    keys = np.concatenate([np.flatnonzero(reg.edges.ravel()), cache.goal_key(free[::37])])
+    keys = np.concatenate([np.arange(reg.num_edges), cache.goal_key(free[::37])])
     slots = cache.slots(keys)
     view = cache.window_view(fov)
     rng = np.random.default_rng(0)
     h, w = shape
     for key, slot in zip(keys, slots):
         _, cells = cache.goal_sets(np.array([key]))
-        dist = plain_bfs(inst.obstacles, [divmod(int(c), w) for c in cells])
+        dist = plain_bfs(inst.obstacles | ~cache.domain(key), [divmod(int(c), w) for c in cells])
         origin_region = cache.origin_region(np.array([key]))[0]
         r0, c0 = reg.origin[origin_region]
         eh, ew = reg.extent[origin_region]
         for _ in range(3):  # a few agent cells in the origin region
             r, c = r0 + rng.integers(eh), c0 + rng.integers(ew)
-            assert np.array_equal(view[slot, r - r0, c - c0], plain_channels(dist, (r, c), fov)), (key, r, c)
+            block = view[slot, r - r0 + reach, c - c0 + reach]
+            assert np.array_equal(block, plain_channels(dist, (r, c), fov)), (key, r, c)
     assert cache.stats["computed"] == keys.size
 
 
@@ -119,7 +128,7 @@ def test_cache_eviction_keeps_maps_right():
     reg = Regions(inst.obstacles, 10, inst.components)
     slot_bytes = 4 * 20 * 20
     cache = HeuristicCache(inst.obstacles, inst.components, reg, fov=11, max_bytes=3 * slot_bytes)
-    keys = np.flatnonzero(reg.edges.ravel())
+    keys = np.arange(reg.num_edges)
     reference = HeuristicCache(inst.obstacles, inst.components, reg, fov=11).compute(keys)
     for i in range(0, keys.size, 2):
         use = keys[i : i + 2]

@@ -243,7 +243,7 @@ class LearnedMetaController:
             actions[explore] = scores.argmax(axis=1)
         bad = ~mask[np.arange(agents.size), actions]
         if bad.any():  # no allowed direction at all (cannot happen on a connected map): the env's route
-            from mapf_regions_env.controllers import shortest_route
+            from mapf_regions_env.routing import shortest_route
 
             actions[bad] = shortest_route(core, agents[bad])
         if self.record:
@@ -255,7 +255,7 @@ class LearnedMetaController:
         if self._observer is None or self._observer.regions is not core.regions:
             self._observer = RegionObserver(core.regions, self.view)
         heading_out = core.sub_target != core.region
-        full = self._observer.observe(core.region, core.sub_target, heading_out, core.routes)
+        full = self._observer.observe(core.region, core.sub_target, heading_out, core.routes, core.part)
         obs = {key: value[agents] for key, value in full.items()}
         obs["action_mask"] = core.valid_directions(agents).astype(np.int8)
         return obs

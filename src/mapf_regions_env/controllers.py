@@ -1,43 +1,12 @@
-"""Built-in, torch-free controllers: honest baselines and the defaults of both levels.
+"""Built-in, torch-free controllers: honest baselines for both levels.
 
-A meta controller is any callable `(core, agents) -> directions`: for the agent indices `agents`
-(which are outside their goal regions) it returns the direction of each one's next region,
-1 up, 2 down, 3 left, 4 right, along an edge that `core.routes.edge_mask` allows.
+The primitive level's own subgoal rule (the default meta controller) is `routing.shortest_route`;
+`ShortestRoutePolicy` makes the same choices from the options-level observation.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Protocol
-
 import numpy as np
-
-from .regions import UNREACHABLE
-
-if TYPE_CHECKING:
-    from .envs.core import MAPFCore
-
-
-class MetaController(Protocol):
-    def __call__(self, core: MAPFCore, agents: np.ndarray) -> np.ndarray: ...
-
-
-BACKTRACK_COST = 1000.0  # region hops: going straight back is the last resort
-
-
-def shortest_route(core: MAPFCore, agents: np.ndarray) -> np.ndarray:
-    """Next region on a shortest region-graph route to the goal region, ties broken at random with the
-    environment's seeded generator. The region the agent just came from is taken only when nothing
-    else is allowed: a region route and the grid's shortest path can disagree (the path from the
-    next region back to the goal may pass through the previous one), and sending the agent back
-    would make it shuttle across that border forever."""
-    region = core.region[agents]
-    nbr = core.regions.neighbor[region, 1:]
-    ok = core.routes.edge_mask(agents, region)[:, 1:]
-    dist = core.routes.distance(agents, np.maximum(nbr, 0)).astype(np.float64)
-    dist[~ok | (dist >= UNREACHABLE)] = np.inf
-    dist += BACKTRACK_COST * (nbr == core.came_from[agents, None])
-    dist += core.np_random.random(dist.shape) * 0.5  # hop counts are integers: < 1 only breaks ties
-    return np.argmin(dist, axis=1) + 1
 
 
 class GreedyController:
@@ -89,6 +58,16 @@ class GreedyController:
         return actions
 
 
+class HeuristicFollower:
+    """Low-level reference: every agent steps along its first heuristic channel that is set (up, down,
+    left, right), else stays. Deterministic and blind to other agents: for single-agent checks."""
+
+    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        c = obs["heuristic"].shape[-1] // 2
+        here = obs["heuristic"][:, :, c, c].astype(bool)
+        return np.where(here.any(axis=1), np.argmax(here, axis=1) + 1, 0)
+
+
 def _contenders(agents: np.ndarray, c: int) -> np.ndarray:
     """(M, 4) bool: another agent is adjacent to the neighbour cell in each direction (not us)."""
     a = agents
@@ -100,9 +79,10 @@ def _contenders(agents: np.ndarray, c: int) -> np.ndarray:
 
 
 class ShortestRoutePolicy:
-    """Options-level baseline: from the region triad, take a direction whose region heuristic channel
-    says it lowers the region distance to the goal region (random among ties); 0 in the goal region.
-    Same choices as the primitive level's default `shortest_route` meta controller."""
+    """Options-level baseline: a direction whose region heuristic channel (at the agent's own region)
+    says it lowers the part-graph distance to the goal part, random among ties; 0 in the goal part.
+    Same choices as the primitive level's `routing.shortest_route`: every chosen hop is one closer
+    to the goal, so a lone agent never goes round a cycle."""
 
     def __init__(self, seed: int | None = 0):
         self.rng = np.random.default_rng(seed)
@@ -114,20 +94,17 @@ class ShortestRoutePolicy:
         c = obs["heuristic"].shape[-1] // 2
         mask = obs["action_mask"].astype(bool)
         lower = obs["heuristic"][:, :, c, c].astype(bool) & mask[:, 1:]
-        # as `shortest_route`: the region the agent came from only as a last resort
-        lower &= ~obs["came_from"][:, 1:].astype(bool)
-        fallback = ~lower.any(axis=1)
-        lower[fallback] = mask[fallback, 1:]  # nothing lowers the distance: any valid direction
-        cost = cost + BACKTRACK_COST * obs["came_from"][:, 1:] + self.rng.random(cost.shape) * 0.5
-        score = np.where(lower, cost, np.inf)
+        fallback = ~lower.any(axis=1)  # (outside the goal part this cannot happen on a valid instance)
+        lower[fallback] = mask[fallback, 1:]
+        score = np.where(lower, cost + self.rng.random(cost.shape) * 0.5, np.inf)
         actions = np.argmin(score, axis=1) + 1
-        actions[mask[:, 0]] = 0  # in the goal region: head for the goal vertex
+        actions[mask[:, 0]] = 0  # in the goal part: head for the goal vertex
         return actions
 
 
 class CongestionAwarePolicy(ShortestRoutePolicy):
-    """Options-level baseline that uses N and T: among the directions that lower the region distance,
-    take the neighbour region with the fewest agents in it plus agents heading into it."""
+    """Options-level baseline that uses N and T: among the directions that lower the part-graph
+    distance, take the neighbour region with the fewest agents in it plus agents heading into it."""
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         c = obs["agents"].shape[-1] // 2

@@ -1,20 +1,18 @@
 """Heuristic maps (paper Fig. 4): four boolean channels per cell, "moving up/down/left/right lowers
-the BFS distance to the subgoal set", computed on the real grid (paths may leave the region).
+the BFS distance to the subgoal set".
 
 A subgoal is identified by an integer key:
-- `region * 5 + d` (d = 1..4): the region subgoal region -> its neighbour in direction d; the goal set
-  is the neighbour's cells that an agent can step onto from `region` (the border crossings), less
-  dead ends (see `Regions.subgoal_cells`);
-- `5 * num_regions + cell`: the goal vertex `cell` (flat index), used in and near the goal region.
+- `e` < `regions.num_edges`: the part edge e = (p, d, q) of the region graph; the goal set is the
+  cells of q that cells of p step onto across the border, and the distance is measured **inside
+  part p** (paths never leave the agent's region, so following the channels always ends in q);
+- `num_edges + cell`: the goal vertex `cell` (flat index), measured inside the goal's part, or with
+  `reach` > 0 (see `EnvConfig.goal_approach`) inside the goal part and the parts next to it.
 
-An agent reads a region subgoal's channels only inside the subgoal's origin region, so they are
-stored over that region grown by the FoV radius; a goal vertex's are read up to `reach` cells
-further out (see `EnvConfig.goal_approach`), so every slot covers the region grown by radius + reach
-(the "interior"). The channels come from one bit-parallel BFS batched over many subgoals, each in a
-window = interior grown by one cell plus a margin. A windowed distance is provably exact where it is
-no longer than the shortest possible detour outside the window (an L1 bound through each open side
-of the window); a window that fails the check is redone in a larger window, then with scipy's
-full-map BFS.
+Each map is stored over its origin region grown by the FoV radius plus `reach` (one slot shape for
+all keys, zeros outside the domain). Most maps come from one bit-parallel BFS batched over many keys
+in windows = the domain's bounding box grown by one cell (one 64-bit word per window row); domains
+wider than a word (large regions, flat mode) use scipy's BFS. Every result is exact: the domain lies
+inside its window.
 """
 
 from __future__ import annotations
@@ -23,20 +21,16 @@ from collections.abc import Callable
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
-from scipy.sparse.csgraph import dijkstra
+from scipy import sparse
+from scipy.sparse.csgraph import breadth_first_order, dijkstra
 
 from .graph import grid_graph
 from .regions import Regions
 
 INF = np.iinfo(np.int32).max
-_ONE, _ZERO, _ALL = np.uint64(1), np.uint64(0), np.uint64(2**64 - 1)
+_ONE, _ZERO = np.uint64(1), np.uint64(0)
 _LOW = np.array([(1 << n) - 1 for n in range(65)], dtype=np.uint64)  # _LOW[n]: the n lowest bits set
-
-
-def _interval(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """uint64 masks with bits lo..hi set (clipped to 0..63; empty where hi < lo)."""
-    lo, hi = np.clip(lo, 0, 64), np.clip(hi + 1, 0, 64)
-    return np.where(hi > lo, _LOW[hi] & ~_LOW[lo], _ZERO)
+CHUNK_BYTES = 32 * 2**20  # maps computed per batch, so that temporaries stay small
 
 
 def _unpack(words: np.ndarray, width: int) -> np.ndarray:
@@ -45,6 +39,13 @@ def _unpack(words: np.ndarray, width: int) -> np.ndarray:
         np.ascontiguousarray(words).view(np.uint8).reshape(*words.shape, 8), axis=-1, bitorder="little"
     )
     return bits[..., :width]
+
+
+def _pack(bits: np.ndarray) -> np.ndarray:
+    """(..., <= 64) bool -> (...) uint64 words, column j in bit j."""
+    pad = np.zeros((*bits.shape[:-1], 64), dtype=bool)
+    pad[..., : bits.shape[-1]] = bits
+    return np.packbits(pad, axis=-1, bitorder="little").view(np.uint64)[..., 0]
 
 
 class HeuristicCache:
@@ -56,7 +57,7 @@ class HeuristicCache:
         components: np.ndarray,
         regions: Regions,
         fov: int,
-        margin: int = 10,
+        margin: int = 0,
         reach: int = 0,
         max_bytes: int = 256 * 2**20,
     ):
@@ -66,20 +67,18 @@ class HeuristicCache:
         self.radius = fov // 2
         self.reach = reach
         self.grow = self.radius + reach  # how far the stored interior extends past the region
-        self.margin = margin
         hr, wr = regions.region_shape
-        self.interior_shape = (hr + 2 * self.grow, wr + 2 * self.grow)
         h, w = obstacles.shape
-        self.goal_key_base = 5 * regions.num_regions
+        self.interior_shape = (min(hr, h) + 2 * self.grow, min(wr, w) + 2 * self.grow)
+        self.goal_key_base = regions.num_edges
         self.key_slot = np.full(self.goal_key_base + h * w, -1, dtype=np.int32)
         self.slot_key = np.zeros(0, dtype=np.int64)
-        slot_bytes = 4 * self.interior_shape[0] * self.interior_shape[1]
-        self.max_slots = max(1, max_bytes // slot_bytes)
+        self.slot_bytes = 4 * self.interior_shape[0] * self.interior_shape[1]
+        self.max_slots = max(1, int(max_bytes // self.slot_bytes))
         self.store = np.zeros((0, *self.interior_shape, 4), dtype=np.uint8)  # channels last: faster gathers
         self.num_used = 0
         self._view: np.ndarray | None = None
         self._view_fov = 0
-        self._pad = -1  # padded copies of the map, made on first use
         self._graph = None
         self.stats = {"computed": 0, "windowed": 0, "full_bfs": 0, "evictions": 0}
 
@@ -89,7 +88,8 @@ class HeuristicCache:
 
     def slots(self, keys: np.ndarray, in_use: Callable[[], np.ndarray] | None = None) -> np.ndarray:
         """Slots holding the maps of `keys`, computing the missing ones. When the budget is full, every
-        slot whose key is neither in `keys` nor in `in_use()` (the keys other agents still read) is freed."""
+        slot whose key is neither in `keys` nor in `in_use()` (the keys other agents still read) is freed,
+        so the store holds at most max(max_slots, the keys in use) maps."""
         keys = np.asarray(keys, dtype=np.int64)
         slots = self.key_slot[keys]
         if (slots < 0).any():
@@ -99,11 +99,14 @@ class HeuristicCache:
                 live = np.unique(live)
                 self._evict(keep=live[self.key_slot[live] >= 0])
             self._reserve(self.num_used + missing.size)
-            new = np.arange(self.num_used, self.num_used + missing.size, dtype=np.int32)
-            self.store[new] = self.compute(missing)
-            self.key_slot[missing] = new
-            self.slot_key[new] = missing
-            self.num_used += missing.size
+            step = max(1, CHUNK_BYTES // self.slot_bytes)
+            for i in range(0, missing.size, step):
+                part = missing[i : i + step]
+                new = np.arange(self.num_used, self.num_used + part.size, dtype=np.int32)
+                self.store[new] = self.compute(part)
+                self.key_slot[part] = new
+                self.slot_key[new] = part
+                self.num_used += part.size
             slots = self.key_slot[keys]
         return slots
 
@@ -116,7 +119,7 @@ class HeuristicCache:
 
     def _reserve(self, n: int) -> None:
         if n > len(self.store):
-            cap = max(n, 2 * len(self.store), 16)
+            cap = max(n, min(2 * len(self.store), max(self.max_slots, n)), 16)
             store = np.zeros((cap, *self.store.shape[1:]), dtype=np.uint8)
             store[: self.num_used] = self.store[: self.num_used]
             self.store = store
@@ -139,117 +142,116 @@ class HeuristicCache:
     def origin_region(self, keys: np.ndarray) -> np.ndarray:
         """Region whose interior each key's channels cover."""
         keys = np.asarray(keys, dtype=np.int64)
+        reg = self.regions
         is_goal = keys >= self.goal_key_base
         cell = np.where(is_goal, keys - self.goal_key_base, 0)
-        return np.where(is_goal, self.regions.cell_region_flat[cell], keys // 5)
+        edge = np.where(is_goal, 0, keys)
+        src_region = reg.part_region[reg.edge_src[edge]] if reg.num_edges else np.zeros_like(keys)
+        return np.where(is_goal, reg.cell_region_flat[cell], src_region)
 
     def goal_sets(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(owner index into keys, flat goal cell) pairs for every key's goal set."""
         keys = np.asarray(keys, dtype=np.int64)
+        reg = self.regions
         is_goal = keys >= self.goal_key_base
-        rk = np.where(is_goal, 0, keys)
-        lo, hi = self.regions.goal_ptr[rk], self.regions.goal_ptr[rk + 1]
+        ek = np.where(is_goal, 0, keys)
+        if reg.num_edges:
+            lo, hi = reg.edge_ptr[ek], reg.edge_ptr[ek + 1]
+        else:  # (a one-region map has no crossings at all)
+            lo = hi = np.zeros(keys.size, dtype=np.int64)
         counts = np.where(is_goal, 1, hi - lo)
         owner = np.repeat(np.arange(keys.size), counts)
         pos = np.arange(owner.size) - np.repeat(np.cumsum(counts) - counts, counts)
-        targets = self.regions.goal_target
-        if targets.size:  # (a one-region map has no crossings at all)
+        targets = reg.crossing_target
+        if targets.size:
             crossing = targets[np.minimum(lo[owner] + pos, targets.size - 1)]
         else:
             crossing = np.zeros(owner.size, dtype=np.int64)
         cells = np.where(is_goal[owner], keys[owner] - self.goal_key_base, crossing)
         return owner, cells
 
+    def domain_parts(self, keys: np.ndarray, parts: np.ndarray) -> np.ndarray:
+        """Whether `parts` (shape (K, ...), -1 off the map or blocked) lie in each key's domain; the goal
+        set's cells are in the domain too (see `domain`)."""
+        keys = np.asarray(keys, dtype=np.int64)
+        reg = self.regions
+        shape = (-1,) + (1,) * (parts.ndim - 1)
+        is_goal = (keys >= self.goal_key_base).reshape(shape)
+        cell = np.where(is_goal, keys.reshape(shape) - self.goal_key_base, 0)
+        edge = np.where(is_goal, 0, keys.reshape(shape))
+        own = np.where(is_goal, reg.cell_part[cell], reg.edge_src[edge] if reg.num_edges else -2)
+        inside = (parts == own) & (parts >= 0)
+        if self.reach:
+            inside |= is_goal & reg.adjacent(own, parts)
+        return inside
+
+    def domain(self, key: int) -> np.ndarray:
+        """(H, W) bool: the cells the distance of `key` is measured on (for checks and tests)."""
+        h, w = self.obstacles.shape
+        inside = self.domain_parts(np.array([key]), self.regions.cell_part[None, :])[0]
+        _, cells = self.goal_sets(np.array([key]))
+        inside[cells] = True
+        return inside.reshape(h, w)
+
     def compute(self, keys: np.ndarray) -> np.ndarray:
-        """(len(keys), Hi, Wi, 4) uint8 channels, exact. Region subgoals are only read inside their
-        region, so they cover the region grown by the FoV radius (centred in the slot, zeros around);
-        goal vertices cover `reach` cells more."""
+        """(len(keys), Hi, Wi, 4) uint8 channels, exact, centred on each key's origin region."""
         keys = np.asarray(keys, dtype=np.int64)
         self.stats["computed"] += keys.size
         out = np.zeros((keys.size, *self.interior_shape, 4), dtype=np.uint8)
         is_goal = keys >= self.goal_key_base
-        for sel, grow in ((~is_goal, self.radius), (is_goal, self.grow)):
-            if sel.any():
-                ch = self._compute_grown(keys[sel], grow)
-                o = self.grow - grow
-                out[sel, o : o + ch.shape[1], o : o + ch.shape[2]] = ch
-        return out
-
-    def _compute_grown(self, keys: np.ndarray, grow: int) -> np.ndarray:
-        """Channels over the origin region grown by `grow`: a bit-parallel BFS in windows, a larger
-        window for the keys it cannot certify, and a full-map BFS for whatever is left."""
         hr, wr = self.regions.region_shape
-        shape = (hr + 2 * grow, wr + 2 * grow)
-        out = np.empty((keys.size, *shape, 4), dtype=np.uint8)
-        todo = np.arange(keys.size)
-        for margin in self._margins(grow):
-            ch, ok = self._window_channels(keys[todo], margin, grow)
-            out[todo[ok]] = ch[ok]
-            self.stats["windowed"] += int(ok.sum())
-            todo = todo[~ok]
-            if not todo.size:
-                break
-        if todo.size:
-            self.stats["full_bfs"] += todo.size
-            out[todo] = channels(self._full_bfs(keys[todo], grow), 1, shape)
+        for sel, ext in ((~is_goal, 1), (is_goal, self.reach + 1)):
+            idx = np.flatnonzero(sel)
+            if not idx.size:
+                continue
+            if max(hr, wr) + 2 * ext <= 64:
+                ch = self._window_channels(keys[idx], ext)
+                self.stats["windowed"] += idx.size
+            else:
+                ch = self._bfs_channels(keys[idx], ext)
+                self.stats["full_bfs"] += idx.size
+            # window cell a sits at slot cell a - ext + grow
+            o = self.grow - ext
+            lo = max(0, -o)
+            hi_r = min(ch.shape[1], self.interior_shape[0] - o)
+            hi_c = min(ch.shape[2], self.interior_shape[1] - o)
+            out[idx, o + lo : o + hi_r, o + lo : o + hi_c] = ch[:, lo:hi_r, lo:hi_c]
         return out
 
-    def _margins(self, grow: int) -> list[int]:
-        """Window margins to try; a window row must fit one 64-bit word."""
-        widest = 64 - max(self.regions.region_shape) - 2 * (grow + 1)
-        if widest < 0:
-            return []
-        return sorted({min(self.margin, widest // 2), widest // 2})
+    def _windows(self, keys: np.ndarray, ext: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Window top-lefts (K, 2), the domain (K, hw, ww) bool, and the goal set (owner, row, col) in
+        window coordinates, for windows = origin region grown by `ext`."""
+        h, w = self.obstacles.shape
+        hr, wr = self.regions.region_shape
+        hw, ww = hr + 2 * ext, wr + 2 * ext
+        top = self.regions.origin[self.origin_region(keys)] - ext
+        rows = top[:, 0, None] + np.arange(hw)[None, :]
+        cols = top[:, 1, None] + np.arange(ww)[None, :]
+        on_map = ((rows >= 0) & (rows < h))[:, :, None] & ((cols >= 0) & (cols < w))[:, None, :]
+        flat = np.clip(rows, 0, h - 1)[:, :, None] * w + np.clip(cols, 0, w - 1)[:, None, :]
+        parts = np.where(on_map, self.regions.cell_part[flat], -1)
+        inside = self.domain_parts(keys, parts)
+        owner, cells = self.goal_sets(keys)
+        gr, gc = np.divmod(cells, w)
+        gr, gc = gr - top[owner, 0], gc - top[owner, 1]
+        inside[owner, gr, gc] = True
+        return top, inside, owner, np.stack([gr, gc])
 
-    def _window_channels(self, keys: np.ndarray, margin: int, grow: int) -> tuple[np.ndarray, np.ndarray]:
-        """Bit-parallel BFS in windows grown by `margin`: channels on the interior, and which are exact.
+    def _window_channels(self, keys: np.ndarray, ext: int) -> np.ndarray:
+        """Bit-parallel BFS inside each key's domain, all windows at once: (K, hw, ww, 4) channels.
 
         Each window row is one uint64 word (bit j = column j), so one BFS level over all K windows is
         a handful of word operations. A cell reached at level t whose neighbour was in level t - 1
         gets that direction's channel bit (in an unweighted grid that is exactly "the distance drops").
         """
-        h, w = self.obstacles.shape
-        hr, wr = self.regions.region_shape
-        ext = grow + 1 + margin
-        hw, ww = hr + 2 * ext, wr + 2 * ext
-        top = self.regions.origin[self.origin_region(keys)] - ext  # window top-left, map coords
-        owner, cells = self.goal_sets(keys)
-        gr, gc = np.divmod(cells, w)
-        gr, gc = gr - top[owner, 0], gc - top[owner, 1]
-        words, p = self._row_words(ext + max(hr, wr))
-        rows = top[:, 0, None] + p + np.arange(hw)[None, :]
-        free = words[rows, (top[:, 1] + p)[:, None]] & _LOW[ww]  # (K, hw)
+        _, inside, owner, (gr, gc) = self._windows(keys, ext)
+        hw, ww = inside.shape[1:]
+        free = _pack(inside)  # (K, hw)
         front = np.zeros_like(free)
         np.bitwise_or.at(front, (owner, gr), _ONE << gc.astype(np.uint64))
-        front &= free
         unseen = free & ~front
-
-        # A path from v leaving the window through side s is at least as long as the L1 distance from
-        # v past side s and back to the nearest goal cell: side_d_s(v) + side_d_s(g) + the offset
-        # along the side, bounded below with the goal set's row/column span. Cells reached later
-        # than that bound might have a shorter path outside, so their window fails the certificate.
-        open_side = np.stack([top[:, 0] > 0, top[:, 0] + hw < h, top[:, 1] > 0, top[:, 1] + ww < w], 1)
-        side_d = np.stack([gr + 1, hw - gr, gc + 1, ww - gc], axis=1)
-        goal_side = np.full((keys.size, 4), 1 << 30, dtype=np.int64)
-        np.minimum.at(goal_side, owner, side_d)
-        goal_side[~open_side] = 1 << 30
-        a = margin  # interior + 1 spans rows/cols [a, hw - a) of the window
-        inner_rows = (np.arange(hw) >= a) & (np.arange(hw) < hw - a)
-        inner = np.where(inner_rows, _LOW[ww - a] & ~_LOW[a], _ZERO)[None, :]
-        t_safe = a + 1 + int(goal_side.min())  # no cell can fail before this level
-        row_idx = np.arange(hw)[None, :]
-        span = np.full((keys.size, 4), 0, dtype=np.int64)  # goal rows [min, max], cols [min, max]
-        span[:, 0] = span[:, 2] = 1 << 20
-        np.minimum.at(span[:, 0], owner, gr)
-        np.maximum.at(span[:, 1], owner, gr)
-        np.minimum.at(span[:, 2], owner, gc)
-        np.maximum.at(span[:, 3], owner, gc)
-        off_rows = np.maximum(np.maximum(span[:, 0, None] - row_idx, row_idx - span[:, 1, None]), 0)
-        bad = np.zeros(keys.size, dtype=bool)
-
         up, down, left, right = (np.zeros_like(free) for _ in range(4))
         s_up, s_down = np.zeros_like(free), np.zeros_like(free)
-        t = 0
         while True:
             s_left, s_right = front << _ONE, front >> _ONE  # neighbour on the left / right is in front
             s_up[:, 1:] = front[:, :-1]
@@ -257,67 +259,66 @@ class HeuristicCache:
             new = (s_left | s_right | s_up | s_down) & unseen
             if not new.any():
                 break
-            t += 1
             up |= new & s_up
             down |= new & s_down
             left |= new & s_left
             right |= new & s_right
             unseen &= ~new
-            if t > t_safe:
-                # per row: how far (along the row) from the goal columns a cell may be and still fail
-                up_th = t - 1 - goal_side[:, 0, None] - row_idx
-                down_th = t - goal_side[:, 1, None] - (hw - row_idx)
-                band = _interval(span[:, 2, None] - up_th + 1, span[:, 3, None] + up_th - 1)
-                band |= _interval(span[:, 2, None] - down_th + 1, span[:, 3, None] + down_th - 1)
-                band |= _LOW[np.clip(t - 1 - goal_side[:, 2, None] - off_rows, 0, 64)]
-                band |= ~_LOW[np.clip(ww - t + goal_side[:, 3, None] + off_rows + 1, 0, 64)]
-                bad |= (new & inner & band).any(axis=1)
             front = new
+        return np.stack([_unpack(x, ww) for x in (up, down, left, right)], axis=-1)
 
-        # Free cells never reached are exact only if no goal cell shares their component.
-        lost = unseen & inner
-        check = np.flatnonzero(lost.any(axis=1) & ~bad)
-        if check.size:
-            kk, lr, lc = np.nonzero(_unpack(lost[check], 64))
-            k = check[kk]
-            n_lab = np.int64(self.components.max()) + 1
-            lab = self.components[top[k, 0] + lr, top[k, 1] + lc]
-            shared = np.isin(k * n_lab + lab, owner * n_lab + self.components.ravel()[cells])
-            bad[k[shared]] = True
-
-        hi, wi = hr + 2 * grow, wr + 2 * grow
-        sl = slice(a + 1, a + 1 + hi)
-        ch = np.stack([_unpack(x[:, sl] >> np.uint64(a + 1), wi) for x in (up, down, left, right)], axis=-1)
-        return ch, ~bad
-
-    def _row_words(self, pad: int) -> tuple[np.ndarray, int]:
-        """words[r, c]: 64 bits of free cells starting at (r, c) of the map padded by >= `pad`."""
-        if self._pad < pad:
-            free = np.pad(~self.obstacles, ((pad, pad), (pad, pad + 64)), constant_values=False)
-            win = sliding_window_view(free, 64, axis=1)[:, : free.shape[1] - 63]
-            self._words = np.packbits(win, axis=-1, bitorder="little").view(np.uint64)[..., 0]
-            self._pad = pad
-        return self._words, self._pad
-
-    def _full_bfs(self, keys: np.ndarray, grow: int) -> np.ndarray:
-        """Exact distances on interior + 1 from one full-map multi-source BFS per key."""
+    def _bfs_channels(self, keys: np.ndarray, ext: int) -> np.ndarray:
+        """scipy BFS inside each key's domain, one key at a time: (K, hw, ww, 4) channels."""
         h, w = self.obstacles.shape
-        hi, wi = (n + 2 * grow for n in self.regions.region_shape)
-        if self._graph is None:
-            self._graph = grid_graph(self.obstacles)
-        owner, cells = self.goal_sets(keys)
-        top = self.regions.origin[self.origin_region(keys)] - grow - 1
-        pad = grow + 1 + max(self.regions.region_shape)
-        field = np.full((h + 2 * pad, w + 2 * pad), INF, dtype=np.int32)
-        out = np.empty((keys.size, hi + 2, wi + 2), dtype=np.int32)
+        top, inside, owner, (gr, gc) = self._windows(keys, ext)
+        hw, ww = inside.shape[1:]
+        out = np.empty((keys.size, hw, ww, 4), dtype=np.uint8)
+        one_region = self.regions.num_regions == 1
         for k in range(keys.size):
-            full = dijkstra(self._graph, indices=cells[owner == k], unweighted=True, min_only=True)
-            inner = np.where(np.isfinite(full), full, INF).reshape(h, w)
-            inner[self.obstacles] = INF
-            field[pad : pad + h, pad : pad + w] = inner
-            r0, c0 = top[k] + pad
-            out[k] = field[r0 : r0 + hi + 2, c0 : c0 + wi + 2]
+            src = gr[owner == k] * ww + gc[owner == k]
+            if one_region:  # the domain is the goal's component: the map's own graph, built once
+                graph = self._window_graph(top[k], (hw, ww))
+            else:
+                graph = sparse.csr_matrix(grid_graph(~inside[k]))
+            dist = _bfs_distances(graph, src)
+            dist[~inside[k].ravel()] = INF
+            padded = np.pad(dist.reshape(1, hw, ww), ((0, 0), (1, 1), (1, 1)), constant_values=INF)
+            out[k] = channels(padded, 1, (hw, ww))[0]
         return out
+
+    def _window_graph(self, top: np.ndarray, shape: tuple[int, int]) -> sparse.csr_matrix:
+        """The grid graph of free cells in the window at `top` (cells off the map blocked), cached."""
+        key = (int(top[0]), int(top[1]), shape)
+        if self._graph is None or self._graph[0] != key:
+            h, w = self.obstacles.shape
+            blocked = np.ones(shape, dtype=bool)
+            r0, c0 = key[0], key[1]
+            rs, cs = max(0, r0), max(0, c0)
+            re, ce = min(h, r0 + shape[0]), min(w, c0 + shape[1])
+            blocked[rs - r0 : re - r0, cs - c0 : ce - c0] = self.obstacles[rs:re, cs:ce]
+            self._graph = (key, sparse.csr_matrix(grid_graph(blocked)))
+        return self._graph[1]
+
+
+def _bfs_distances(graph: sparse.csr_matrix, sources: np.ndarray) -> np.ndarray:
+    """(n,) int32 hop counts from the nearest source (INF where unreached)."""
+    n = graph.shape[0]
+    if sources.size != 1:
+        d = dijkstra(graph, indices=sources, unweighted=True, min_only=True)
+        return np.where(np.isfinite(d), d, INF).astype(np.int32)
+    order, pred = breadth_first_order(graph, int(sources[0]), directed=True, return_predecessors=True)
+    # BFS order lists the nodes level by level and parents in order, so each level's end is where the
+    # parent position first reaches the previous level's end
+    pos = np.empty(n, dtype=np.int64)
+    pos[order] = np.arange(order.size)
+    parent = pos[pred[order[1:]]]  # non-decreasing
+    ends = [0, 1]
+    while ends[-1] < order.size:
+        ends.append(1 + int(np.searchsorted(parent, ends[-1], side="left")))
+    depth = np.repeat(np.arange(len(ends) - 1, dtype=np.int32), np.diff(ends))
+    dist = np.full(n, INF, dtype=np.int32)
+    dist[order] = depth
+    return dist
 
 
 def channels(dist: np.ndarray, offset: int, shape: tuple[int, int]) -> np.ndarray:

@@ -11,7 +11,7 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 from .heuristics import HeuristicCache
-from .regions import RegionRoutes, Regions
+from .regions import UNREACHABLE, RegionRoutes, Regions
 
 
 class FovObserver:
@@ -73,12 +73,18 @@ class RegionObserver:
         self._ids_view = sliding_window_view(ids, (view, view))  # [gr, gc] -> region ids around
 
     def observe(
-        self, region: np.ndarray, target: np.ndarray, heading_out: np.ndarray, routes: RegionRoutes
+        self,
+        region: np.ndarray,
+        target: np.ndarray,
+        heading_out: np.ndarray,
+        routes: RegionRoutes,
+        part: np.ndarray | None = None,
     ) -> dict[str, np.ndarray]:
         """agents (M, k, k): agents now in each region; targets (M, k, k): agents heading into it
         (next region != own region); heuristic (M, 4, k, k): moving up/down/left/right from that region
-        lowers the region-graph distance to the agent's goal region (over its component's edges);
-        off_map (M, k, k): 1 outside the region grid."""
+        lowers the part-graph distance to the agent's goal part (from the agent's own `part` at the
+        centre, from the region's part closest to the goal elsewhere); off_map (M, k, k): 1 outside
+        the region grid."""
         n = self.regions.num_regions
         m = region.size
         counts = np.bincount(region, minlength=n)
@@ -88,11 +94,14 @@ class RegionObserver:
         off = ids < 0
         safe = np.where(off, 0, ids)
         agents_ = np.arange(m)[:, None, None]
-        dist = routes.distance(agents_, safe).astype(np.int64)  # (M, k, k)
-        nbr = self.regions.neighbor[safe, 1:]  # (M, k, k, 4)
-        edges = routes.edges[routes.label_index[agents_], safe][..., 1:]  # (M, k, k, 4)
-        nbr_dist = routes.distance(agents_[..., None], np.maximum(nbr, 0))
-        lower = edges & (nbr >= 0) & (nbr_dist < dist[..., None]) & ~off[..., None]
+        parts = routes.representative(agents_, safe)
+        valid = ~off & (routes.region_distance(agents_, safe) < UNREACHABLE)
+        if part is not None:
+            parts[:, self.half, self.half] = part
+            valid[:, self.half, self.half] = True
+        dist = routes.distance(agents_, parts)  # (M, k, k)
+        _, nbr_dist = routes.next_edges(agents_, parts)  # (M, k, k, 4)
+        lower = (nbr_dist < dist[..., None]) & valid[..., None]
         return {
             "agents": np.where(off, 0, counts[safe]).astype(np.int32),
             "targets": np.where(off, 0, incoming[safe]).astype(np.int32),

@@ -1,20 +1,24 @@
-"""The region partition and the region graph (paper II-A).
+"""The region partition and the region-part graph (paper II-A).
 
 The map is cut into rectangles of `region_size` = (H_r, W_r) cells, row-major; when the map size is
 not a multiple of the region size, the last region row / column is smaller. Directions follow the
-primitive actions: 1 up, 2 down, 3 left, 4 right (0 means "stay in this region: head for the goal").
+primitive actions: 1 up, 2 down, 3 left, 4 right (0 means "stay here: head for the goal").
 
-A region edge r -> r' exists only where an agent can actually cross: a free cell of r next to a free
-cell of r' across their shared border. Crossings are grouped by the 4-connected component they lie in,
-so that routing for an agent uses only borders its own component reaches (matters on maps with
-disconnected pockets, e.g. MovingAI maps).
+A region's free cells fall into **parts**: the 4-connected components of the region's own cells (a
+wall through a region splits it in two; a pocket that opens only onto a neighbouring region is a
+part of its own). Parts are the nodes of the routing graph: part p has an edge to part q of the
+neighbouring region in direction d where a free cell of p lies next to a free cell of q across the
+border. An agent always stands in exactly one part, and can walk from any cell of its part to any
+crossing of that part without leaving the region, so a route of parts is always walkable; a region
+edge in direction d (the options level's action) exists for an agent where its own part has one.
+Edges join cells of one 4-connected component, so routes never mix components.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import shortest_path
+from scipy import sparse
+from scipy.sparse.csgraph import connected_components, shortest_path
 
 from .instances import as_shape
 
@@ -25,7 +29,7 @@ UNREACHABLE = np.iinfo(np.int32).max
 
 
 class Regions:
-    """Partition of an (H, W) map into regions, with the crossings between neighbouring regions."""
+    """Partition of an (H, W) map into regions and their parts, with the crossings between them."""
 
     def __init__(self, obstacles: np.ndarray, region_size: int | tuple[int, int], components: np.ndarray):
         self.shape = h, w = obstacles.shape
@@ -39,123 +43,164 @@ class Regions:
         gr, gc = np.divmod(np.arange(n), nc)
         self.origin = np.stack([gr * hr, gc * wr], axis=1)  # top-left cell of each region
         self.extent = np.stack([np.minimum(hr, h - gr * hr), np.minimum(wr, w - gc * wr)], axis=1)
-        # neighbour[r, d]: the region in direction d (d = 0 is r itself), -1 off the grid.
+        # neighbor[r, d]: the region in direction d (d = 0 is r itself), -1 off the grid.
         nbr = np.stack([gr, gr - 1, gr + 1, gr, gr], axis=1), np.stack([gc, gc, gc, gc - 1, gc + 1], axis=1)
         inside = (nbr[0] >= 0) & (nbr[0] < nr) & (nbr[1] >= 0) & (nbr[1] < nc)
         self.neighbor = np.where(inside, nbr[0] * nc + nbr[1], -1).astype(np.int64)
-        self._find_crossings(~obstacles, components)
-        self._edges_by_label: dict[int, np.ndarray] = {}
-        self._graph_by_label: dict[int, csr_matrix] = {}
+        free = ~obstacles
+        self._find_parts(free, components)
+        self._find_crossings(free)
 
-    def _find_crossings(self, free: np.ndarray, components: np.ndarray) -> None:
-        """List every border crossing as (region, direction, target cell, component label)."""
+    def _find_parts(self, free: np.ndarray, components: np.ndarray) -> None:
+        """Label the parts: connected components of the grid graph without its cross-border edges."""
         h, w = self.shape
         hr, wr = self.region_shape
-        nc = self.grid_shape[1]
-        src, dirs, target, label = [], [], [], []
+        idx = np.arange(h * w).reshape(h, w)
+        right = free[:, :-1] & free[:, 1:] & ((np.arange(w - 1) % wr) != wr - 1)[None, :]
+        down = free[:-1, :] & free[1:, :] & ((np.arange(h - 1) % hr) != hr - 1)[:, None]
+        a = np.concatenate([idx[:, :-1][right], idx[:-1, :][down]])
+        b = np.concatenate([idx[:, 1:][right], idx[1:, :][down]])
+        graph = sparse.csr_matrix((np.ones(a.size, dtype=np.int8), (a, b)), shape=(h * w, h * w))
+        _, labels = connected_components(graph, directed=False)
+        flat_free = free.ravel()
+        uniq, part = np.unique(labels[flat_free], return_inverse=True)
+        self.num_parts = uniq.size
+        self.cell_part = np.full(h * w, -1, dtype=np.int64)
+        self.cell_part[flat_free] = part
+        first = np.zeros(uniq.size, dtype=np.int64)  # one cell of each part
+        first[part[::-1]] = np.flatnonzero(flat_free)[::-1]
+        self.part_region = self.cell_region_flat[first].astype(np.int64)
+        self.part_component = components.ravel()[first].astype(np.int64)
+        order = np.argsort(self.part_region, kind="stable")
+        self.region_parts = order  # parts grouped by region
+        self.region_parts_ptr = np.searchsorted(self.part_region[order], np.arange(self.num_regions + 1))
+
+    def _find_crossings(self, free: np.ndarray) -> None:
+        """List every border crossing (source cell, direction, target cell), grouped into part edges."""
+        h, w = self.shape
+        hr, wr = self.region_shape
+        src, dirs, target = [], [], []
         # Vertical moves across horizontal borders: row b (bottom of a region row) to b + 1.
         b = np.arange(hr - 1, h - 1, hr)
         bi, cc = np.nonzero(free[b] & free[b + 1])
-        top = (b[bi] // hr) * nc + cc // wr
-        src += [top, top + nc]
+        top, bottom = b[bi] * w + cc, (b[bi] + 1) * w + cc
+        src += [top, bottom]
         dirs += [np.full(top.size, 2), np.full(top.size, 1)]
-        target += [(b[bi] + 1) * w + cc, b[bi] * w + cc]
-        label += [components[b[bi], cc]] * 2
+        target += [bottom, top]
         # Horizontal moves across vertical borders: column b (right edge of a region column) to b + 1.
         b = np.arange(wr - 1, w - 1, wr)
         rr, bi = np.nonzero(free[:, b] & free[:, b + 1])
-        left = (rr // hr) * nc + b[bi] // wr
-        src += [left, left + 1]
+        left, right = rr * w + b[bi], rr * w + b[bi] + 1
+        src += [left, right]
         dirs += [np.full(left.size, 4), np.full(left.size, 3)]
-        target += [rr * w + b[bi] + 1, rr * w + b[bi]]
-        label += [components[rr, b[bi]]] * 2
-        src, dirs, target, label = (np.concatenate(x).astype(np.int64) for x in (src, dirs, target, label))
-        key = src * 5 + dirs
+        target += [right, left]
+        src, dirs, target = (np.concatenate(x).astype(np.int64) for x in (src, dirs, target))
+        sp, tp = self.cell_part[src], self.cell_part[target]
+        # part edges (p, d, q), sorted; each crossing belongs to one
+        pn = max(self.num_parts, 1)
+        key = (sp * 5 + dirs) * pn + tp
         order = np.argsort(key, kind="stable")
-        self.crossing_key = key[order]  # region * 5 + direction, sorted
-        self.crossing_target = target[order]  # flat cell in the neighbouring region
-        self.crossing_label = label[order]
-        self.crossing_ptr = np.searchsorted(self.crossing_key, np.arange(self.num_regions * 5 + 1))
+        key, self.crossing_source, self.crossing_target = key[order], src[order], target[order]
+        self.crossing_dir = dirs[order]
+        edge_key, first, self.crossing_edge = np.unique(key, return_index=True, return_inverse=True)
+        self.num_edges = edge_key.size
+        self.edge_src = edge_key // (5 * pn)
+        self.edge_dir = (edge_key // pn) % 5
+        self.edge_dst = edge_key % pn
+        self.edge_ptr = np.append(first, key.size)  # crossings of edge e: [edge_ptr[e], edge_ptr[e + 1])
+        # region edges: some part of r has an edge in direction d
         self.edges = np.zeros((self.num_regions, 5), dtype=bool)
-        self.edges.ravel()[self.crossing_key] = True
+        self.edges[self.part_region[self.edge_src], self.edge_dir] = True
+        self.part_edges = np.zeros((self.num_parts, 5), dtype=bool)
+        self.part_edges[self.edge_src, self.edge_dir] = True
+        # edges of (part, direction), padded: seg[p, d - 1, :] lists them (-1 after the last)
+        seg_key = self.edge_src * 4 + self.edge_dir - 1
+        counts = np.bincount(seg_key, minlength=self.num_parts * 4)
+        width = max(1, int(counts.max(initial=0)))
+        start = np.searchsorted(seg_key, np.arange(self.num_parts * 4))
+        pos = np.arange(self.num_edges) - start[seg_key]
+        self.direction_edges = np.full((self.num_parts * 4, width), -1, dtype=np.int64)
+        self.direction_edges[seg_key, pos] = np.arange(self.num_edges)
+        self.direction_edges = self.direction_edges.reshape(self.num_parts, 4, width)
+        adj = np.unique(self.edge_src * pn + self.edge_dst)
+        self.adjacent_key = adj  # sorted p * num_parts + q for every pair of adjacent parts
 
-        # Subgoal goal sets: the crossing cells, less the dead ends (a cell whose only free
-        # neighbours lie back in the origin region; stepping there only leads back), unless every
-        # crossing of that border is one.
-        src_region = self.crossing_key // 5
-        r, c = np.divmod(self.crossing_target, w)
-        onward = np.zeros(r.size, dtype=bool)
-        for dr, dc in DELTAS[1:]:
-            nr, nc_ = r + dr, c + dc
-            inside = (nr >= 0) & (nr < h) & (nc_ >= 0) & (nc_ < w)
-            nr, nc_ = np.where(inside, nr, 0), np.where(inside, nc_, 0)
-            onward |= inside & free[nr, nc_] & (self.cell_region[nr, nc_] != src_region)
-        any_onward = np.zeros(self.num_regions * 5, dtype=bool)
-        any_onward[self.crossing_key[onward]] = True
-        keep = onward | ~any_onward[self.crossing_key]
-        self.goal_target = self.crossing_target[keep]
-        self.goal_ptr = np.searchsorted(self.crossing_key[keep], np.arange(self.num_regions * 5 + 1))
-
+    # ------------------------------------------------------------- queries
     def crossing_cells(self, region: int, direction: int) -> np.ndarray:
         """Flat cells of the neighbour in `direction` that an agent in `region` can step onto."""
-        k = region * 5 + direction
-        return self.crossing_target[self.crossing_ptr[k] : self.crossing_ptr[k + 1]]
+        sel = (self.part_region[self.edge_src[self.crossing_edge]] == region) & (self.crossing_dir == direction)
+        return np.sort(self.crossing_target[sel])
 
-    def subgoal_cells(self, region: int, direction: int) -> np.ndarray:
-        """The goal set of the subgoal region -> its neighbour in `direction`: crossing cells that
-        lead on into the neighbour (all crossing cells if none does)."""
-        k = region * 5 + direction
-        return self.goal_target[self.goal_ptr[k] : self.goal_ptr[k + 1]]
+    def edge_cells(self, edge: int) -> np.ndarray:
+        """Target cells of part edge `edge`: the cells of its destination part its source steps onto."""
+        return self.crossing_target[self.edge_ptr[edge] : self.edge_ptr[edge + 1]]
 
-    def edges_for(self, label: int) -> np.ndarray:
-        """(num_regions, 5) bool: edges whose crossings lie in component `label`."""
-        edges = self._edges_by_label.get(label)
-        if edges is None:
-            edges = np.zeros((self.num_regions, 5), dtype=bool)
-            edges.ravel()[self.crossing_key[self.crossing_label == label]] = True
-            self._edges_by_label[label] = edges
-        return edges
+    def part_graph(self) -> sparse.csr_matrix:
+        n = self.num_parts
+        return sparse.csr_matrix(
+            (np.ones(self.num_edges), (self.edge_src, self.edge_dst)), shape=(n, n)
+        )
 
-    def distances_to(self, label: int, goal_regions: np.ndarray) -> np.ndarray:
-        """(len(goal_regions), num_regions) int32 region-graph hop counts to each goal region.
-
-        Uses only the edges of component `label`; UNREACHABLE where no such route exists.
-        """
-        graph = self._graph_by_label.get(label)
-        if graph is None:
-            edges = self.edges_for(label)
-            r, d = np.nonzero(edges[:, 1:])
-            dst = self.neighbor[r, d + 1]
-            graph = csr_matrix((np.ones(r.size), (r, dst)), shape=(self.num_regions,) * 2)
-            self._graph_by_label[label] = graph
-        # Crossings are symmetric, so distances from the goal equal distances to it.
-        dist = shortest_path(graph, unweighted=True, indices=np.asarray(goal_regions), directed=True)
-        dist = np.atleast_2d(dist)
-        return np.where(np.isfinite(dist), dist, UNREACHABLE).astype(np.int32)
+    def adjacent(self, parts: np.ndarray, others: np.ndarray) -> np.ndarray:
+        """Whether each pair (parts, others) (broadcast) are neighbouring parts; -1 in `others` is never."""
+        key = np.asarray(parts) * max(self.num_parts, 1) + np.asarray(others)
+        i = np.searchsorted(self.adjacent_key, key)
+        i = np.minimum(i, max(self.adjacent_key.size - 1, 0))
+        hit = self.adjacent_key[i] == key if self.adjacent_key.size else np.zeros(key.shape, dtype=bool)
+        return hit & (np.asarray(others) >= 0)
 
 
 class RegionRoutes:
-    """Routing tables toward each agent's goal region, over the edges of the goal's component."""
+    """Part-graph hop counts toward each agent's goal part, and the next part in each direction."""
 
-    def __init__(self, regions: Regions, goal_cells: np.ndarray, components: np.ndarray):
+    def __init__(self, regions: Regions, goal_cells: np.ndarray):
         self.regions = regions
-        n = regions.num_regions
-        self.goal_region = regions.cell_region_flat[goal_cells].astype(np.int64)
-        goal_label = components.ravel()[goal_cells]
-        labels, self.label_index = np.unique(goal_label, return_inverse=True)
-        self.edges = np.stack([regions.edges_for(int(lab)) for lab in labels])  # (labels, n, 5)
-        pairs, self.row = np.unique(self.label_index * n + self.goal_region, return_inverse=True)
-        self.dist = np.empty((pairs.size, n), dtype=np.int32)
-        pair_label, pair_goal = np.divmod(pairs, n)
-        for li, lab in enumerate(labels):
-            sel = np.flatnonzero(pair_label == li)
-            self.dist[sel] = regions.distances_to(int(lab), pair_goal[sel])
+        self.goal_cell = np.asarray(goal_cells, dtype=np.int64)
+        self.goal_region = regions.cell_region_flat[self.goal_cell].astype(np.int64)
+        self.goal_part = regions.cell_part[self.goal_cell]
+        goal_parts, self.row = np.unique(self.goal_part, return_inverse=True)
+        self.dist = np.full((goal_parts.size, regions.num_parts), UNREACHABLE, dtype=np.int32)
+        if regions.num_edges:
+            # the part graph is symmetric: hops from the goal part equal hops to it
+            d = shortest_path(regions.part_graph(), unweighted=True, directed=True, indices=goal_parts)
+            self.dist[:] = np.where(np.isfinite(d), d, UNREACHABLE).astype(np.int32)
+        else:
+            self.dist[np.arange(goal_parts.size), goal_parts] = 0
+        # per region: its part closest to each goal part (ties: lowest index), and that distance
+        parts = regions.region_parts
+        ptr = regions.region_parts_ptr
+        nonempty = np.flatnonzero(ptr[1:] > ptr[:-1])
+        self.region_part = np.zeros((goal_parts.size, regions.num_regions), dtype=np.int64)
+        self.region_dist = np.full((goal_parts.size, regions.num_regions), UNREACHABLE, dtype=np.int32)
+        if nonempty.size:
+            code = self.dist[:, parts].astype(np.int64) * regions.num_parts + parts[None, :]
+            best = np.minimum.reduceat(code, ptr[nonempty], axis=1)
+            self.region_part[:, nonempty] = best % regions.num_parts
+            self.region_dist[:, nonempty] = (best // regions.num_parts).astype(np.int32)
 
-    def edge_mask(self, agents: np.ndarray, region: np.ndarray) -> np.ndarray:
-        """(k, 5) bool: directions from `region` that the agents' components can cross."""
-        return self.edges[self.label_index[agents], region]
+    def distance(self, agents: np.ndarray, part: np.ndarray) -> np.ndarray:
+        """Part-graph hop count from `part` (broadcastable against agents) to each agent's goal part."""
+        row = self._row(agents, part)
+        return self.dist[row, part]
 
-    def distance(self, agents: np.ndarray, region: np.ndarray) -> np.ndarray:
-        """Region-graph hop count from `region` (broadcastable against agents) to each goal region."""
+    def region_distance(self, agents: np.ndarray, region: np.ndarray) -> np.ndarray:
+        """Hops from the closest part of `region` (broadcastable against agents) to the goal part."""
+        return self.region_dist[self._row(agents, region), region]
+
+    def representative(self, agents: np.ndarray, region: np.ndarray) -> np.ndarray:
+        """The part of `region` closest to each agent's goal part."""
+        return self.region_part[self._row(agents, region), region]
+
+    def next_edges(self, agents: np.ndarray, part: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(edge, distance), each (..., 4): for each direction 1..4, the part edge out of `part` whose
+        destination is closest to the agent's goal part (-1 and UNREACHABLE where there is none)."""
+        cand = self.regions.direction_edges[part]  # (..., 4, L)
+        row = self._row(agents, part)[..., None, None]
+        dst = self.regions.edge_dst[np.maximum(cand, 0)]
+        dist = np.where(cand >= 0, self.dist[row, dst], UNREACHABLE)
+        pick = np.argmin(dist, axis=-1)[..., None]
+        return np.take_along_axis(cand, pick, -1)[..., 0], np.take_along_axis(dist, pick, -1)[..., 0]
+
+    def _row(self, agents: np.ndarray, other: np.ndarray) -> np.ndarray:
         row = self.row[agents]
-        return self.dist[row.reshape(row.shape + (1,) * (np.ndim(region) - row.ndim)), region]
+        return row.reshape(row.shape + (1,) * (np.ndim(other) - row.ndim))

@@ -11,11 +11,11 @@ from collections.abc import Callable
 import numpy as np
 
 from ..config import EnvConfig
-from ..controllers import shortest_route
 from ..heuristics import HeuristicCache
 from ..instances import Instance, generate_instance
 from ..observations import FovObserver
 from ..regions import RegionRoutes, Regions
+from ..routing import shortest_route
 from ..simulator import Simulator, StepEvents
 
 MetaControllerFn = Callable[["MAPFCore", np.ndarray], np.ndarray]
@@ -24,8 +24,9 @@ MetaControllerFn = Callable[["MAPFCore", np.ndarray], np.ndarray]
 class MAPFCore:
     """One MAPF episode at the primitive level, vectorised over agents.
 
-    Each agent always has a subgoal: its goal vertex (direction 0) inside its goal region, otherwise
-    the neighbouring region in direction 1..4 picked by `meta_controller` when it entered its region.
+    Each agent always has a subgoal: its goal vertex (direction 0) inside its goal part, otherwise
+    the neighbouring region in direction 1..4 picked by `meta_controller` when it entered its region
+    (the env's own `routing.shortest_route` unless one is given; a given one's directions are checked).
     With `auto_subgoals=False` (the options level) the caller sets subgoals with `set_subgoals`.
     """
 
@@ -43,6 +44,7 @@ class MAPFCore:
         self.config = config.resolve(instance)
         self.fixed_instance = instance
         self.meta_controller = meta_controller or shortest_route
+        self._check_meta = meta_controller is not None  # the built-in rule only returns valid directions
         self.auto_subgoals = auto_subgoals
         self.num_agents = self.config.num_agents
         self.np_random = np.random.default_rng()
@@ -56,25 +58,23 @@ class MAPFCore:
             self.instance = instance
             self.sim = Simulator(instance)
             self.regions = Regions(instance.obstacles, cfg.region_size, instance.components)
-            # Goal-vertex maps reach one region further, so that an agent heading into its goal region
-            # can already follow the true shortest path to its goal (see EnvConfig.goal_approach).
+            # Goal-vertex maps reach into the parts next to the goal part, so that an agent heading into
+            # its goal part already follows the shortest path to its goal (see EnvConfig.goal_approach).
+            approach = cfg.goal_approach and self.regions.num_regions > 1
             self.cache = HeuristicCache(
                 instance.obstacles,
                 instance.components,
                 self.regions,
                 cfg.fov,
-                margin=cfg.heuristic_margin,
-                reach=max(self.regions.region_shape) if cfg.goal_approach else 0,
+                reach=max(self.regions.region_shape) if approach else 0,
                 max_bytes=int(cfg.heuristic_cache_mb * 2**20),
             )
             self.observer = FovObserver(instance.obstacles, self.cache, cfg.fov, self.sim.blocked)
-            self.routes = RegionRoutes(self.regions, self.sim.goal, instance.components)
+            self.routes = RegionRoutes(self.regions, self.sim.goal)
             self.goal_origin = self.regions.origin[self.routes.goal_region]
             # Paper III-B.1: every subgoal is known once the map is partitioned, so compute all the
             # heuristic maps now when they fit the cache budget (otherwise lazily, as agents need them).
-            keys = np.concatenate(
-                [np.flatnonzero(self.regions.edges.ravel()), self.cache.goal_key(self.sim.goal)]
-            )
+            keys = np.concatenate([np.arange(self.regions.num_edges), self.cache.goal_key(self.sim.goal)])
             if keys.size <= self.cache.max_slots:
                 self.cache.slots(keys)
         self.sim.reset()
@@ -91,6 +91,8 @@ class MAPFCore:
         self._build(instance)
         m = self.num_agents
         self.region = self.regions.cell_region_flat[self.sim.pos].astype(np.int64)
+        self.part = self.regions.cell_part[self.sim.pos]
+        self.sub_part = self.part.copy()
         self.sub_dir = np.zeros(m, dtype=np.int64)
         self.sub_target = self.region.copy()
         self.needs_subgoal = np.zeros(m, dtype=bool)
@@ -107,9 +109,7 @@ class MAPFCore:
             self._paid_goal = np.zeros(m, dtype=bool)
         everyone = np.arange(m)
         if self.auto_subgoals:
-            self.set_subgoals(
-                everyone, self._meta_directions(everyone), check=self.meta_controller is not shortest_route
-            )
+            self.set_subgoals(everyone, self._meta_directions(everyone), check=self._check_meta)
         else:  # the options level decides; until then agents head for the shortest-route region
             self.set_subgoals(everyone, self._meta_directions(everyone, shortest_route), check=False)
             self.needs_subgoal[:] = True
@@ -117,40 +117,45 @@ class MAPFCore:
 
     # --------------------------------------------------------------- subgoals
     def _meta_directions(self, agents: np.ndarray, controller: MetaControllerFn | None = None) -> np.ndarray:
-        """Directions for `agents`: 0 in the goal region, else what the meta controller says."""
+        """Directions for `agents`: 0 in the goal part, else what the meta controller says."""
         dirs = np.zeros(agents.size, dtype=np.int64)
-        away = self.region[agents] != self.routes.goal_region[agents]
+        away = self.part[agents] != self.routes.goal_part[agents]
         if away.any():
             dirs[away] = (controller or self.meta_controller)(self, agents[away])
         return dirs
 
     def valid_directions(self, agents: np.ndarray) -> np.ndarray:
-        """(k, 5) bool: 0 valid only in the goal region, 1..4 where the region graph has an edge."""
-        region = self.region[agents]
-        mask = self.routes.edge_mask(agents, region).copy()
-        mask[:, 0] = region == self.routes.goal_region[agents]
+        """(k, 5) bool: 0 valid only in the goal part, 1..4 where the agent's part has an edge."""
+        part = self.part[agents]
+        mask = self.regions.part_edges[part]
+        mask[:, 0] = part == self.routes.goal_part[agents]
         return mask
 
     def set_subgoals(self, agents: np.ndarray, directions: np.ndarray, check: bool = True) -> None:
         """Give `agents` new subgoals (0 = goal vertex, 1..4 = neighbouring region); `check=False`
-        skips validation, for directions from the built-in meta controller."""
+        skips validation, for directions from the built-in rule. Direction d leads to the part of that
+        region, next to the agent's part, that is closest to the agent's goal."""
         agents = np.asarray(agents, dtype=np.int64)
         d = np.asarray(directions)
         if check:
             self._check_directions(agents, d)
         d = d.astype(np.int64, copy=False)
-        region = self.region[agents]
-        target = np.where(d == 0, region, self.regions.neighbor[region, d])
+        region, part = self.region[agents], self.part[agents]
+        edge, _ = self.routes.next_edges(agents, part)
+        edge = edge[np.arange(agents.size), np.maximum(d - 1, 0)]
+        edge = np.where(d == 0, -1, edge)
+        next_part = np.where(d == 0, part, self.regions.edge_dst[np.maximum(edge, 0)])
         self.sub_dir[agents] = d
-        self.sub_target[agents] = target
+        self.sub_target[agents] = np.where(d == 0, region, self.regions.neighbor[region, d])
+        self.sub_part[agents] = next_part
         self.needs_subgoal[agents] = False
-        # Heuristic maps: the goal vertex's in the goal region (and, with goal_approach, when the next
-        # region is the goal region), otherwise the border crossings' of region -> next region.
+        # Heuristic maps: the goal vertex's in the goal part (and, with goal_approach, when the next
+        # part is the goal part), otherwise the crossings' of part edge (part -> next part).
         if self.config.goal_approach:
-            gm = target == self.routes.goal_region[agents]
+            gm = next_part == self.routes.goal_part[agents]
         else:
             gm = d == 0
-        keys = np.where(gm, self.cache.goal_key(self.sim.goal[agents]), region * 5 + d)
+        keys = np.where(gm, self.cache.goal_key(self.sim.goal[agents]), edge)
         self.keys[agents] = keys
         anchor = np.where(gm[:, None], self.goal_origin[agents], self.regions.origin[region])
         self.heuristic_offset[agents] = self.cache.reach - anchor
@@ -229,10 +234,12 @@ class MAPFCore:
             self.came_from[changed] = self.region[changed]
             self.region = region.astype(np.int64)
             moved_on = np.flatnonzero(changed)
-            controller = self.meta_controller if self.auto_subgoals else shortest_route
-            self.set_subgoals(
-                moved_on, self._meta_directions(moved_on, controller), check=controller is not shortest_route
-            )
+            self.part[moved_on] = self.regions.cell_part[sim.pos[moved_on]]
+            if self.auto_subgoals:
+                dirs, check = self._meta_directions(moved_on), self._check_meta
+            else:  # until the options level decides, the env's own rule
+                dirs, check = self._meta_directions(moved_on, shortest_route), False
+            self.set_subgoals(moved_on, dirs, check=check)
         if not self.auto_subgoals and (any_changed or any_arrived):
             self.needs_subgoal |= changed | (ev.arrived & (self.sub_dir == 0))
         return self.observe(), rewards

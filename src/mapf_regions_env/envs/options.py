@@ -14,8 +14,9 @@ Option life cycle, per agent:
    an SMDP learner discounts the next value by gamma ** duration. With `region_progress_reward` = c
    (opt-in shaping, not in the paper; default 0) an option that ends in another region adds +c when
    that region is closer to the agent's goal region in the region graph than the region it decided
-   in, and -c otherwise (region hops change that distance by at most 1, so no cycle of options earns
-   anything); options ending on the goal vertex or at the episode's end add nothing.
+   in, and -c otherwise (distances between the agent's parts in the part graph, which change by at
+   most 1 per hop, so no cycle of options earns anything); options ending on the goal vertex or at
+   the episode's end add nothing.
 """
 
 from __future__ import annotations
@@ -28,9 +29,10 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from ..controllers import GreedyController, shortest_route
+from ..controllers import GreedyController
 from ..instances import Instance
 from ..observations import RegionObserver
+from ..routing import shortest_route
 from .core import MAPFCore
 from .facade import RENDER_MODES, CoreFacade, ParallelFacade, check_render_mode
 from .primitive import make_core
@@ -99,6 +101,7 @@ class OptionsCore:
         self.duration = np.zeros(m, dtype=np.int64)  # primitive steps since the last decision
         self.invalid = np.zeros(m, dtype=bool)
         self.decided_in = core.region.copy()  # the region of each agent's last decision
+        self.decided_part = core.part.copy()
         return self.observe()
 
     def step(self, actions: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
@@ -117,6 +120,7 @@ class OptionsCore:
                     chosen[~ok] = core._meta_directions(deciding[~ok], shortest_route)
             core.set_subgoals(deciding, chosen)
             self.decided_in[deciding] = core.region[deciding]
+            self.decided_part[deciding] = core.part[deciding]
             self.duration[deciding] = 0
             self.pending_reward[deciding] = 0.0
         while True:
@@ -133,8 +137,8 @@ class OptionsCore:
         rewards = np.where(ended, self.pending_reward, 0.0)
         if self.region_progress_reward:
             moved = np.flatnonzero(ended & (core.region != self.decided_in))
-            closer = core.routes.distance(moved, core.region[moved]) < core.routes.distance(
-                moved, self.decided_in[moved]
+            closer = core.routes.distance(moved, core.part[moved]) < core.routes.distance(
+                moved, self.decided_part[moved]
             )
             rewards[moved] += self.region_progress_reward * np.where(closer, 1.0, -1.0)
         self.pending_reward[ended] = 0.0
@@ -143,7 +147,7 @@ class OptionsCore:
     def observe(self) -> dict[str, np.ndarray]:
         core = self.core
         heading_out = core.sub_target != core.region
-        obs = self._observer.observe(core.region, core.sub_target, heading_out, core.routes)
+        obs = self._observer.observe(core.region, core.sub_target, heading_out, core.routes, core.part)
         everyone = np.arange(core.num_agents)
         obs["action_mask"] = core.valid_directions(everyone).astype(np.int8)
         came = core.regions.neighbor[core.region, 1:] == core.came_from[:, None]

@@ -1,0 +1,30 @@
+"""The environment's own subgoal rule: the next region on a shortest route of parts.
+
+A meta controller is any callable `(core, agents) -> directions`: for the agent indices `agents`
+(which are outside their goal parts) it returns the direction of each one's next region, 1 up,
+2 down, 3 left, 4 right, along an edge that `core.valid_directions(agents)` allows.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+
+from .regions import UNREACHABLE
+
+if TYPE_CHECKING:
+    from .envs.core import MAPFCore
+
+
+class MetaController(Protocol):
+    def __call__(self, core: MAPFCore, agents: np.ndarray) -> np.ndarray: ...
+
+
+def shortest_route(core: MAPFCore, agents: np.ndarray) -> np.ndarray:
+    """A direction whose next part is one hop closer to the goal part (random among ties, with the
+    environment's seeded generator). The hop count drops by one at every region entry and the
+    subgoal maps never leave the agent's part, so a lone agent never goes round a cycle."""
+    _, dist = core.routes.next_edges(agents, core.part[agents])
+    score = np.where(dist < UNREACHABLE, dist, np.inf) + core.np_random.random(dist.shape) * 0.5
+    return np.argmin(score, axis=1) + 1
