@@ -12,39 +12,46 @@ from mapf_regions_env import PrimitiveJointEnv
 STAY, UP, DOWN, LEFT, RIGHT = range(5)
 
 
-def brute_goal_set(inst, regions, agent_region, direction, goal):
-    """Independent subgoal set: the goal vertex, or the target region's cells across the border
-    that have a free neighbour outside the agent's region (all crossing cells if none has)."""
+def brute_part(inst, regions, cell):
+    """The cells reachable from `cell` without leaving its region (its part), by flood fill."""
     h, w = inst.shape
-    if direction == 0:
-        return [tuple(goal)]
-    target = regions.neighbor[agent_region, direction]
-    dr, dc = [(0, 0), (-1, 0), (1, 0), (0, -1), (0, 1)][direction]
-    cells = []
-    for r in range(h):
-        for c in range(w):
-            pr, pc = r - dr, c - dc
-            if (
-                regions.cell_region[r, c] == target
-                and 0 <= pr < h
-                and 0 <= pc < w
-                and regions.cell_region[pr, pc] == agent_region
-                and not inst.obstacles[r, c]
-                and not inst.obstacles[pr, pc]
-            ):
-                cells.append((r, c))
-    onward = []
-    for r, c in cells:
+    region = regions.cell_region[cell]
+    seen, todo = {tuple(cell)}, [tuple(cell)]
+    while todo:
+        r, c = todo.pop()
         for nr, nc in ((r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1)):
             if (
                 0 <= nr < h
                 and 0 <= nc < w
+                and (nr, nc) not in seen
                 and not inst.obstacles[nr, nc]
-                and regions.cell_region[nr, nc] != agent_region
+                and regions.cell_region[nr, nc] == region
             ):
-                onward.append((r, c))
-                break
-    return onward or cells
+                seen.add((nr, nc))
+                todo.append((nr, nc))
+    return seen
+
+
+def brute_domain(inst, regions, agent_cell, next_cell, goal, to_goal, goal_approach):
+    """Independent subgoal domain and goal set: the goal vertex inside its part (and the parts next to
+    it with goal_approach), or the agent's part plus the cells of the next part it steps onto."""
+    h, w = inst.shape
+    steps = ((-1, 0), (1, 0), (0, -1), (0, 1))
+    if to_goal:
+        home = brute_part(inst, regions, tuple(goal))
+        domain = set(home)
+        if goal_approach:
+            for r, c in home:
+                for dr, dc in steps:
+                    nr, nc = r + dr, c + dc
+                    if 0 <= nr < h and 0 <= nc < w and not inst.obstacles[nr, nc] and (nr, nc) not in home:
+                        domain |= brute_part(inst, regions, (nr, nc))
+        return domain, [tuple(goal)]
+    mine, theirs = brute_part(inst, regions, agent_cell), brute_part(inst, regions, next_cell)
+    cells = [
+        (r, c) for r, c in theirs if any((r + dr, c + dc) in mine for dr, dc in steps)
+    ]
+    return mine | set(cells), cells
 
 
 @pytest.mark.parametrize(
@@ -78,13 +85,16 @@ def test_observations_match_brute_force_along_an_episode(fov, region, goal_appro
             np.testing.assert_array_equal(o["obstacles"], exp_obst)
             np.testing.assert_array_equal(o["agents"], exp_agents)
             assert info["region"] == core.regions.cell_region[r, c]
-            heading_home = (
-                goal_approach and info["subgoal_region"] == core.regions.cell_region[tuple(inst.goals[i])]
-            )
-            direction = 0 if heading_home else info["subgoal_direction"]  # goal_approach
-            cells = brute_goal_set(inst, core.regions, info["region"], direction, inst.goals[i])
+            goal_part = core.regions.cell_part[inst.goals[i, 0] * w + inst.goals[i, 1]]
+            next_part = core.sub_part[i]
+            to_goal = info["subgoal_direction"] == 0 or (goal_approach and next_part == goal_part)
+            next_cell = divmod(int(np.flatnonzero(core.regions.cell_part == next_part)[0]), w)
+            domain, cells = brute_domain(inst, core.regions, (r, c), next_cell, inst.goals[i], to_goal, goal_approach)
             assert cells, "every subgoal has a non-empty goal set"
-            dist = plain_bfs(inst.obstacles, cells)
+            blocked = np.ones_like(inst.obstacles)
+            for cell in domain:
+                blocked[cell] = False
+            dist = plain_bfs(blocked, cells)
             np.testing.assert_array_equal(o["heuristic"], plain_channels(dist, (r, c), fov))
             mask = [1] + [
                 int(0 <= r + dr < h and 0 <= c + dc < w and not inst.obstacles[r + dr, c + dc])
@@ -114,13 +124,13 @@ def test_subgoals_follow_the_shortest_region_route():
     core = env.core
     for i, name in enumerate(env.possible_agents):
         info = infos[name]
-        goal_region = core.routes.goal_region[i]
-        if info["region"] == goal_region:
-            assert info["subgoal_direction"] == 0 and info["subgoal_region"] == goal_region
+        if core.part[i] == core.routes.goal_part[i]:
+            assert info["subgoal_direction"] == 0 and info["subgoal_region"] == core.routes.goal_region[i]
         else:
-            here = core.routes.distance(np.array([i]), np.array([info["region"]]))[0]
-            there = core.routes.distance(np.array([i]), np.array([info["subgoal_region"]]))[0]
+            here = core.routes.distance(np.array([i]), core.part[i : i + 1])[0]
+            there = core.routes.distance(np.array([i]), core.sub_part[i : i + 1])[0]
             assert there == here - 1
+            assert core.regions.part_region[core.sub_part[i]] == info["subgoal_region"]
             assert core.regions.neighbor[info["region"], info["subgoal_direction"]] == info["subgoal_region"]
 
 

@@ -15,6 +15,7 @@ import mapf_regions_env
 from conftest import make_instance
 from mapf_regions_env import OptionsJointEnv, OptionsParallelEnv
 from mapf_regions_env.controllers import CongestionAwarePolicy, GreedyController, ShortestRoutePolicy
+from mapf_regions_env.regions import UNREACHABLE
 
 SMALL = dict(map_size=20, num_agents=5, max_episode_steps=60)
 
@@ -180,15 +181,17 @@ def test_region_observation_against_brute_force():
                 reg = r * nc + c
                 assert obs["agents"][i, a, b] == in_region[reg]
                 assert obs["targets"][i, a, b] == incoming[reg]
-                here = routes.distance(np.array([i]), np.array([reg]))[0]
+                # the agent's own part at the centre, elsewhere the region's part closest to the goal
+                parts = np.unique(regions.cell_part[regions.cell_region_flat == reg])
+                parts = parts[parts >= 0]
+                dist = {int(p): int(routes.distance(np.array([i]), np.array([p]))[0]) for p in parts}
+                part = int(core.part[i]) if (a, b) == (2, 2) else min(dist, key=lambda p: (dist[p], p))
+                here = int(routes.distance(np.array([i]), np.array([part]))[0])
                 for d in range(4):
-                    nb = regions.neighbor[reg, d + 1]
-                    lower = (
-                        nb >= 0
-                        and routes.edge_mask(np.array([i]), np.array([reg]))[0, d + 1]
-                        and routes.distance(np.array([i]), np.array([nb]))[0] < here
-                    )
-                    assert obs["heuristic"][i, d, a, b] == lower
+                    out = np.flatnonzero((regions.edge_src == part) & (regions.edge_dir == d + 1))
+                    there = routes.distance(np.array([i]), regions.edge_dst[out])
+                    lower = here < UNREACHABLE and bool((there < here).any())
+                    assert obs["heuristic"][i, d, a, b] == lower, (i, reg, d)
         mask = core.valid_directions(np.array([i]))[0]
         assert obs["action_mask"][i].tolist() == mask.astype(int).tolist()
         came = [regions.neighbor[core.region[i], d] == core.came_from[i] for d in range(1, 5)]

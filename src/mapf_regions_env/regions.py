@@ -195,6 +195,8 @@ class RegionRoutes:
         """(edge, distance), each (..., 4): for each direction 1..4, the part edge out of `part` whose
         destination is closest to the agent's goal part (-1 and UNREACHABLE where there is none)."""
         cand = self.regions.direction_edges[part]  # (..., 4, L)
+        if not self.regions.num_edges:
+            return cand[..., 0], np.full(cand.shape[:-1], UNREACHABLE, dtype=np.int32)
         row = self._row(agents, part)[..., None, None]
         dst = self.regions.edge_dst[np.maximum(cand, 0)]
         dist = np.where(cand >= 0, self.dist[row, dst], UNREACHABLE)

@@ -144,7 +144,8 @@ class MAPFCore:
         edge, _ = self.routes.next_edges(agents, part)
         edge = edge[np.arange(agents.size), np.maximum(d - 1, 0)]
         edge = np.where(d == 0, -1, edge)
-        next_part = np.where(d == 0, part, self.regions.edge_dst[np.maximum(edge, 0)])
+        dst = self.regions.edge_dst[np.maximum(edge, 0)] if self.regions.num_edges else part
+        next_part = np.where(d == 0, part, dst)
         self.sub_dir[agents] = d
         self.sub_target[agents] = np.where(d == 0, region, self.regions.neighbor[region, d])
         self.sub_part[agents] = next_part
