@@ -1,0 +1,132 @@
+"""A lone agent always reaches its goal under the hierarchy: hand-built traps and random maps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import make_instance
+from mapf_regions_env import Instance
+from mapf_regions_env.config import EnvConfig
+from mapf_regions_env.controllers import GreedyController, HeuristicFollower, ShortestRoutePolicy
+from mapf_regions_env.envs.core import MAPFCore
+from mapf_regions_env.envs.options import OptionsJointEnv
+from mapf_regions_env.instances import generate_instance
+from mapf_regions_env.routing import shortest_route
+
+
+def lone_run(inst: Instance, region, controller, agent: int = 0, **cfg):
+    """Run agent `agent` of `inst` alone; returns (reached, steps, lower bound, the part-graph hop
+    counts to the goal part of the parts it entered, in order)."""
+    one = Instance(inst.obstacles, inst.starts[agent : agent + 1], inst.goals[agent : agent + 1])
+    core = MAPFCore(EnvConfig(region_size=region, **cfg), instance=one)
+    obs = core.reset(seed=agent)
+    zero = np.zeros(1, dtype=np.int64)
+    part = int(core.part[0])
+    hops = [int(core.routes.distance(zero, core.part)[0])]
+    while not (core.terminated or core.truncated):
+        obs, _ = core.step(controller(obs))
+        if core.part[0] != part:
+            part = int(core.part[0])
+            hops.append(int(core.routes.distance(zero, core.part)[0]))
+    return core.terminated, core.sim.t, core.metrics()["average_steps_lb"], hops
+
+
+def descends(hops: list[int]) -> bool:
+    """One hop closer at every part change, until next to the goal part (where the goal vertex's map,
+    measured over the goal part and its neighbours, may step out and back in)."""
+    first = hops.index(min(hops[0], 1))
+    return all(b == a - 1 for a, b in zip(hops[:first], hops[1 : first + 1])) and max(hops[first:]) <= 1
+
+
+# A pocket crossing: the crossing cells (1, 5)-(2, 5) of region 1 (cols 5-9) lead into a pocket,
+# two cells deep, that opens only back onto region 0; the old one-cell dead-end filter kept them.
+POCKET = """
+..........
+.....@@@@.
+......@...
+.....@@...
+.....@....
+.....@....
+..........
+"""
+# A wall splits region 0 (rows 0-4, cols 0-4) in two; the goal sits in the lower part, reachable
+# only through region 1.
+SPLIT = """
+..........
+.....@....
+@@@@@.....
+..........
+.....@....
+"""
+# A U-shaped corridor leaves region 0 (cols 0-3) into region 1 and comes back into region 0.
+U_TURN = """
+....@....
+@@@.@.@@.
+....@.@..
+.@@@@.@..
+......@..
+"""
+
+
+@pytest.mark.parametrize(
+    "text, region, start, goal",
+    [
+        (POCKET, (7, 5), (2, 4), (0, 9)),
+        (POCKET, (7, 5), (6, 0), (2, 5)),  # the goal inside the pocket
+        (SPLIT, 5, (0, 0), (4, 0)),
+        (U_TURN, (5, 4), (0, 0), (4, 0)),
+    ],
+)
+def test_lone_agent_escapes_the_hand_built_traps(text, region, start, goal):
+    inst = make_instance(text, [start], [goal])
+    for controller in (HeuristicFollower(), GreedyController(seed=0)):
+        reached, steps, lb, hops = lone_run(inst, region, controller, max_episode_steps=200)
+        assert reached and steps <= lb + 4, (controller, steps, lb, hops)
+        assert descends(hops), hops
+
+
+def test_split_region_routes_through_the_neighbour():
+    inst = make_instance(SPLIT, [(0, 0)], [(4, 0)])
+    core = MAPFCore(EnvConfig(region_size=5), instance=inst)
+    core.reset(seed=0)
+    assert core.region[0] == core.routes.goal_region[0] and core.part[0] != core.routes.goal_part[0]
+    assert core.valid_directions(np.array([0]))[0].tolist() == [False, False, False, False, True]
+    assert core.sub_dir[0] == 4  # out to region 1: "goal" (0) is only valid in the goal's part
+
+
+@pytest.mark.parametrize("size, region, density", [(20, 5, 0.3), (30, 10, 0.25), (30, 5, 0.2)])
+def test_every_lone_agent_reaches_its_goal_on_random_maps(size, region, density):
+    for seed in range(12):
+        inst = generate_instance(size, 4, density, seed=seed)
+        for agent in range(inst.num_agents):
+            reached, steps, lb, hops = lone_run(inst, region, HeuristicFollower(), agent)
+            assert reached and descends(hops), (seed, agent, hops)
+    inst = generate_instance(size, 4, density, seed=99)
+    assert lone_run(inst, region, GreedyController(seed=0), 0)[0]
+
+
+def test_options_route_policy_agrees_with_the_env_rule():
+    env = OptionsJointEnv(map_size=40, num_agents=8)
+    obs, _ = env.reset(seed=3)
+    core = env.core
+    away = np.flatnonzero(core.part != core.routes.goal_part)
+    chosen = ShortestRoutePolicy(0)(obs)[away]
+    _, dist = core.routes.next_edges(away, core.part[away])
+    best = dist.min(axis=1)
+    assert (dist[np.arange(away.size), chosen - 1] == best).all()  # one hop closer, as shortest_route
+    rule = shortest_route(core, away)
+    assert (dist[np.arange(away.size), rule - 1] == best).all()
+    assert (best == core.routes.distance(away, core.part[away]) - 1).all()
+
+
+def test_flat_mode_cache_is_bounded():
+    cfg = EnvConfig(map_size=120, num_agents=72, region_size=120, heuristic_cache_mb=4)
+    core = MAPFCore(cfg)
+    core.reset(seed=0)
+    cache = core.cache
+    assert cache.reach == 0 and cache.interior_shape == (130, 130)  # the map plus the FoV radius
+    assert cache.max_slots == 4 * 2**20 // cache.slot_bytes < 72
+    # over budget the store holds exactly the maps in use, no more
+    assert cache.num_used == 72 and len(cache.store) == 72
+    assert cache.store.nbytes == 72 * 130 * 130 * 4
