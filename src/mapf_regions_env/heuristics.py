@@ -270,18 +270,28 @@ class HeuristicCache:
     def _bfs_channels(self, keys: np.ndarray, ext: int) -> np.ndarray:
         """scipy BFS inside each key's domain, one key at a time: (K, hw, ww, 4) channels."""
         h, w = self.obstacles.shape
-        top, inside, owner, (gr, gc) = self._windows(keys, ext)
-        hw, ww = inside.shape[1:]
+        hr, wr = self.regions.region_shape
+        hw, ww = hr + 2 * ext, wr + 2 * ext
         out = np.empty((keys.size, hw, ww, 4), dtype=np.uint8)
-        one_region = self.regions.num_regions == 1
+        if self.regions.num_regions == 1:
+            # one region: every domain is its goal's component, all the BFS reaches in the map's own
+            # graph (built once), so no domain masks are needed
+            top = np.array([-ext, -ext])
+            graph = self._window_graph(top, (hw, ww))
+            owner, cells = self.goal_sets(keys)
+            gr, gc = np.divmod(cells, w)
+            src_all = (gr + ext) * ww + gc + ext
+            inside = None
+        else:
+            top, inside, owner, (gr, gc) = self._windows(keys, ext)
+            src_all = gr * ww + gc
         for k in range(keys.size):
-            src = gr[owner == k] * ww + gc[owner == k]
-            if one_region:  # the domain is the goal's component: the map's own graph, built once
-                graph = self._window_graph(top[k], (hw, ww))
+            src = src_all[owner == k]
+            if inside is None:
+                dist = _bfs_distances(graph, src)
             else:
-                graph = sparse.csr_matrix(grid_graph(~inside[k]))
-            dist = _bfs_distances(graph, src)
-            dist[~inside[k].ravel()] = INF
+                dist = _bfs_distances(sparse.csr_matrix(grid_graph(~inside[k])), src)
+                dist[~inside[k].ravel()] = INF
             padded = np.pad(dist.reshape(1, hw, ww), ((0, 0), (1, 1), (1, 1)), constant_values=INF)
             out[k] = channels(padded, 1, (hw, ww))[0]
         return out

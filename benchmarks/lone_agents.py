@@ -1,0 +1,102 @@
+"""Lone-agent routing quality and flat-mode cost at the Table I scales.
+
+1. Lone agents: the first `--agents` agents of a generated Table I instance, each run **alone** on
+   the map with the deterministic `HeuristicFollower` (and the noisy `GreedyController`), under the
+   default hierarchy (10 x 10 regions) and flat (one region, target = goal). Reports the success
+   rate and AS/LB (steps / BFS distance) over agents with LB > 0.
+2. Flat mode reset: `MAPFCore.reset` with `region_size` = map side at every Table I scale, in a
+   fresh process each, with the process's peak RSS.
+
+    nice -n 10 python benchmarks/lone_agents.py --json benchmarks/results/lone_agents.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from datetime import datetime, timezone
+
+import numpy as np
+
+from mapf_regions_env import Instance
+from mapf_regions_env.config import EnvConfig
+from mapf_regions_env.controllers import GreedyController, HeuristicFollower
+from mapf_regions_env.envs.core import MAPFCore
+from mapf_regions_env.instances import TABLE_I, generate_instance
+
+
+def lone_run(inst: Instance, agent: int, region: int, controller) -> tuple[bool, int, float]:
+    one = Instance(inst.obstacles, inst.starts[agent : agent + 1], inst.goals[agent : agent + 1])
+    core = MAPFCore(EnvConfig(region_size=region, heuristic_cache_mb=1), instance=one)
+    obs = core.reset(seed=agent)
+    while not (core.terminated or core.truncated):
+        obs, _ = core.step(controller(obs))
+    return bool(core.terminated), core.sim.t, core.metrics()["average_steps_lb"]
+
+
+def lone_agents(scales: list[int], agents: int, seed: int) -> list[dict]:
+    rows = []
+    for side in scales:
+        inst = generate_instance(side, TABLE_I[side][0], 0.2, seed=seed)
+        for mode, region in (("hierarchy", 10), ("flat", side)):
+            for name, make in (("follower", HeuristicFollower), ("greedy", lambda: GreedyController(0))):
+                if mode == "flat" and name == "greedy":
+                    continue
+                runs = [lone_run(inst, a, region, make()) for a in range(agents)]
+                ok = np.array([r[0] for r in runs])
+                ratio = np.array([r[1] / r[2] for r in runs if r[2] > 0 and r[0]])
+                row = dict(
+                    side=side,
+                    mode=mode,
+                    controller=name,
+                    agents=agents,
+                    success_rate=float(ok.mean()),
+                    as_lb=float(ratio.mean()),
+                    as_lb_max=float(ratio.max()),
+                )
+                print(json.dumps(row), flush=True)
+                rows.append(row)
+    return rows
+
+
+def flat_reset(side: int) -> dict:
+    """Run in a fresh process: one flat reset at a Table I scale, timed, with the peak RSS."""
+    core = MAPFCore(EnvConfig(map_size=side, region_size=side))
+    t = time.perf_counter()
+    core.reset(seed=0)
+    seconds = time.perf_counter() - t
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return dict(side=side, agents=core.num_agents, reset_s=seconds, peak_rss_mb=peak,
+                cache_mb=core.cache.store.nbytes / 2**20)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scales", default="160,240,320,400")
+    p.add_argument("--flat-scales", default="40,80,160,240,320,400")
+    p.add_argument("--agents", type=int, default=25)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default="benchmarks/results/lone_agents.json")
+    p.add_argument("--flat-one", type=int, help=argparse.SUPPRESS)
+    a = p.parse_args()
+    if a.flat_one:
+        print(json.dumps(flat_reset(a.flat_one)))
+        return
+    flat = []
+    for side in map(int, a.flat_scales.split(",")):
+        out = subprocess.run([sys.executable, __file__, "--flat-one", str(side)], capture_output=True,
+                             text=True, check=True)
+        flat.append(json.loads(out.stdout.strip().splitlines()[-1]))
+        print(json.dumps(flat[-1]), flush=True)
+    lone = lone_agents(list(map(int, a.scales.split(","))), a.agents, a.seed)
+    result = dict(date=datetime.now(timezone.utc).isoformat(timespec="seconds"), flat_reset=flat, lone=lone)
+    with open(a.json, "w") as f:
+        json.dump(result, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
