@@ -70,8 +70,13 @@ def flat_reset(side: int) -> dict:
     core.reset(seed=0)
     seconds = time.perf_counter() - t
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return dict(side=side, agents=core.num_agents, reset_s=seconds, peak_rss_mb=peak,
-                cache_mb=core.cache.store.nbytes / 2**20)
+    return dict(
+        side=side,
+        agents=core.num_agents,
+        reset_s=seconds,
+        peak_rss_mb=peak,
+        cache_mb=core.cache.store.nbytes / 2**20,
+    )
 
 
 def main() -> None:
@@ -88,8 +93,9 @@ def main() -> None:
         return
     flat = []
     for side in map(int, a.flat_scales.split(",")):
-        out = subprocess.run([sys.executable, __file__, "--flat-one", str(side)], capture_output=True,
-                             text=True, check=True)
+        out = subprocess.run(
+            [sys.executable, __file__, "--flat-one", str(side)], capture_output=True, text=True, check=True
+        )
         flat.append(json.loads(out.stdout.strip().splitlines()[-1]))
         print(json.dumps(flat[-1]), flush=True)
     lone = lone_agents(list(map(int, a.scales.split(","))), a.agents, a.seed)

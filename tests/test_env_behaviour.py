@@ -48,9 +48,7 @@ def brute_domain(inst, regions, agent_cell, next_cell, goal, to_goal, goal_appro
                         domain |= brute_part(inst, regions, (nr, nc))
         return domain, [tuple(goal)]
     mine, theirs = brute_part(inst, regions, agent_cell), brute_part(inst, regions, next_cell)
-    cells = [
-        (r, c) for r, c in theirs if any((r + dr, c + dc) in mine for dr, dc in steps)
-    ]
+    cells = [(r, c) for r, c in theirs if any((r + dr, c + dc) in mine for dr, dc in steps)]
     return mine | set(cells), cells
 
 
@@ -89,7 +87,9 @@ def test_observations_match_brute_force_along_an_episode(fov, region, goal_appro
             next_part = core.sub_part[i]
             to_goal = info["subgoal_direction"] == 0 or (goal_approach and next_part == goal_part)
             next_cell = divmod(int(np.flatnonzero(core.regions.cell_part == next_part)[0]), w)
-            domain, cells = brute_domain(inst, core.regions, (r, c), next_cell, inst.goals[i], to_goal, goal_approach)
+            domain, cells = brute_domain(
+                inst, core.regions, (r, c), next_cell, inst.goals[i], to_goal, goal_approach
+            )
             assert cells, "every subgoal has a non-empty goal set"
             blocked = np.ones_like(inst.obstacles)
             for cell in domain:

@@ -128,7 +128,9 @@ class Regions:
     # ------------------------------------------------------------- queries
     def crossing_cells(self, region: int, direction: int) -> np.ndarray:
         """Flat cells of the neighbour in `direction` that an agent in `region` can step onto."""
-        sel = (self.part_region[self.edge_src[self.crossing_edge]] == region) & (self.crossing_dir == direction)
+        sel = (self.part_region[self.edge_src[self.crossing_edge]] == region) & (
+            self.crossing_dir == direction
+        )
         return np.sort(self.crossing_target[sel])
 
     def edge_cells(self, edge: int) -> np.ndarray:
@@ -137,9 +139,7 @@ class Regions:
 
     def part_graph(self) -> sparse.csr_matrix:
         n = self.num_parts
-        return sparse.csr_matrix(
-            (np.ones(self.num_edges), (self.edge_src, self.edge_dst)), shape=(n, n)
-        )
+        return sparse.csr_matrix((np.ones(self.num_edges), (self.edge_src, self.edge_dst)), shape=(n, n))
 
     def adjacent(self, parts: np.ndarray, others: np.ndarray) -> np.ndarray:
         """Whether each pair (parts, others) (broadcast) are neighbouring parts; -1 in `others` is never."""
