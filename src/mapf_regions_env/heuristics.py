@@ -290,7 +290,7 @@ class HeuristicCache:
             if inside is None:
                 dist = _bfs_distances(graph, src)
             else:
-                dist = _bfs_distances(sparse.csr_matrix(grid_graph(~inside[k])), src)
+                dist = _bfs_distances(_int32_graph(grid_graph(~inside[k])), src)
                 dist[~inside[k].ravel()] = INF
             padded = np.pad(dist.reshape(1, hw, ww), ((0, 0), (1, 1), (1, 1)), constant_values=INF)
             out[k] = channels(padded, 1, (hw, ww))[0]
@@ -306,8 +306,16 @@ class HeuristicCache:
             rs, cs = max(0, r0), max(0, c0)
             re, ce = min(h, r0 + shape[0]), min(w, c0 + shape[1])
             blocked[rs - r0 : re - r0, cs - c0 : ce - c0] = self.obstacles[rs:re, cs:ce]
-            self._graph = (key, sparse.csr_matrix(grid_graph(blocked)))
+            self._graph = (key, _int32_graph(grid_graph(blocked)))
         return self._graph[1]
+
+
+def _int32_graph(graph) -> sparse.csr_matrix:
+    """A csr_matrix with int32 indices: scipy's traversals would convert (copy) int64 ones per call."""
+    g = sparse.csr_matrix(graph)
+    g.indices = g.indices.astype(np.int32)
+    g.indptr = g.indptr.astype(np.int32)
+    return g
 
 
 def _bfs_distances(graph: sparse.csr_matrix, sources: np.ndarray) -> np.ndarray:
@@ -319,7 +327,7 @@ def _bfs_distances(graph: sparse.csr_matrix, sources: np.ndarray) -> np.ndarray:
     order, pred = breadth_first_order(graph, int(sources[0]), directed=True, return_predecessors=True)
     # BFS order lists the nodes level by level and parents in order, so each level's end is where the
     # parent position first reaches the previous level's end
-    pos = np.empty(n, dtype=np.int64)
+    pos = np.empty(n, dtype=np.int64)  # (int64: searchsorted would cast an int32 array per call)
     pos[order] = np.arange(order.size)
     parent = pos[pred[order[1:]]]  # non-decreasing
     ends = [0, 1]
