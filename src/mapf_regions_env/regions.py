@@ -122,6 +122,8 @@ class Regions:
         self.direction_edges = np.full((self.num_parts * 4, width), -1, dtype=np.int64)
         self.direction_edges[seg_key, pos] = np.arange(self.num_edges)
         self.direction_edges = self.direction_edges.reshape(self.num_parts, 4, width)
+        dst = np.append(self.edge_dst, self.num_parts)  # -1 (no edge) -> the sentinel part num_parts
+        self.direction_dst = dst[self.direction_edges]
         adj = np.unique(self.edge_src * pn + self.edge_dst)
         self.adjacent_key = adj  # sorted p * num_parts + q for every pair of adjacent parts
 
@@ -166,6 +168,9 @@ class RegionRoutes:
             self.dist[:] = np.where(np.isfinite(d), d, UNREACHABLE).astype(np.int32)
         else:
             self.dist[np.arange(goal_parts.size), goal_parts] = 0
+        self._dist_ext = np.concatenate(
+            [self.dist, np.full((goal_parts.size, 1), UNREACHABLE, dtype=np.int32)], axis=1
+        )
         # per region: its part closest to each goal part (ties: lowest index), and that distance
         parts = regions.region_parts
         ptr = regions.region_parts_ptr
@@ -194,14 +199,15 @@ class RegionRoutes:
     def next_edges(self, agents: np.ndarray, part: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(edge, distance), each (..., 4): for each direction 1..4, the part edge out of `part` whose
         destination is closest to the agent's goal part (-1 and UNREACHABLE where there is none)."""
-        cand = self.regions.direction_edges[part]  # (..., 4, L)
-        if not self.regions.num_edges:
-            return cand[..., 0], np.full(cand.shape[:-1], UNREACHABLE, dtype=np.int32)
-        row = self._row(agents, part)[..., None, None]
-        dst = self.regions.edge_dst[np.maximum(cand, 0)]
-        dist = np.where(cand >= 0, self.dist[row, dst], UNREACHABLE)
-        pick = np.argmin(dist, axis=-1)[..., None]
-        return np.take_along_axis(cand, pick, -1)[..., 0], np.take_along_axis(dist, pick, -1)[..., 0]
+        reg = self.regions
+        cand = reg.direction_edges[part]  # (..., 4, L)
+        # destinations, with the sentinel column num_parts (always UNREACHABLE) for missing edges
+        dist = self._dist_ext[self._row(agents, part)[..., None, None], reg.direction_dst[part]]
+        if cand.shape[-1] == 1:
+            return cand[..., 0], dist[..., 0]
+        pick = np.argmin(dist, axis=-1)
+        flat = pick.ravel() + np.arange(pick.size) * cand.shape[-1]
+        return cand.ravel()[flat].reshape(pick.shape), dist.ravel()[flat].reshape(pick.shape)
 
     def _row(self, agents: np.ndarray, other: np.ndarray) -> np.ndarray:
         row = self.row[agents]
