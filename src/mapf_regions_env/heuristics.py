@@ -330,9 +330,10 @@ def _bfs_distances(graph: sparse.csr_matrix, sources: np.ndarray) -> np.ndarray:
     pos = np.empty(n, dtype=np.int64)  # (int64: searchsorted would cast an int32 array per call)
     pos[order] = np.arange(order.size)
     parent = pos[pred[order[1:]]]  # non-decreasing
+    below = np.bincount(parent, minlength=order.size + 1).cumsum()  # below[x - 1]: parents < x
     ends = [0, 1]
     while ends[-1] < order.size:
-        ends.append(1 + int(np.searchsorted(parent, ends[-1], side="left")))
+        ends.append(1 + int(below[ends[-1] - 1]))
     depth = np.repeat(np.arange(len(ends) - 1, dtype=np.int32), np.diff(ends))
     dist = np.full(n, INF, dtype=np.int32)
     dist[order] = depth
