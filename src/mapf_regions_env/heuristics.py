@@ -327,8 +327,8 @@ def _bfs_distances(graph: sparse.csr_matrix, sources: np.ndarray) -> np.ndarray:
     order, pred = breadth_first_order(graph, int(sources[0]), directed=True, return_predecessors=True)
     # BFS order lists the nodes level by level and parents in order, so each level's end is where the
     # parent position first reaches the previous level's end
-    pos = np.empty(n, dtype=np.int64)  # (int64: searchsorted would cast an int32 array per call)
-    pos[order] = np.arange(order.size)
+    pos = np.empty(n, dtype=np.int32)
+    pos[order] = np.arange(order.size, dtype=np.int32)
     parent = pos[pred[order[1:]]]  # non-decreasing
     below = np.bincount(parent, minlength=order.size + 1).cumsum()  # below[x - 1]: parents < x
     ends = [0, 1]
