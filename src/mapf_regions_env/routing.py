@@ -25,6 +25,11 @@ def shortest_route(core: MAPFCore, agents: np.ndarray) -> np.ndarray:
     """A direction whose next part is one hop closer to the goal part (random among ties, with the
     environment's seeded generator). The hop count drops by one at every region entry and the
     subgoal maps never leave the agent's part, so a lone agent never goes round a cycle."""
-    _, dist = core.routes.next_edges(agents, core.part[agents])
+    return route_choice(core, agents)[0]
+
+
+def route_choice(core: MAPFCore, agents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`shortest_route`'s directions and the (k, 4) next-edge table they were read from."""
+    edges, dist = core.routes.next_edges(agents, core.part[agents])
     score = np.where(dist < UNREACHABLE, dist, np.inf) + core.np_random.random(dist.shape) * 0.5
-    return np.argmin(score, axis=1) + 1
+    return np.argmin(score, axis=1) + 1, edges

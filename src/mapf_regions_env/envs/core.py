@@ -15,7 +15,7 @@ from ..heuristics import HeuristicCache
 from ..instances import Instance, generate_instance
 from ..observations import FovObserver
 from ..regions import RegionRoutes, Regions
-from ..routing import shortest_route
+from ..routing import route_choice, shortest_route
 from ..simulator import Simulator, StepEvents
 
 MetaControllerFn = Callable[["MAPFCore", np.ndarray], np.ndarray]
@@ -108,11 +108,11 @@ class MAPFCore:
             self._paid_region = np.zeros((m, self.regions.num_regions), dtype=bool)
             self._paid_goal = np.zeros(m, dtype=bool)
         everyone = np.arange(m)
-        if self.auto_subgoals:
-            self.set_subgoals(everyone, self._meta_directions(everyone), check=self._check_meta)
-        else:  # the options level decides; until then agents head for the shortest-route region
-            self.set_subgoals(everyone, self._meta_directions(everyone, shortest_route), check=False)
-            self.needs_subgoal[:] = True
+        if self.auto_subgoals and self._check_meta:
+            self.set_subgoals(everyone, self._meta_directions(everyone))
+        else:  # the env's own rule; at the options level until it decides
+            self._route_subgoals(everyone)
+            self.needs_subgoal[:] = not self.auto_subgoals
         return self.observe()
 
     # --------------------------------------------------------------- subgoals
@@ -124,6 +124,15 @@ class MAPFCore:
             dirs[away] = (controller or self.meta_controller)(self, agents[away])
         return dirs
 
+    def _route_subgoals(self, agents: np.ndarray) -> None:
+        """Subgoals from the env's own rule (`routing.shortest_route`), reading the next edges once."""
+        dirs = np.zeros(agents.size, dtype=np.int64)
+        edges = np.full((agents.size, 4), -1, dtype=np.int64)
+        away = self.part[agents] != self.routes.goal_part[agents]
+        if away.any():
+            dirs[away], edges[away] = route_choice(self, agents[away])
+        self.set_subgoals(agents, dirs, check=False, edges=edges)
+
     def valid_directions(self, agents: np.ndarray) -> np.ndarray:
         """(k, 5) bool: 0 valid only in the goal part, 1..4 where the agent's part has an edge."""
         part = self.part[agents]
@@ -131,18 +140,21 @@ class MAPFCore:
         mask[:, 0] = part == self.routes.goal_part[agents]
         return mask
 
-    def set_subgoals(self, agents: np.ndarray, directions: np.ndarray, check: bool = True) -> None:
+    def set_subgoals(
+        self, agents: np.ndarray, directions: np.ndarray, check: bool = True, edges: np.ndarray | None = None
+    ) -> None:
         """Give `agents` new subgoals (0 = goal vertex, 1..4 = neighbouring region); `check=False`
-        skips validation, for directions from the built-in rule. Direction d leads to the part of that
-        region, next to the agent's part, that is closest to the agent's goal."""
+        skips validation, for directions from the built-in rule (`edges`: its next-edge table, reused).
+        Direction d leads to the part of that region, next to the agent's part, closest to the goal."""
         agents = np.asarray(agents, dtype=np.int64)
         d = np.asarray(directions)
         if check:
             self._check_directions(agents, d)
         d = d.astype(np.int64, copy=False)
         region, part = self.region[agents], self.part[agents]
-        edge, _ = self.routes.next_edges(agents, part)
-        edge = edge[np.arange(agents.size), np.maximum(d - 1, 0)]
+        if edges is None:
+            edges = self.routes.next_edges(agents, part)[0]
+        edge = edges[np.arange(agents.size), np.maximum(d - 1, 0)]
         edge = np.where(d == 0, -1, edge)
         dst = self.regions.edge_dst[np.maximum(edge, 0)] if self.regions.num_edges else part
         next_part = np.where(d == 0, part, dst)
@@ -236,11 +248,10 @@ class MAPFCore:
             self.region = region.astype(np.int64)
             moved_on = np.flatnonzero(changed)
             self.part[moved_on] = self.regions.cell_part[sim.pos[moved_on]]
-            if self.auto_subgoals:
-                dirs, check = self._meta_directions(moved_on), self._check_meta
-            else:  # until the options level decides, the env's own rule
-                dirs, check = self._meta_directions(moved_on, shortest_route), False
-            self.set_subgoals(moved_on, dirs, check=check)
+            if self.auto_subgoals and self._check_meta:
+                self.set_subgoals(moved_on, self._meta_directions(moved_on))
+            else:  # the env's own rule (at the options level, until it decides)
+                self._route_subgoals(moved_on)
         if not self.auto_subgoals and (any_changed or any_arrived):
             self.needs_subgoal |= changed | (ev.arrived & (self.sub_dir == 0))
         return self.observe(), rewards
