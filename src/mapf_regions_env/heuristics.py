@@ -103,7 +103,7 @@ class HeuristicCache:
             for i in range(0, missing.size, step):
                 part = missing[i : i + step]
                 new = np.arange(self.num_used, self.num_used + part.size, dtype=np.int32)
-                self.store[new] = self.compute(part)
+                self.compute(part, out=self.store[self.num_used : self.num_used + part.size])
                 self.key_slot[part] = new
                 self.slot_key[new] = part
                 self.num_used += part.size
@@ -193,29 +193,34 @@ class HeuristicCache:
         inside[cells] = True
         return inside.reshape(h, w)
 
-    def compute(self, keys: np.ndarray) -> np.ndarray:
-        """(len(keys), Hi, Wi, 4) uint8 channels, exact, centred on each key's origin region."""
+    def compute(self, keys: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """(len(keys), Hi, Wi, 4) uint8 channels, exact, centred on each key's origin region (written
+        into `out` when given)."""
         keys = np.asarray(keys, dtype=np.int64)
         self.stats["computed"] += keys.size
-        out = np.zeros((keys.size, *self.interior_shape, 4), dtype=np.uint8)
+        if out is None:
+            out = np.zeros((keys.size, *self.interior_shape, 4), dtype=np.uint8)
+        else:
+            out[:] = 0
         is_goal = keys >= self.goal_key_base
         hr, wr = self.regions.region_shape
         for sel, ext in ((~is_goal, 1), (is_goal, self.reach + 1)):
             idx = np.flatnonzero(sel)
             if not idx.size:
                 continue
-            if max(hr, wr) + 2 * ext <= 64:
-                ch = self._window_channels(keys[idx], ext)
-                self.stats["windowed"] += idx.size
-            else:
-                ch = self._bfs_channels(keys[idx], ext)
-                self.stats["full_bfs"] += idx.size
             # window cell a sits at slot cell a - ext + grow
             o = self.grow - ext
             lo = max(0, -o)
-            hi_r = min(ch.shape[1], self.interior_shape[0] - o)
-            hi_c = min(ch.shape[2], self.interior_shape[1] - o)
-            out[idx, o + lo : o + hi_r, o + lo : o + hi_c] = ch[:, lo:hi_r, lo:hi_c]
+            hi_r = min(hr + 2 * ext, self.interior_shape[0] - o)
+            hi_c = min(wr + 2 * ext, self.interior_shape[1] - o)
+            if max(hr, wr) + 2 * ext <= 64:
+                ch = self._window_channels(keys[idx], ext)
+                self.stats["windowed"] += idx.size
+                out[idx, o + lo : o + hi_r, o + lo : o + hi_c] = ch[:, lo:hi_r, lo:hi_c]
+            else:
+                self.stats["full_bfs"] += idx.size
+                for k, ch in zip(idx, self._bfs_channels(keys[idx], ext)):
+                    out[k, o + lo : o + hi_r, o + lo : o + hi_c] = ch[lo:hi_r, lo:hi_c]
         return out
 
     def _windows(self, keys: np.ndarray, ext: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -267,24 +272,23 @@ class HeuristicCache:
             front = new
         return np.stack([_unpack(x, ww) for x in (up, down, left, right)], axis=-1)
 
-    def _bfs_channels(self, keys: np.ndarray, ext: int) -> np.ndarray:
-        """scipy BFS inside each key's domain, one key at a time: (K, hw, ww, 4) channels."""
+    def _bfs_channels(self, keys: np.ndarray, ext: int):
+        """scipy BFS inside each key's domain, one key at a time: yields (hw, ww, 4) channels."""
         h, w = self.obstacles.shape
         hr, wr = self.regions.region_shape
         hw, ww = hr + 2 * ext, wr + 2 * ext
-        out = np.empty((keys.size, hw, ww, 4), dtype=np.uint8)
         if self.regions.num_regions == 1:
             # one region: every domain is its goal's component, all the BFS reaches in the map's own
             # graph (built once), so no domain masks are needed
-            top = np.array([-ext, -ext])
-            graph = self._window_graph(top, (hw, ww))
+            graph = self._window_graph(np.array([-ext, -ext]), (hw, ww))
             owner, cells = self.goal_sets(keys)
             gr, gc = np.divmod(cells, w)
             src_all = (gr + ext) * ww + gc + ext
             inside = None
         else:
-            top, inside, owner, (gr, gc) = self._windows(keys, ext)
+            _, inside, owner, (gr, gc) = self._windows(keys, ext)
             src_all = gr * ww + gc
+        padded = np.full((1, hw + 2, ww + 2), INF, dtype=np.int32)
         for k in range(keys.size):
             src = src_all[owner == k]
             if inside is None:
@@ -292,9 +296,8 @@ class HeuristicCache:
             else:
                 dist = _bfs_distances(_int32_graph(grid_graph(~inside[k])), src)
                 dist[~inside[k].ravel()] = INF
-            padded = np.pad(dist.reshape(1, hw, ww), ((0, 0), (1, 1), (1, 1)), constant_values=INF)
-            out[k] = channels(padded, 1, (hw, ww))[0]
-        return out
+            padded[0, 1:-1, 1:-1] = dist.reshape(hw, ww)
+            yield channels(padded, 1, (hw, ww))[0]
 
     def _window_graph(self, top: np.ndarray, shape: tuple[int, int]) -> sparse.csr_matrix:
         """The grid graph of free cells in the window at `top` (cells off the map blocked), cached."""
