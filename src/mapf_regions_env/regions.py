@@ -201,8 +201,9 @@ class RegionRoutes:
         destination is closest to the agent's goal part (-1 and UNREACHABLE where there is none)."""
         reg = self.regions
         cand = reg.direction_edges[part]  # (..., 4, L)
+        row = self.row[agents] if np.ndim(part) == 1 else self._row(agents, part)
         # destinations, with the sentinel column num_parts (always UNREACHABLE) for missing edges
-        dist = self._dist_ext[self._row(agents, part)[..., None, None], reg.direction_dst[part]]
+        dist = self._dist_ext[row[..., None, None], reg.direction_dst[part]]
         if cand.shape[-1] == 1:
             return cand[..., 0], dist[..., 0]
         pick = np.argmin(dist, axis=-1)

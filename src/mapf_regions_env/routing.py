@@ -11,8 +11,6 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from .regions import UNREACHABLE
-
 if TYPE_CHECKING:
     from .envs.core import MAPFCore
 
@@ -29,7 +27,8 @@ def shortest_route(core: MAPFCore, agents: np.ndarray) -> np.ndarray:
 
 
 def route_choice(core: MAPFCore, agents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """`shortest_route`'s directions and the (k, 4) next-edge table they were read from."""
+    """`shortest_route`'s directions and the part edge each one takes."""
     edges, dist = core.routes.next_edges(agents, core.part[agents])
-    score = np.where(dist < UNREACHABLE, dist, np.inf) + core.np_random.random(dist.shape) * 0.5
-    return np.argmin(score, axis=1) + 1, edges
+    # hop counts are integers: the noise < 1 only breaks ties (missing edges stay at UNREACHABLE)
+    pick = np.argmin(dist + core.np_random.random(dist.shape) * 0.5, axis=1)
+    return pick + 1, edges.ravel()[pick + 4 * np.arange(pick.size)]

@@ -126,12 +126,15 @@ class MAPFCore:
 
     def _route_subgoals(self, agents: np.ndarray) -> None:
         """Subgoals from the env's own rule (`routing.shortest_route`), reading the next edges once."""
-        dirs = np.zeros(agents.size, dtype=np.int64)
-        edges = np.full((agents.size, 4), -1, dtype=np.int64)
         away = self.part[agents] != self.routes.goal_part[agents]
-        if away.any():
-            dirs[away], edges[away] = route_choice(self, agents[away])
-        self.set_subgoals(agents, dirs, check=False, edges=edges)
+        if away.all():
+            dirs, edge = route_choice(self, agents)
+        else:
+            dirs = np.zeros(agents.size, dtype=np.int64)
+            edge = np.full(agents.size, -1, dtype=np.int64)
+            if away.any():
+                dirs[away], edge[away] = route_choice(self, agents[away])
+        self.set_subgoals(agents, dirs, check=False, edge=edge)
 
     def valid_directions(self, agents: np.ndarray) -> np.ndarray:
         """(k, 5) bool: 0 valid only in the goal part, 1..4 where the agent's part has an edge."""
@@ -141,10 +144,10 @@ class MAPFCore:
         return mask
 
     def set_subgoals(
-        self, agents: np.ndarray, directions: np.ndarray, check: bool = True, edges: np.ndarray | None = None
+        self, agents: np.ndarray, directions: np.ndarray, check: bool = True, edge: np.ndarray | None = None
     ) -> None:
         """Give `agents` new subgoals (0 = goal vertex, 1..4 = neighbouring region); `check=False`
-        skips validation, for directions from the built-in rule (`edges`: its next-edge table, reused).
+        skips validation, for directions from the built-in rule (`edge`: the part edge it chose).
         Direction d leads to the part of that region, next to the agent's part, closest to the goal."""
         agents = np.asarray(agents, dtype=np.int64)
         d = np.asarray(directions)
@@ -152,14 +155,15 @@ class MAPFCore:
             self._check_directions(agents, d)
         d = d.astype(np.int64, copy=False)
         region, part = self.region[agents], self.part[agents]
-        if edges is None:
-            edges = self.routes.next_edges(agents, part)[0]
-        edge = edges[np.arange(agents.size), np.maximum(d - 1, 0)]
-        edge = np.where(d == 0, -1, edge)
-        dst = self.regions.edge_dst[np.maximum(edge, 0)] if self.regions.num_edges else part
-        next_part = np.where(d == 0, part, dst)
+        if edge is None:
+            table = self.routes.next_edges(agents, part)[0]
+            edge = table.ravel()[np.maximum(d - 1, 0) + 4 * np.arange(agents.size)]
+        if self.regions.num_edges:
+            next_part = np.where(d == 0, part, self.regions.edge_dst[edge])  # (edge -1 only where d == 0)
+        else:
+            next_part = part
         self.sub_dir[agents] = d
-        self.sub_target[agents] = np.where(d == 0, region, self.regions.neighbor[region, d])
+        self.sub_target[agents] = self.regions.neighbor[region, d]  # (neighbor[r, 0] is r)
         self.sub_part[agents] = next_part
         self.needs_subgoal[agents] = False
         # Heuristic maps: the goal vertex's in the goal part (and, with goal_approach, when the next
