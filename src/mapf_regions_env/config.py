@@ -22,16 +22,16 @@ class EnvConfig:
     reward_mode: "team" (paper: mean reward, -5 for all on any collision) or "individual".
     subgoal_reward_once: pay the subgoal reward at most once per agent and target per episode, which
         closes the "step off and back onto the goal" loop; False pays every accomplishment.
-    goal_approach: when the next region is the agent's goal region, the heuristic channels already
-        point at the goal vertex (the option still ends on entering that region); this stops the
-        border oscillation where the shortest path into the goal region leaves it again. False gives
-        the literal reading: channels toward the border until the agent is inside its goal region.
+    goal_approach: when the next part is the agent's goal part, the heuristic channels already point
+        at the goal vertex, measured over the goal part and the parts next to it (the option still ends
+        on entering that region). False gives the literal reading: channels toward the border until
+        the agent is inside its goal part, then toward the goal inside that part.
     progress_reward: reward shaping, not in the paper (0 = off, the paper's rewards): +value for a
         move along one of the agent's heuristic channels (one step closer to its subgoal), -value for
         any other move, 0 for staying or being sent back by a collision. That is the potential-based
         shaping on -distance (Ng et al. 1999) except that moves keeping the distance also cost, so no
         cycle of moves earns anything; it gives the controller a dense signal (used by the quickstart).
-    heuristic_margin: extra cells around each windowed BFS (speed only; results are exact).
+    heuristic_margin: accepted for compatibility, no effect (each BFS window is its domain's box).
     heuristic_cache_mb: bound on the memory of cached heuristic maps.
     """
 
