@@ -4,7 +4,9 @@
    the map with the deterministic `HeuristicFollower` (and the noisy `GreedyController`), under the
    default hierarchy (10 x 10 regions) and flat (one region, target = goal). Reports the success
    rate and AS/LB (steps / BFS distance) over agents with LB > 0.
-2. Flat mode reset: `MAPFCore.reset` with `region_size` = map side at every Table I scale, in a
+2. Random small maps (`--random-maps`): every agent of 150 generated 20x20 / 30x30 maps per
+   (size, region size, density) setting, alone, with the follower: how many fail to arrive.
+3. Flat mode reset: `MAPFCore.reset` with `region_size` = map side at every Table I scale, in a
    fresh process each, with the process's peak RSS.
 
     nice -n 10 python benchmarks/lone_agents.py --json benchmarks/results/lone_agents.json
@@ -63,6 +65,20 @@ def lone_agents(scales: list[int], agents: int, seed: int) -> list[dict]:
     return rows
 
 
+RANDOM_SETTINGS = ((20, 5, 0.3), (30, 10, 0.25), (30, 5, 0.2), (20, 5, 0.25))
+
+
+def random_maps(seeds: int = 150, agents: int = 4) -> dict:
+    failed = total = 0
+    for size, region, density in RANDOM_SETTINGS:
+        for seed in range(seeds):
+            inst = generate_instance(size, agents, density, seed=seed)
+            for a in range(agents):
+                failed += not lone_run(inst, a, region, HeuristicFollower())[0]
+                total += 1
+    return dict(settings=RANDOM_SETTINGS, lone_agents=total, failed=failed)
+
+
 def flat_reset(side: int) -> dict:
     """Run in a fresh process: one flat reset at a Table I scale, timed, with the peak RSS."""
     core = MAPFCore(EnvConfig(map_size=side, region_size=side))
@@ -87,7 +103,11 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default="benchmarks/results/lone_agents.json")
     p.add_argument("--flat-one", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--random-maps", action="store_true", help="only the random small-map check")
     a = p.parse_args()
+    if a.random_maps:
+        print(json.dumps(random_maps()))
+        return
     if a.flat_one:
         print(json.dumps(flat_reset(a.flat_one)))
         return
