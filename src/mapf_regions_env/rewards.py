@@ -88,12 +88,13 @@ def region_progress(
     config: OptionsConfig,
     routes: RegionRoutes,
     agents: np.ndarray,
-    region: np.ndarray,
-    decided_in: np.ndarray,
+    part: np.ndarray,
+    decided_part: np.ndarray,
 ) -> np.ndarray:
-    """(k,) shaping of the options of `agents` that ended in `region`, another region than the one they
-    decided in: +c where it is closer to the agent's goal region in the region graph, else -c."""
-    closer = routes.distance(agents, region) < routes.distance(agents, decided_in)
+    """(k,) shaping of the options of `agents` that ended in region part `part`, in another region than
+    the one they decided in (part `decided_part`): +c where it is closer to the agent's goal part in the
+    route graph, else -c."""
+    closer = routes.distance(agents, part) < routes.distance(agents, decided_part)
     return config.region_progress_reward * np.where(closer, 1.0, -1.0)
 
 
