@@ -78,7 +78,10 @@ def test_record_episode_statistics_counts_the_episode(level):
         if term or trunc:
             break
     assert info["episode"]["l"] == steps and info["episode"]["r"] == pytest.approx(total)
-    assert env.unwrapped.metrics()["steps"] == STEPS  # random moves do not finish 4 agents in 40 steps
+    metrics = env.unwrapped.metrics()
+    assert metrics["steps"] <= STEPS and (metrics["steps"] == steps if level == "primitive" else steps >= 1)
+    # an episode ends before the step limit only by success
+    assert (metrics["steps"] < STEPS) == bool(term) == (metrics["success"] == 1.0)
 
 
 def test_gymnasium_check_env_on_the_options_level_with_its_defaults():
