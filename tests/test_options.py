@@ -191,7 +191,10 @@ def test_region_observation_against_brute_force():
                     assert obs["heuristic"][i, d, a, b] == lower
         mask = core.valid_directions(np.array([i]))[0]
         assert obs["action_mask"][i].tolist() == mask.astype(int).tolist()
-        came = [regions.neighbor[core.region[i], d] == core.came_from[i] for d in range(1, 5)]
+        came = [
+            core.came_from[i] >= 0 and regions.neighbor[core.region[i], d] == core.came_from[i]
+            for d in range(1, 5)
+        ]
         assert obs["came_from"][i].tolist() == [int(not any(came)), *map(int, came)]
 
 

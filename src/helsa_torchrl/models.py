@@ -5,8 +5,10 @@
   communication Table III asks for), the centralised COMA critic and the dueling upper-level Q network.
 * :class:`LearnedMetaController` is a ``meta_controller`` for ``parallel_env(level="primitive")``: the
   env calls it with ``(core, agents)`` whenever agents enter a region outside their goal region; it
-  builds their options-level triad <N, T, H~> from ``core`` (exactly what ``OptionsCore.observe``
-  shows) and picks an epsilon-greedy subgoal over the masked Q values. It can record the decisions.
+  builds their options-level observation from ``core`` with the options level's own builder
+  (`mapf_regions_env.envs.options.options_observation`: the triad <N, T, H~>, ``action_mask`` and
+  ``came_from``) and picks an epsilon-greedy subgoal over the masked Q values (epsilon from
+  `helsa_torchrl.schedules`, set with ``set_epsilon``). It can record the decisions.
 * :class:`HELSAPolicy` has ``meta(options_obs)`` and ``low_level(primitive_obs + position)`` on stacked
   numpy dicts (the `mapf_regions_env.evaluate.Policy` protocol, and the options env's ``low_level``).
   :func:`load_helsa_policy` rebuilds one from a checkpoint, whose stored config gives the network
@@ -33,19 +35,21 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import ProbabilisticActor
 
 from mapf_regions_env.controllers import ShortestRoutePolicy
+from mapf_regions_env.envs.options import options_observation
 from mapf_regions_env.observations import RegionObserver
 
 from .checkpoint import checkpoint_info, load_checkpoint
 from .config import config_from_dict
 from .modules.policy import (
     GROUP,
-    OPTIONS_OBS,
     PRIMITIVE_OBS,
+    UPPER_QNET_OBS,
     lower_actor,
     lower_actor_module,
     lower_critic_module,
     upper_qnet_module,
 )
+from .schedules import check_epsilon
 
 __all__ = [
     "CheckpointPolicyFactory",
@@ -172,7 +176,7 @@ def masked_argmax(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 def _options_td(obs: dict[str, np.ndarray], rows: np.ndarray | None = None) -> TensorDict:
     """Stacked options observations (M, ...) -> a tensordict with group batch (M,) for the Q network."""
     pick = (lambda x: x) if rows is None else (lambda x: x[rows])
-    tensors = {key: torch.as_tensor(np.ascontiguousarray(pick(obs[key]))) for key in OPTIONS_OBS}
+    tensors = {key: torch.as_tensor(np.ascontiguousarray(pick(obs[key]))) for key in UPPER_QNET_OBS}
     m = next(iter(tensors.values())).shape[0]
     return TensorDict({GROUP: TensorDict({"observation": TensorDict(tensors, [m])}, [m])}, [])
 
@@ -201,9 +205,10 @@ class LearnedMetaController:
     """The learned upper level as the primitive env's ``meta_controller`` (``f(core, agents)``).
 
     For the agents the env passes (those entering a region outside their goal region), it builds the
-    options-level observation from ``core`` — the same triad and ``action_mask`` as
-    ``OptionsCore.observe`` (counts over all agents, ``targets`` counting agents heading out) — and
-    takes ``argmax`` of the masked Q values, or with probability `epsilon` a uniformly random allowed
+    options-level observation from ``core`` with the builder ``OptionsCore.observe`` uses
+    (`options_observation`: triad, ``action_mask``, ``came_from``), so the Q network sees what it sees
+    in the options env, and takes ``argmax`` of the masked Q values, or with probability `epsilon` (the
+    value of `helsa_torchrl.schedules.LinearEpsilon` the trainer sets) a uniformly random allowed
     direction, drawn from `rng` (a Generator or a seed); ``rng=None`` draws from the env's own seeded
     generator ``core.np_random``, as the built-in ``shortest_route`` does, so that seeding the env (per
     worker, per episode) seeds the exploration too. Picklable (it is built into env factories); in
@@ -223,7 +228,7 @@ class LearnedMetaController:
         record: bool = False,
     ):
         self.qnet = qnet
-        self.epsilon = float(epsilon)
+        self.epsilon = check_epsilon("epsilon", epsilon)
         self.rng = rng if rng is None or isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
         self.view = view
         self.record = record
@@ -251,18 +256,16 @@ class LearnedMetaController:
         return actions.astype(np.int64)
 
     def observe(self, core: Any, agents: np.ndarray) -> dict[str, np.ndarray]:
-        """The options-level observation (triad, ``action_mask``) of `agents`, built from ``core``."""
+        """The options-level observation of `agents` (rows of `options_observation` of ``core``)."""
         if self._observer is None or self._observer.regions is not core.regions:
             self._observer = RegionObserver(core.regions, self.view)
-        heading_out = core.sub_target != core.region
-        full = self._observer.observe(core.region, core.sub_target, heading_out, core.routes)
-        obs = {key: value[agents] for key, value in full.items()}
-        obs["action_mask"] = core.valid_directions(agents).astype(np.int8)
-        return obs
+        full = options_observation(core, self._observer)
+        return {key: value[agents] for key, value in full.items()}
 
     # -- updates (local, or in worker processes through TorchRL's batched-env dispatch) --
     def set_epsilon(self, epsilon: float) -> float:
-        self.epsilon = float(epsilon)
+        """Explore with probability `epsilon` (in [0, 1]) from the next decision on; returns it."""
+        self.epsilon = check_epsilon("epsilon", epsilon)
         return self.epsilon
 
     def seed(self, seed: int) -> int:

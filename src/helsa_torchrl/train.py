@@ -83,6 +83,7 @@ from .models import HELSAPolicy, LearnedMetaController, build_models, set_torch_
 from .modules import retain_freed_memory
 from .modules.policy import upper_qvalue_actor
 from .objectives import COMALoss, IQLLoss, make_egreedy, make_replay_buffer, make_target_updater
+from .schedules import epsilon_at
 
 __all__ = ["decision_spec", "decision_transitions", "epsilon_at", "main", "train"]
 
@@ -91,13 +92,6 @@ METRICS = ("success", "average_steps", "makespan", "collisions_agents", "collisi
 
 
 # ------------------------------------------------------------------------------------------ helpers
-def epsilon_at(decisions: int, start: float, end: float, anneal_steps: int) -> float:
-    """Linear epsilon schedule over upper-level decisions (Algorithm 1 starts at 1)."""
-    if anneal_steps <= 0:
-        return float(end)
-    return float(end + (start - end) * max(0.0, 1.0 - decisions / anneal_steps))
-
-
 def decision_spec(n_actions: int = 5) -> Composite:
     """The action spec of the compacted decision rows (one agent per row) for the IQL value network."""
     action = Categorical(n_actions, shape=(1,), dtype=torch.int64)
@@ -263,8 +257,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
         options_env = make_options_env(env_kwargs(cfg, "options"), low_level=low_level, seed=int(cfg.seed))
         egreedy = make_egreedy(
             options_env.full_action_spec,
-            eps_init=epsilon,
-            eps_end=epsilon,
+            epsilon=epsilon,
             action_mask_key=(GROUP, "action_mask"),
         )
         upper_policy = TensorDictSequential(
@@ -374,7 +367,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
 
         # (b) upper level: options-env episodes with the current actor below, IQL on the decisions
         if learn_upper:
-            egreedy.eps.fill_(epsilon)
+            egreedy.set_epsilon(epsilon)
             options_env.set_seed(iteration_seed(int(cfg.seed), iteration, 1))
             upper_losses: list[float] = []
             for _ in range(int(up.episodes_per_iteration)):

@@ -77,16 +77,44 @@ def test_meta_controller_sees_the_options_observation(smoke, models):
     env = mapf_regions_env.parallel_env(level="options", **env_kwargs(smoke, "options"))
     env.reset(seed=3)
     core = env.core
-    for _ in range(5):
+    seen_previous = False
+    for _ in range(12):
         full = env.options.observe()
         agents = np.array([0, 2, 3])
         meta = LearnedMetaController(models.qnet, view=smoke.env.region_view)
         got = meta.observe(core, agents)
-        for key in ("agents", "targets", "heuristic", "off_map", "action_mask"):
+        assert set(got) == set(full)
+        for key in full:  # the triad, action_mask and came_from
             assert np.array_equal(got[key], full[key][agents]), key
+        seen_previous |= bool(got["came_from"][:, 1:].any())
         env.step(
             {a: int(np.flatnonzero(full["action_mask"][i])[0]) for i, a in enumerate(env.possible_agents)}
         )
+    assert seen_previous  # some of them had a previous region, one-hot in came_from
+
+
+def test_the_upper_q_values_depend_on_came_from(smoke, models):
+    env = mapf_regions_env.parallel_env(level="options", **env_kwargs(smoke, "options"))
+    env.reset(seed=3)
+    obs = env.options.observe()
+    q = q_values(models.qnet, obs)
+    for previous in range(5):
+        moved = {**obs, "came_from": np.eye(5, dtype=np.int8)[np.full(len(q), previous)]}
+        changed = (q_values(models.qnet, moved) - q).abs().amax(-1)
+        same_row = obs["came_from"].argmax(1) == previous
+        assert (changed[~torch.from_numpy(same_row)] > 1e-6).all()  # another came_from, other Q values
+        assert (changed[torch.from_numpy(same_row)] == 0).all()
+    with pytest.raises(KeyError, match="came_from"):
+        q_values(models.qnet, {k: v for k, v in obs.items() if k != "came_from"})
+
+
+def test_meta_controller_epsilon_is_checked(models):
+    meta = LearnedMetaController(models.qnet, epsilon=0.3)
+    assert meta.set_epsilon(0.1) == 0.1 and meta.epsilon == 0.1
+    with pytest.raises(ValueError, match="epsilon must be a number in \\[0, 1\\], got 2"):
+        meta.set_epsilon(2)
+    with pytest.raises(ValueError, match="epsilon must be a number in \\[0, 1\\], got -1.0"):
+        LearnedMetaController(models.qnet, epsilon=-1.0)
 
 
 def test_meta_controller_in_the_primitive_env_greedy_records_and_explores(smoke, models):

@@ -26,6 +26,7 @@ from helsa_torchrl.modules import (
     retain_freed_memory,
     stack_options_obs,
     stack_primitive_obs,
+    upper_qnet_module,
     upper_qvalue_actor,
 )
 
@@ -51,6 +52,7 @@ def options_obs(*lead: int) -> dict[str, torch.Tensor]:
         "targets": torch.randint(0, 30, (*lead, VIEW, VIEW), dtype=torch.int32),
         "heuristic": (torch.rand(*lead, 4, VIEW, VIEW) < 0.5).to(torch.uint8),
         "off_map": (torch.rand(*lead, VIEW, VIEW) < 0.2).to(torch.uint8),
+        "came_from": torch.nn.functional.one_hot(torch.randint(0, 5, lead), 5).to(torch.int8),
     }
 
 
@@ -358,6 +360,30 @@ def test_critic_module_keys():
     out = lower_critic_module()(td)
     assert out["agents", "state_action_value"].shape == (B, N, A)  # the key COMALoss reads
     assert out["agents", "critic_embedding"].shape == (B, N, 128)
+
+
+def test_dueling_streams_read_the_flat_features():
+    torch.manual_seed(0)
+    net = DuelingQNet(extra=5)
+    image = stack_options_obs(options_obs(B, N))
+    came = torch.nn.functional.one_hot(torch.zeros(B, N, dtype=torch.long), 5).float()
+    other = torch.nn.functional.one_hot(torch.full((B, N), 3), 5).float()
+    assert not torch.allclose(net(image, came), net(image, other))
+    assert net.value[0].in_features == 128 + 5
+    with pytest.raises(ValueError, match="features must have 5 entries in the last dim, got None"):
+        net(image)
+
+
+def test_upper_qnet_module_reads_came_from():
+    torch.manual_seed(0)
+    qnet = upper_qnet_module()
+    obs = options_obs(B, N)
+    td = TensorDict({"agents": TensorDict({"observation": TensorDict(obs, [B, N])}, [B, N])}, [B])
+    q = qnet(td.clone())["agents", "action_value"]
+    obs["came_from"] = obs["came_from"].roll(1, dims=-1)  # every agent came from another direction
+    td2 = TensorDict({"agents": TensorDict({"observation": TensorDict(obs, [B, N])}, [B, N])}, [B])
+    q2 = qnet(td2)["agents", "action_value"]
+    assert q.shape == (B, N, A) and (q - q2).abs().amax(-1).min() > 0
 
 
 def test_upper_qvalue_actor_respects_action_mask():

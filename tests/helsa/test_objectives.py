@@ -552,17 +552,23 @@ def test_iql_training_step_target_isolation_and_hard_update():
         assert not torch.allclose(rb.sample(256)["priority_weight"], torch.ones(256))
 
 
-def test_egreedy_anneals_per_agent():
-    egreedy = make_egreedy(SPEC, eps_init=1.0, eps_end=0.1, annealing_num_steps=3)
+def test_egreedy_explores_per_agent_at_the_epsilon_it_is_set_to():
+    egreedy = make_egreedy(SPEC, epsilon=1.0)
     policy = TensorDictSequential(q_policy(), egreedy)
     td = TensorDict({"agents": TensorDict({"obs": torch.full((64, N_AG), 4)}, [64, N_AG])}, [64])
     actions = policy(td)["agents", "action"]
     assert actions.shape == (64, N_AG) and actions.min() >= 0 and actions.max() < A
     assert (actions != 1).any()  # eps = 1: random, the greedy action is 1
-    egreedy.step()  # 1 - 0.9 / 3
-    assert egreedy.eps.item() == pytest.approx(0.7)
-    egreedy.step(5)
-    assert egreedy.eps.item() == pytest.approx(0.1)
+    assert egreedy.set_epsilon(0.0) == 0.0 and egreedy.eps.item() == 0.0
+    assert (policy(td)["agents", "action"] == 1).all()  # eps = 0: greedy everywhere
+    egreedy.set_epsilon(0.25)
+    assert egreedy.eps.item() == 0.25
+    with pytest.raises(RuntimeError, match="set_epsilon"):  # no annealing of its own
+        egreedy.step()
+    with pytest.raises(ValueError, match="epsilon must be a number in \\[0, 1\\], got 1.5"):
+        egreedy.set_epsilon(1.5)
+    with pytest.raises(ValueError, match="epsilon"):
+        make_egreedy(SPEC, epsilon=-0.1)
 
 
 def test_transform_rejects_env_use_and_keeps_short_data():

@@ -25,7 +25,8 @@ from .encoder import PRIMITIVE_CHANNELS, ResidualEncoder, stack_options_obs, sta
 GROUP = "agents"
 COMM_MODES = ("none", "mean", "attention")  # Table III: COMA, COMA+Comm, COMA+Comm+Attention
 PRIMITIVE_OBS = ("agents", "obstacles", "heuristic")
-OPTIONS_OBS = ("agents", "targets", "heuristic", "off_map")
+OPTIONS_OBS = ("agents", "targets", "heuristic", "off_map")  # the image <N, T, H~> (+ off_map)
+UPPER_QNET_OBS = (*OPTIONS_OBS, "came_from")  # what the upper Q network reads
 
 
 def obs_keys(names: Sequence[str], group: str = GROUP) -> list[tuple[str, str, str]]:
@@ -44,6 +45,28 @@ class StackedObsNet(nn.Module):
 
     def forward(self, *tensors: torch.Tensor) -> torch.Tensor:
         return self.net(self.stack(dict(zip(self.names, tensors))))
+
+
+CAME_FROM_WIDTH = 5  # one-hot: 0 = no previous region, 1..4 = it lies up/down/left/right
+
+
+class OptionsQNet(nn.Module):
+    """`DuelingQNet` on the options image (`stack_options_obs`) with ``came_from`` as flat features."""
+
+    def __init__(self, net: DuelingQNet):
+        super().__init__()
+        self.net = net
+
+    def forward(
+        self,
+        agents: torch.Tensor,
+        targets: torch.Tensor,
+        heuristic: torch.Tensor,
+        off_map: torch.Tensor,
+        came_from: torch.Tensor,
+    ) -> torch.Tensor:
+        obs = {"agents": agents, "targets": targets, "heuristic": heuristic, "off_map": off_map}
+        return self.net(stack_options_obs(obs), came_from)
 
 
 class NeighborComm(nn.Module):
@@ -276,8 +299,10 @@ def upper_qnet_module(
 ) -> TensorDictModule:
     """<N, T, H~> observation keys -> dueling Q (group, "action_value") of shape (..., n, n_actions).
 
-    `hidden` is the encoder's width, `stream_hidden` (default `hidden`) the value/advantage streams'."""
-    net = StackedObsNet(
+    The options image goes through the residual encoder; ``came_from`` (..., n, 5) joins its output
+    before the dueling streams. `hidden` is the encoder's width, `stream_hidden` (default `hidden`) the
+    value/advantage streams'."""
+    net = OptionsQNet(
         DuelingQNet(
             view=view,
             n_actions=n_actions,
@@ -285,11 +310,10 @@ def upper_qnet_module(
             channels=channels,
             blocks=blocks,
             stream_hidden=stream_hidden,
-        ),
-        OPTIONS_OBS,
-        stack_options_obs,
+            extra=CAME_FROM_WIDTH,
+        )
     )
-    return TensorDictModule(net, in_keys=obs_keys(OPTIONS_OBS, group), out_keys=[(group, "action_value")])
+    return TensorDictModule(net, in_keys=obs_keys(UPPER_QNET_OBS, group), out_keys=[(group, "action_value")])
 
 
 def upper_qvalue_actor(

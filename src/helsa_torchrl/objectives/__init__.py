@@ -3,6 +3,7 @@
 from .coma import COMALoss, counterfactual_advantage, masked_log_softmax
 from .iql import (
     IQLLoss,
+    ScheduledEGreedy,
     SMDPMultiStepTransform,
     make_egreedy,
     make_replay_buffer,
@@ -14,6 +15,7 @@ __all__ = [
     "COMALoss",
     "IQLLoss",
     "SMDPMultiStepTransform",
+    "ScheduledEGreedy",
     "counterfactual_advantage",
     "make_egreedy",
     "make_replay_buffer",

@@ -9,8 +9,8 @@ Pieces, all TorchRL 0.14.1:
   (``smooth_l1``) TD error, target network (``delay_value=True``), optional double DQN, per-agent
   SMDP discount, live-agent mask, PER importance weights and per-sample priorities;
 * :func:`make_replay_buffer`, :func:`make_target_updater`, :func:`make_egreedy` — the buffer
-  (``TensorDictPrioritizedReplayBuffer``), the periodic target copy (``HardUpdate``) and the annealed
-  epsilon-greedy exploration (``EGreedyModule``).
+  (``TensorDictPrioritizedReplayBuffer``), the periodic target copy (``HardUpdate``) and the
+  epsilon-greedy exploration (``EGreedyModule``, its epsilon set from `helsa_torchrl.schedules`).
 
 SMDP target (eq. 2-4 with option durations). Agent ``i``'s k-th option lasts ``N_k`` primitive steps and
 pays ``f_k`` (the extrinsic reward summed inside the option, as in eq. 2). The n-step target is::
@@ -64,9 +64,12 @@ from torchrl.modules import EGreedyModule
 from torchrl.objectives import DQNLoss, HardUpdate, ValueEstimators
 from torchrl.objectives.value import ValueEstimatorBase
 
+from ..schedules import check_epsilon
+
 __all__ = [
     "IQLLoss",
     "SMDPMultiStepTransform",
+    "ScheduledEGreedy",
     "make_egreedy",
     "make_replay_buffer",
     "make_target_updater",
@@ -447,26 +450,42 @@ def make_target_updater(loss: DQNLoss, period: int) -> HardUpdate:
     return HardUpdate(loss, value_network_update_interval=period - 1)
 
 
+class ScheduledEGreedy(EGreedyModule):
+    """TorchRL's ``EGreedyModule`` whose epsilon is set from outside (`set_epsilon`) with the value of the
+    one schedule, `helsa_torchrl.schedules.LinearEpsilon`; its own per-frame annealing is off (`step`)."""
+
+    def set_epsilon(self, epsilon: float) -> float:
+        """Explore with probability `epsilon` (in [0, 1]) from now on; returns it."""
+        value = check_epsilon("epsilon", epsilon)
+        self.eps.fill_(value)
+        return value
+
+    def step(self, frames: int = 1) -> None:
+        raise RuntimeError(
+            "ScheduledEGreedy does not anneal by itself: call set_epsilon(schedule(decisions)) with "
+            "helsa_torchrl.schedules.LinearEpsilon"
+        )
+
+
 def make_egreedy(
     spec: TensorSpec,
     *,
-    eps_init: float = 1.0,
-    eps_end: float = 0.05,
-    annealing_num_steps: int = 10_000,
+    epsilon: float = 1.0,
     action_key: NestedKey = ("agents", "action"),
     action_mask_key: NestedKey | None = None,
-) -> EGreedyModule:
-    """Epsilon-greedy exploration, annealed linearly from ``eps_init`` (Alg. 1: 1) to ``eps_end``.
+) -> ScheduledEGreedy:
+    """Epsilon-greedy exploration at `epsilon` (Alg. 1 starts at 1), moved on with ``set_epsilon``.
 
-    Append it to the greedy Q policy (``TensorDictSequential(q_actor, egreedy)``) and call
-    ``egreedy.step(frames)`` after each collection. Each agent explores independently (one coin per
-    ``[..., n]`` entry). ``spec`` is the env's ``full_action_spec`` (composite) or the action leaf.
+    Append it to the greedy Q policy (``TensorDictSequential(q_actor, egreedy)``). Each agent explores
+    independently (one coin per ``[..., n]`` entry). ``spec`` is the env's ``full_action_spec``
+    (composite) or the action leaf.
     """
-    return EGreedyModule(
+    value = check_epsilon("epsilon", epsilon)
+    return ScheduledEGreedy(
         spec,
-        eps_init=float(eps_init),
-        eps_end=float(eps_end),
-        annealing_num_steps=annealing_num_steps,
+        eps_init=value,
+        eps_end=value,
+        annealing_num_steps=1,
         action_key=action_key,
         action_mask_key=action_mask_key,
     )

@@ -55,6 +55,19 @@ def options_observation_space(m: int, view: int, stacked: int | None = None) -> 
     )
 
 
+def options_observation(core: MAPFCore, observer: RegionObserver) -> dict[str, np.ndarray]:
+    """Every agent's options observation from `core`: the triad, ``action_mask`` and ``came_from``
+    (one-hot direction of the previous region, 0 = none). The one builder, also for meta controllers."""
+    heading_out = core.sub_target != core.region
+    obs = observer.observe(core.region, core.sub_target, heading_out, core.routes)
+    everyone = np.arange(core.num_agents)
+    obs["action_mask"] = core.valid_directions(everyone).astype(np.int8)
+    previous = core.came_from[:, None]  # -1 (none yet) must not match the -1 of off-map neighbours
+    came = (core.regions.neighbor[core.region, 1:] == previous) & (previous >= 0)
+    obs["came_from"] = np.concatenate([~came.any(axis=1, keepdims=True), came], axis=1).astype(np.int8)
+    return obs
+
+
 class OptionsCore:
     """Array-level options loop shared by the PettingZoo and gymnasium facades."""
 
@@ -141,14 +154,7 @@ class OptionsCore:
         return self.observe(), rewards, self.duration.copy()
 
     def observe(self) -> dict[str, np.ndarray]:
-        core = self.core
-        heading_out = core.sub_target != core.region
-        obs = self._observer.observe(core.region, core.sub_target, heading_out, core.routes)
-        everyone = np.arange(core.num_agents)
-        obs["action_mask"] = core.valid_directions(everyone).astype(np.int8)
-        came = core.regions.neighbor[core.region, 1:] == core.came_from[:, None]
-        obs["came_from"] = np.concatenate([~came.any(axis=1, keepdims=True), came], axis=1).astype(np.int8)
-        return obs
+        return options_observation(self.core, self._observer)
 
     def agent_info(self) -> dict[str, np.ndarray]:
         info = self.core.agent_info()
