@@ -29,6 +29,9 @@ eval_scales: [40, 80, 160, 240, 320, 400]
 eval_seed: 1000000
 eval_workers: 1
 eval_greedy: true
+shield: null            # evaluate/reproduce: pibt resolves the learned moves into conflict-free ones
+instances: null         # evaluate/reproduce: a folder of MovingAI .map/.scen files instead of Table I
+instances_agents: null  # the first k agents of each .scen (null: all)
 out_dir: null  # null: the Hydra run folder below
 
 hydra:

@@ -43,6 +43,7 @@ CRITIC_LOSSES = ("l2", "smooth_l1", "l1")
 ACTOR_LOSSES = ("sampled", "expected")
 COMM_MERGES = ("concat", "sum")
 META_CONTROLLERS = ("learned", "shortest_route")
+SHIELDS = ("pibt",)  # evaluation-time collision shields (`shield=null`: none)
 OPTIONS_ONLY_FIELDS = ("region_view", "extrinsic_reward", "invalid_subgoal", "region_progress_reward")
 _DEVICE = re.compile(r"^(auto|cpu|mps|cuda(:\d+)?)$")
 
@@ -194,6 +195,9 @@ class TrainConfig:
     eval_seed: int = 1_000_000  # case k of a scale uses eval_seed + k, away from training seeds
     eval_workers: int = 1  # evaluation processes (mapf_regions_env.evaluate workers)
     eval_greedy: bool = True  # argmax moves at evaluation; false samples them (seeded per case)
+    shield: str | None = None  # helsa_torchrl.evaluate: "pibt" resolves the actor's moves conflict-free
+    instances: str | None = None  # helsa_torchrl.evaluate: a MovingAI .map/.scen folder, not Table I
+    instances_agents: int | None = None  # the first k agents of each .scen (None: all of them)
     out_dir: str | None = None  # None = Hydra's run folder (see `resolve_out_dir`)
     env: EnvSchema = field(default_factory=EnvSchema)
     algorithm: AlgorithmSchema = field(default_factory=AlgorithmSchema)
@@ -326,6 +330,16 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
         value = cfg[key]
         if value is not None and not Path(value).is_file():
             bad(key, value, "no such checkpoint file")
+    if cfg.shield is not None:
+        one_of("shield", cfg.shield, SHIELDS)
+    if cfg.instances is not None:
+        folder = Path(str(cfg.instances))
+        if not folder.is_dir():
+            bad("instances", cfg.instances, "is not a folder")
+        elif not any(folder.glob("*.scen")):
+            bad("instances", cfg.instances, "holds no MovingAI .scen files")
+    if cfg.instances_agents is not None:
+        at_least("instances_agents", cfg.instances_agents, 1)
     if cfg.eval_after_train and not cfg.eval_scales:
         bad("eval_scales", list(cfg.eval_scales), "must not be empty with eval_after_train")
 

@@ -7,6 +7,8 @@ training config (`conf/config.yaml`)::
     python -m helsa_torchrl.evaluate checkpoint=runs/quickstart/.../last.pt
     python -m helsa_torchrl.evaluate checkpoint=PATH eval_scales=[40,80] eval_cases=5 eval_workers=2
     python -m helsa_torchrl.evaluate -m checkpoint=PATH env.region_size=6,8,10,12,14   # Fig. 5's study
+    python -m helsa_torchrl.evaluate checkpoint=PATH shield=pibt                 # conflict-free moves
+    python -m helsa_torchrl.evaluate checkpoint=PATH instances=DIR instances_agents=16   # MovingAI
 
 `env.*` overrides given on the command line replace the checkpoint's env settings (e.g. the region size
 of the partition); all other env settings stay the checkpoint's. Cases are Table I's scales, case k of
@@ -14,6 +16,13 @@ a scale seeded with `eval_seed + k` (`mapf_regions_env.evaluate.table_i_cases`),
 of any other policy on the same seeds. Writes `results.csv` (one row per case, the harness's columns)
 and `summary.md` (the harness's table beside the paper's Table II rows) into `out_dir` (default: the
 Hydra run folder), and prints the table.
+
+`instances=DIR` replaces Table I by a folder of MovingAI `.map`/`.scen` files, one case per `.scen`
+(`mapf_regions_env.evaluate.movingai_cases`, as the harness's `--instances`), with its first
+`instances_agents` agents (all by default); `eval_scales` / `eval_cases` are then not used.
+`shield=pibt` (off by default) runs the learned moves through the PIBT collision shield
+(`HELSAPolicy`); the policy column then ends in `:pibt-shielded`, so shielded and unshielded rows
+stand apart.
 
 A checkpoint trained with `hierarchy=false` is evaluated flat as well: the whole map is one region at
 every scale, so its cases run scale by scale with `region_size` = the map side.
@@ -33,9 +42,9 @@ from omegaconf import DictConfig, OmegaConf
 
 from mapf_regions_env import evaluate as harness
 
-from .config import conf_dir, config_from_dict, env_kwargs, resolve_out_dir, validate
+from .config import SHIELDS, conf_dir, config_from_dict, env_kwargs, resolve_out_dir, validate
 
-__all__ = ["eval_env_options", "evaluate_checkpoint", "main", "subgoal_success_rate"]
+__all__ = ["eval_env_options", "evaluate_checkpoint", "main", "policy_label", "subgoal_success_rate"]
 
 # fields a case (its generated instance and Table I's episode limit) fixes, not the environment options
 _INSTANCE_FIELDS = ("map_size", "num_agents", "obstacle_density", "max_episode_steps")
@@ -59,11 +68,16 @@ def evaluate_checkpoint(
     out_dir: str | os.PathLike | None = None,
     progress: bool = True,
     greedy: bool = True,
+    shield: str | None = None,
+    instances: str | os.PathLike | None = None,
+    instances_agents: int | None = None,
 ) -> tuple[list[dict[str, Any]], str]:
     """Evaluate a checkpoint's `HELSAPolicy` on `cases` Table I cases per scale; returns (rows, table).
 
     `greedy` False samples the controller's moves (torch seeded with each case's seed, so the rows
-    do not depend on `workers`) instead of taking the argmax.
+    do not depend on `workers`) instead of taking the argmax. `shield="pibt"` resolves them into
+    conflict-free moves. `instances` (a MovingAI folder) replaces `scales` / `cases` by one case per
+    ``.scen`` with its first `instances_agents` agents (all with None); case k is seeded `seed` + k.
 
     `env_overrides` replace entries of the checkpoint's env config (e.g. ``{"region_size": 8}``). With
     `out_dir`, writes ``results.csv`` and ``summary.md`` there.
@@ -71,6 +85,11 @@ def evaluate_checkpoint(
     from .checkpoint import checkpoint_info
     from .models import CheckpointPolicyFactory
 
+    if shield not in (None, *SHIELDS):
+        raise ValueError(f"shield must be None or one of {list(SHIELDS)}, got {shield!r}")
+    case_list = None
+    if instances is not None:  # the folder is read (and checked) before any work
+        case_list = harness.movingai_cases(instances, instances_agents, seed)
     info = checkpoint_info(checkpoint)
     if info["config"] is None:
         raise ValueError(f"checkpoint {checkpoint} stores no config: cannot rebuild its networks")
@@ -83,28 +102,41 @@ def evaluate_checkpoint(
             cfg.env[key] = value
     factory = CheckpointPolicyFactory(
         str(Path(checkpoint).resolve()),
-        name=f"helsa:{cfg.name}" + ("" if greedy else ":sampled"),
+        name=policy_label(cfg.name, greedy, shield),
         greedy=greedy,
         processes=workers,
+        shield=shield,
     )
-    # one harness call per group of scales that share env options (flat runs: one region per map side)
-    groups: list[tuple[list[int], dict[str, Any]]] = []
-    for scale in scales:
-        options = eval_env_options(cfg, scale)
-        if groups and groups[-1][1] == options:
-            groups[-1][0].append(int(scale))
-        else:
-            groups.append(([int(scale)], options))
+    if case_list is None:
+        case_list = harness.table_i_cases([int(s) for s in scales], cases, seed)
     rows: list[dict[str, Any]] = []
-    for group_scales, options in groups:
-        case_list = harness.table_i_cases(group_scales, cases, seed)
-        rows += harness.evaluate(case_list, factory, options, workers=workers, progress=progress)
+    for group, options in _option_groups(cfg, case_list):
+        rows += harness.evaluate(group, factory, options, workers=workers, progress=progress)
     table = harness.summary_markdown(rows)
     if out_dir is not None:
         out = Path(out_dir)
         harness.write_csv(rows, out / "results.csv")
         (out / "summary.md").write_text(table)
     return rows, table
+
+
+def policy_label(name: str, greedy: bool = True, shield: str | None = None) -> str:
+    """The CSV's ``policy`` value of a checkpoint: ``helsa:<run name>``, then ``:sampled`` and
+    ``:<shield>-shielded`` where those apply."""
+    return f"helsa:{name}" + ("" if greedy else ":sampled") + (f":{shield}-shielded" if shield else "")
+
+
+def _option_groups(cfg: DictConfig, cases: Sequence[harness.Case]) -> list[tuple[list, dict[str, Any]]]:
+    """Runs of consecutive cases that share env options (the map side sets them: flat checkpoints
+    make the whole map one region), in case order."""
+    groups: list[tuple[list, dict[str, Any]]] = []
+    for case in cases:
+        options = eval_env_options(cfg, max(case.map_size))
+        if groups and groups[-1][1] == options:
+            groups[-1][0].append(case)
+        else:
+            groups.append(([case], options))
+    return groups
 
 
 def subgoal_success_rate(
@@ -190,6 +222,9 @@ def main(cfg: DictConfig) -> None:
         env_overrides=_env_overrides_from_command_line(cfg),
         out_dir=out,
         greedy=bool(cfg.eval_greedy),
+        shield=cfg.shield,
+        instances=cfg.instances,
+        instances_agents=cfg.instances_agents,
     )
     print(table)
     print(f"rows: {out / 'results.csv'} ({len(rows)} cases)", file=sys.stderr)

@@ -39,7 +39,7 @@ from mapf_regions_env.envs.options import options_observation
 from mapf_regions_env.observations import RegionObserver
 
 from .checkpoint import checkpoint_info, load_checkpoint
-from .config import config_from_dict
+from .config import SHIELDS, config_from_dict
 from .modules.policy import (
     GROUP,
     PRIMITIVE_OBS,
@@ -290,6 +290,9 @@ class HELSAPolicy:
     ``low_level(obs)``: primitive observations plus ``position`` (M, 2) -> (M,) moves from the COMA
     actor: the masked argmax (``greedy=True``, with the communication's hard gates deterministic) or a
     sample (``greedy=False``, as during training; draws from torch's global generator).
+    ``shield="pibt"`` (off by default) hands the actor's move probabilities to
+    `mapf_regions_env.planners.PIBTShield` (seeded with `seed`), which turns them into moves without
+    vertex or swap conflicts; a sampled move is ranked first, then the others by probability.
 
     The networks are used in place (no copy): a policy over the training modules follows training.
     """
@@ -302,7 +305,10 @@ class HELSAPolicy:
         greedy: bool = True,
         seed: int | None = 0,
         device: str | torch.device = "cpu",
+        shield: str | None = None,
     ):
+        if shield not in (None, *SHIELDS):
+            raise ValueError(f"shield must be None or one of {list(SHIELDS)}, got {shield!r}")
         if meta_mode not in ("learned", "shortest_route", "goal"):
             raise ValueError(f"meta_mode must be 'learned', 'shortest_route' or 'goal', got {meta_mode!r}")
         if meta_mode == "learned" and qnet is None:
@@ -313,6 +319,12 @@ class HELSAPolicy:
         self.greedy = greedy
         self.device = torch.device(device)
         self._route = ShortestRoutePolicy(seed)
+        self.shield = shield
+        self._shield = None
+        if shield == "pibt":
+            from mapf_regions_env.planners import PIBTShield
+
+            self._shield = PIBTShield(seed)
 
     def meta(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         mask = np.asarray(obs["action_mask"]).astype(bool)
@@ -342,15 +354,25 @@ class HELSAPolicy:
             self.actor.eval()
         try:
             with set_exploration_type(mode):
-                action = self.actor(td).get((GROUP, "action"))
+                out = self.actor(td)
         finally:
             if self.greedy and was_training:
                 self.actor.train()
-        return action.cpu().numpy().astype(np.int64)
+        action = out.get((GROUP, "action")).cpu()
+        if self._shield is None:
+            return action.numpy().astype(np.int64)
+        probs = torch.softmax(out.get((GROUP, "logits")).cpu().double(), dim=-1)  # masked moves: 0
+        if not self.greedy:  # the sampled move first, the others by probability
+            probs = probs + torch.nn.functional.one_hot(action, N_ACTIONS)
+        return self._shield(probs.numpy(), obs)
 
 
 def load_helsa_policy(
-    checkpoint_path: str | os.PathLike, seed: int = 0, greedy: bool = True, device: str = "cpu"
+    checkpoint_path: str | os.PathLike,
+    seed: int = 0,
+    greedy: bool = True,
+    device: str = "cpu",
+    shield: str | None = None,
 ) -> HELSAPolicy:
     """Rebuild the networks from the config stored in a training checkpoint and load their weights."""
     info = checkpoint_info(checkpoint_path)
@@ -369,7 +391,13 @@ def load_helsa_policy(
     for module in models.modules().values():
         module.eval()
     return HELSAPolicy(
-        models.actor, models.qnet, meta_mode=meta_mode(cfg), greedy=greedy, seed=seed, device=device
+        models.actor,
+        models.qnet,
+        meta_mode=meta_mode(cfg),
+        greedy=greedy,
+        seed=seed,
+        device=device,
+        shield=shield,
     )
 
 
@@ -378,16 +406,17 @@ class CheckpointPolicyFactory:
     """Picklable policy factory for `mapf_regions_env.evaluate.evaluate`: ``factory(seed=s)`` loads the
     checkpoint's `HELSAPolicy` (in the worker process that runs the case). `name` fills the CSV's
     ``policy`` column; with `processes` > 1 (evaluation workers sharing the cores) each process gets
-    its share of torch threads."""
+    its share of torch threads; `shield` as in `HELSAPolicy`."""
 
     path: str
     name: str = "helsa"
     greedy: bool = True
     processes: int = 1
+    shield: str | None = None
 
     def __call__(self, seed: int = 0) -> HELSAPolicy:
         if self.processes > 1:
             set_torch_threads(self.processes)
         if not self.greedy:  # sampled moves draw from torch's global generator: one stream per case
             torch.manual_seed(seed)
-        return load_helsa_policy(Path(self.path), seed=seed, greedy=self.greedy)
+        return load_helsa_policy(Path(self.path), seed=seed, greedy=self.greedy, shield=self.shield)

@@ -1,0 +1,128 @@
+"""`helsa_torchrl.evaluate`'s `instances=DIR` (MovingAI folders) and `shield=pibt` options.
+
+The checkpoint is an untrained smoke model saved in the test: its moves collide often, which is what
+the shield has to remove.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from helsa_torchrl.checkpoint import save_checkpoint
+from helsa_torchrl.config import load_config, validate
+from helsa_torchrl.evaluate import evaluate_checkpoint
+from helsa_torchrl.models import build_models
+from mapf_regions_env.instances import generate_instance
+from mapf_regions_env.movingai import save_movingai
+
+REPO = Path(__file__).resolve().parents[2]
+# shared/ beside the checkout (as tests/test_movingai.py looks), or beside the folder of worktrees
+_CANDIDATES = [base / "shared" / "data" / "movingai" for base in (REPO.parent, REPO.parent.parent)]
+DATA = next((path for path in _CANDIDATES if path.is_dir()), _CANDIDATES[0])
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    smoke = load_config(["+experiment=smoke"])
+    torch.manual_seed(0)
+    models = build_models(smoke)
+    path = tmp_path_factory.mktemp("ckpt") / "untrained.pt"
+    return save_checkpoint(path, modules=models.modules(), optimizers={}, counters={}, config=smoke)
+
+
+@pytest.fixture(scope="module")
+def instances(tmp_path_factory) -> Path:
+    if not DATA.is_dir():
+        pytest.skip(f"MovingAI benchmark files not found at {DATA}")
+    folder = tmp_path_factory.mktemp("movingai")
+    for name in ("random-32-32-20.map", "random-32-32-20-random-1.scen"):
+        shutil.copy(DATA / name, folder / name)
+    return folder
+
+
+def run_evaluate(*args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HYDRA_FULL_ERROR": "0"}
+    cmd = [sys.executable, "-m", "helsa_torchrl.evaluate", *args]
+    return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300, env=env)
+
+
+def test_instances_run_one_case_per_scen(checkpoint, instances):
+    rows, table = evaluate_checkpoint(
+        checkpoint, [40], 5, seed=7, instances=instances, instances_agents=4, progress=False
+    )
+    assert len(rows) == 1  # one .scen in the folder; eval_scales / cases unused
+    row = rows[0]
+    assert (row["scale"], row["case"], row["seed"]) == ("random-32-32-20", "random-32-32-20-random-1", 7)
+    assert (row["map_height"], row["map_width"], row["num_agents"]) == (32, 32, 4)
+    assert row["policy"] == "helsa:smoke" and row["steps"] <= 205  # 6.4 x 32: the env's limit
+    assert "| random-32-32-20 | helsa:smoke (ours) | 1 |" in table
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda tmp: tmp / "missing", "is not a folder"),
+        (lambda tmp: tmp, "holds no .scen files"),
+    ],
+)
+def test_bad_instances_fail_before_any_work(tmp_path, make, message):
+    # the checkpoint does not exist either: the folder is checked first
+    with pytest.raises(ValueError, match=message):
+        evaluate_checkpoint(tmp_path / "none.pt", [40], 1, instances=make(tmp_path), progress=False)
+
+
+def test_config_checks_shield_and_instances(tmp_path):
+    cases = [
+        (["shield=cbs"], "shield = 'cbs' \\(must be one of \\['pibt'\\]\\)"),
+        ([f"instances={tmp_path / 'missing'}"], "instances = .*missing' \\(is not a folder\\)"),
+        ([f"instances={tmp_path}"], "instances = .* \\(holds no MovingAI .scen files\\)"),
+        (["instances_agents=0"], "instances_agents = 0 \\(must be an int >= 1\\)"),
+    ]
+    for overrides, message in cases:
+        with pytest.raises(ValueError, match=message):
+            validate(load_config(["+experiment=smoke", *overrides]))
+    with pytest.raises(ValueError, match="shield must be None or one of \\['pibt'\\], got 'cbs'"):
+        evaluate_checkpoint(tmp_path / "none.pt", [40], 1, shield="cbs", progress=False)
+
+
+@pytest.fixture(scope="module")
+def crowded(tmp_path_factory) -> Path:
+    """A 12x12 map with 10 agents as a MovingAI pair: the untrained actor's moves collide there."""
+    folder = tmp_path_factory.mktemp("crowded")
+    instance = generate_instance(12, 10, obstacle_density=0.1, seed=3)
+    save_movingai(instance, folder / "crowded.map", folder / "crowded.scen")
+    return folder
+
+
+def test_the_pibt_shield_removes_agent_collisions(checkpoint, crowded):
+    plain, _ = evaluate_checkpoint(checkpoint, [40], 1, instances=crowded, progress=False)
+    shielded, table = evaluate_checkpoint(
+        checkpoint, [40], 1, instances=crowded, shield="pibt", progress=False
+    )
+    assert plain[0]["collisions_agents"] > 0  # unshielded, these moves collide
+    assert shielded[0]["collisions_agents"] == 0 and shielded[0]["collisions_obstacles"] == 0
+    assert shielded[0]["policy"] == "helsa:smoke:pibt-shielded"
+    assert "| crowded | helsa:smoke:pibt-shielded (ours) | 1 |" in table
+
+
+def test_cli_takes_instances_and_shield(tmp_path, checkpoint, crowded):
+    proc = run_evaluate(
+        f"checkpoint={checkpoint}",
+        f"instances={crowded}",
+        "shield=pibt",
+        f"out_dir={tmp_path / 'eval'}",
+        f"hydra.run.dir={tmp_path / 'hydra'}",
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "| crowded | helsa:smoke:pibt-shielded (ours) | 1 |" in proc.stdout
+    rows = (tmp_path / "eval" / "results.csv").read_text().splitlines()
+    assert len(rows) == 2 and ",crowded,crowded," in rows[1]
+    proc = run_evaluate(f"checkpoint={checkpoint}", "shield=cbs", f"hydra.run.dir={tmp_path / 'h2'}")
+    assert proc.returncode == 2 and "shield = 'cbs' (must be one of ['pibt'])" in proc.stderr
