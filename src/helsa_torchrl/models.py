@@ -37,6 +37,7 @@ from torchrl.modules import ProbabilisticActor
 from mapf_regions_env.controllers import ShortestRoutePolicy
 from mapf_regions_env.envs.options import options_observation
 from mapf_regions_env.observations import RegionObserver
+from mapf_regions_env.planners import PIBTShield
 
 from .checkpoint import checkpoint_info, load_checkpoint
 from .config import SHIELDS, config_from_dict
@@ -320,11 +321,7 @@ class HELSAPolicy:
         self.device = torch.device(device)
         self._route = ShortestRoutePolicy(seed)
         self.shield = shield
-        self._shield = None
-        if shield == "pibt":
-            from mapf_regions_env.planners import PIBTShield
-
-            self._shield = PIBTShield(seed)
+        self._shield = PIBTShield(seed) if shield == "pibt" else None
 
     def meta(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         mask = np.asarray(obs["action_mask"]).astype(bool)

@@ -28,6 +28,15 @@ _CANDIDATES = [base / "shared" / "data" / "movingai" for base in (REPO.parent, R
 DATA = next((path for path in _CANDIDATES if path.is_dir()), _CANDIDATES[0])
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    """Tiny networks on a few agents: one torch thread is faster than two that wait for each other."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory) -> Path:
     smoke = load_config(["+experiment=smoke"])
@@ -94,35 +103,32 @@ def test_config_checks_shield_and_instances(tmp_path):
 
 @pytest.fixture(scope="module")
 def crowded(tmp_path_factory) -> Path:
-    """A 12x12 map with 10 agents as a MovingAI pair: the untrained actor's moves collide there."""
+    """An 8x8 map with 6 agents as a MovingAI pair: the untrained actor's moves collide there."""
     folder = tmp_path_factory.mktemp("crowded")
-    instance = generate_instance(12, 10, obstacle_density=0.1, seed=3)
+    instance = generate_instance(8, 6, obstacle_density=0.1, seed=3)
     save_movingai(instance, folder / "crowded.map", folder / "crowded.scen")
     return folder
 
 
 def test_the_pibt_shield_removes_agent_collisions(checkpoint, crowded):
-    plain, _ = evaluate_checkpoint(checkpoint, [40], 1, instances=crowded, progress=False)
-    shielded, table = evaluate_checkpoint(
-        checkpoint, [40], 1, instances=crowded, shield="pibt", progress=False
-    )
+    plain, _ = evaluate_checkpoint(checkpoint, [], 1, instances=crowded, progress=False)
+    shielded, table = evaluate_checkpoint(checkpoint, [], 1, instances=crowded, shield="pibt", progress=False)
     assert plain[0]["collisions_agents"] > 0  # unshielded, these moves collide
     assert shielded[0]["collisions_agents"] == 0 and shielded[0]["collisions_obstacles"] == 0
     assert shielded[0]["policy"] == "helsa:smoke:pibt-shielded"
     assert "| crowded | helsa:smoke:pibt-shielded (ours) | 1 |" in table
 
 
-def test_cli_takes_instances_and_shield(tmp_path, checkpoint, crowded):
+def test_cli_takes_instances_and_shield(tmp_path, checkpoint):
+    save_movingai(generate_instance(8, 2, seed=0), tmp_path / "tiny.map", tmp_path / "tiny.scen")
     proc = run_evaluate(
         f"checkpoint={checkpoint}",
-        f"instances={crowded}",
+        f"instances={tmp_path}",
         "shield=pibt",
         f"out_dir={tmp_path / 'eval'}",
         f"hydra.run.dir={tmp_path / 'hydra'}",
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "| crowded | helsa:smoke:pibt-shielded (ours) | 1 |" in proc.stdout
+    assert "| tiny | helsa:smoke:pibt-shielded (ours) | 1 |" in proc.stdout
     rows = (tmp_path / "eval" / "results.csv").read_text().splitlines()
-    assert len(rows) == 2 and ",crowded,crowded," in rows[1]
-    proc = run_evaluate(f"checkpoint={checkpoint}", "shield=cbs", f"hydra.run.dir={tmp_path / 'h2'}")
-    assert proc.returncode == 2 and "shield = 'cbs' (must be one of ['pibt'])" in proc.stderr
+    assert len(rows) == 2 and rows[1].startswith("helsa:smoke:pibt-shielded,tiny,tiny,")

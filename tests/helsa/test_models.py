@@ -182,6 +182,29 @@ def test_helsa_policy_greedy_is_the_masked_argmax_and_runs_an_episode(smoke, mod
         HELSAPolicy(models.actor, None, meta_mode="learned")
 
 
+def test_the_shield_keeps_uncontested_moves_and_checks_its_name(smoke, models):
+    """Agents far apart: PIBT has nothing to resolve, the shielded moves are the actor's (greedy, or
+    the same sample with the same torch seed)."""
+    instance = generate_instance(40, 3, seed=1)
+    far = np.array([[2, 2], [2, 37], [37, 2]])
+    free = np.argwhere(~instance.obstacles)
+    starts = np.array([free[np.abs(free - p).sum(1).argmin()] for p in far])
+    fixed = type(instance)(instance.obstacles, starts, instance.goals)
+    options = {**env_kwargs(smoke), "map_size": None, "num_agents": None}
+    env = mapf_regions_env.parallel_env(level="primitive", instance=fixed, **options)
+    env.reset(seed=0)
+    obs = {**env.core.observe(), "position": env.core.positions()}
+    for greedy in (True, False):
+        plain = HELSAPolicy(models.actor, models.qnet, greedy=greedy)
+        shielded = HELSAPolicy(models.actor, models.qnet, greedy=greedy, shield="pibt")
+        torch.manual_seed(5)
+        want = plain.low_level(obs)
+        torch.manual_seed(5)
+        assert np.array_equal(shielded.low_level(obs), want)
+    with pytest.raises(ValueError, match="shield must be None or one of \\['pibt'\\], got 'cbs'"):
+        HELSAPolicy(models.actor, models.qnet, shield="cbs")
+
+
 def test_load_helsa_policy_rebuilds_from_the_checkpoint_config(tmp_path, smoke):
     torch.manual_seed(3)
     trained = build_models(smoke)
