@@ -44,7 +44,15 @@ from mapf_regions_env import evaluate as harness
 
 from .config import SHIELDS, conf_dir, config_from_dict, env_kwargs, resolve_out_dir, validate
 
-__all__ = ["eval_env_options", "evaluate_checkpoint", "main", "policy_label", "subgoal_success_rate"]
+__all__ = [
+    "checkpoint_policy",
+    "eval_env_options",
+    "evaluate_checkpoint",
+    "main",
+    "option_groups",
+    "policy_label",
+    "subgoal_success_rate",
+]
 
 # fields a case (its generated instance and Table I's episode limit) fixes, not the environment options
 _INSTANCE_FIELDS = ("map_size", "num_agents", "obstacle_density", "max_episode_steps")
@@ -82,14 +90,41 @@ def evaluate_checkpoint(
     `env_overrides` replace entries of the checkpoint's env config (e.g. ``{"region_size": 8}``). With
     `out_dir`, writes ``results.csv`` and ``summary.md`` there.
     """
+    case_list = None
+    if instances is not None:  # the folder is read (and checked) before any work
+        case_list = harness.movingai_cases(instances, instances_agents, seed)
+    cfg, factory = checkpoint_policy(
+        checkpoint, env_overrides=env_overrides, greedy=greedy, shield=shield, workers=workers
+    )
+    if case_list is None:
+        case_list = harness.table_i_cases([int(s) for s in scales], cases, seed)
+    rows: list[dict[str, Any]] = []
+    for group, options in option_groups(cfg, case_list):
+        rows += harness.evaluate(group, factory, options, workers=workers, progress=progress)
+    table = harness.summary_markdown(rows)
+    if out_dir is not None:
+        out = Path(out_dir)
+        harness.write_csv(rows, out / "results.csv")
+        (out / "summary.md").write_text(table)
+    return rows, table
+
+
+def checkpoint_policy(
+    checkpoint: str | os.PathLike,
+    env_overrides: Mapping[str, Any] | None = None,
+    greedy: bool = True,
+    shield: str | None = None,
+    workers: int = 1,
+    flat: bool = False,
+) -> tuple[DictConfig, Any]:
+    """(the checkpoint's config with `env_overrides` applied, its picklable policy factory); `flat`
+    evaluates a hierarchical checkpoint with the whole map as one region (Table III, w/o hierarchy).
+    Reads only the checkpoint's config; the networks load in the factory."""
     from .checkpoint import checkpoint_info
     from .models import CheckpointPolicyFactory
 
     if shield not in (None, *SHIELDS):
         raise ValueError(f"shield must be None or one of {list(SHIELDS)}, got {shield!r}")
-    case_list = None
-    if instances is not None:  # the folder is read (and checked) before any work
-        case_list = harness.movingai_cases(instances, instances_agents, seed)
     info = checkpoint_info(checkpoint)
     if info["config"] is None:
         raise ValueError(f"checkpoint {checkpoint} stores no config: cannot rebuild its networks")
@@ -100,6 +135,8 @@ def evaluate_checkpoint(
             raise ValueError(f"unknown env option(s) {unknown}")
         for key, value in env_overrides.items():
             cfg.env[key] = value
+    if flat:
+        cfg.hierarchy = False
     factory = CheckpointPolicyFactory(
         str(Path(checkpoint).resolve()),
         name=policy_label(cfg.name, greedy, shield),
@@ -107,17 +144,7 @@ def evaluate_checkpoint(
         processes=workers,
         shield=shield,
     )
-    if case_list is None:
-        case_list = harness.table_i_cases([int(s) for s in scales], cases, seed)
-    rows: list[dict[str, Any]] = []
-    for group, options in _option_groups(cfg, case_list):
-        rows += harness.evaluate(group, factory, options, workers=workers, progress=progress)
-    table = harness.summary_markdown(rows)
-    if out_dir is not None:
-        out = Path(out_dir)
-        harness.write_csv(rows, out / "results.csv")
-        (out / "summary.md").write_text(table)
-    return rows, table
+    return cfg, factory
 
 
 def policy_label(name: str, greedy: bool = True, shield: str | None = None) -> str:
@@ -126,7 +153,7 @@ def policy_label(name: str, greedy: bool = True, shield: str | None = None) -> s
     return f"helsa:{name}" + ("" if greedy else ":sampled") + (f":{shield}-shielded" if shield else "")
 
 
-def _option_groups(cfg: DictConfig, cases: Sequence[harness.Case]) -> list[tuple[list, dict[str, Any]]]:
+def option_groups(cfg: DictConfig, cases: Sequence[harness.Case]) -> list[tuple[list, dict[str, Any]]]:
     """Runs of consecutive cases that share env options (the map side sets them: flat checkpoints
     make the whole map one region), in case order."""
     groups: list[tuple[list, dict[str, Any]]] = []

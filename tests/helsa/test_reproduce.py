@@ -1,0 +1,170 @@
+"""`helsa_torchrl.reproduce`: each table on a tiny setting (2 cases, one scale), resume, early errors.
+
+The checkpoint is an untrained smoke model saved in the test (the rows' values do not matter here,
+their number, labels and the paper's rows beside them do).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+pytest.importorskip("matplotlib")
+
+from helsa_torchrl.checkpoint import save_checkpoint  # noqa: E402
+from helsa_torchrl.config import load_config  # noqa: E402
+from helsa_torchrl.models import build_models  # noqa: E402
+from helsa_torchrl.reproduce import plan, reproduce, table3_markdown  # noqa: E402
+from mapf_regions_env.instances import generate_instance  # noqa: E402
+from mapf_regions_env.movingai import save_movingai  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[2]
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    """Tiny networks on a few agents: one torch thread is faster than two that wait for each other."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    smoke = load_config(["+experiment=smoke"])
+    torch.manual_seed(0)
+    models = build_models(smoke)
+    path = tmp_path_factory.mktemp("ckpt") / "untrained.pt"
+    return save_checkpoint(path, modules=models.modules(), optimizers={}, counters={}, config=smoke)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> Path:
+    """Two 8x8 MovingAI cases of 3 agents: short episodes where the paper's scales are not needed."""
+    folder = tmp_path_factory.mktemp("tiny")
+    for k in range(2):
+        save_movingai(generate_instance(8, 3, seed=k), folder / f"tiny{k}.map", folder / f"tiny{k}.scen")
+    return folder
+
+
+def config(table: str, out: Path, *overrides: str):
+    return load_config(
+        [f"table={table}", f"out_dir={out}", "scales=[40]", "progress=false", *overrides],
+        config_name="reproduce",
+    )
+
+
+def assert_png(path: Path) -> None:
+    data = path.read_bytes()
+    assert data[:8] == PNG_MAGIC and len(data) > 10_000
+    width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    assert width >= 400 and height >= 300
+
+
+def test_table2_writes_rows_the_paper_beside_ours_and_resumes(tmp_path, checkpoint):
+    out = tmp_path / "t2"
+    first = reproduce(config("table2", out, f"checkpoint={checkpoint}", "cases=1", "baselines=[greedy]"))
+    assert first["evaluated"] == 2  # the checkpoint and greedy, one case each
+    result = reproduce(config("table2", out, f"checkpoint={checkpoint}", "cases=2", "baselines=[greedy]"))
+    assert result["evaluated"] == 2  # resumed: only the second case of each model ran
+    rows = result["rows"]
+    assert sorted((r["policy"], r["seed"]) for r in rows) == [
+        ("greedy", "1000000"),
+        ("greedy", "1000001"),
+        ("helsa:smoke", "1000000"),
+        ("helsa:smoke", "1000001"),
+    ]
+    assert {r["scale"] for r in rows} == {"40x40/8"} and "average_steps_ratio" in rows[0]
+    md = (out / "table2.md").read_text()
+    assert "| 40x40/8 | helsa:smoke (ours) | 2 |" in md and "| 40x40/8 | greedy (ours) | 2 |" in md
+    assert "| 40x40/8 | HELSA (paper) | 100 | 1.0 | 29.71 | 52.29 | 0.21 | 0.0 |" in md
+    assert "| 40x40/8 | DHC (paper) | 100 |" in md
+    assert_png(out / "table2.png")
+    assert (
+        reproduce(config("table2", out, f"checkpoint={checkpoint}", "cases=2", "baselines=[greedy]"))[
+            "evaluated"
+        ]
+        == 0
+    )
+
+
+def test_table3_runs_each_variant_with_and_without_the_hierarchy(tmp_path, checkpoint, tiny):
+    out = tmp_path / "t3"
+    result = reproduce(
+        config("table3", out, f"checkpoints.coma={checkpoint}", f"instances={tiny}", "baselines=[]")
+    )
+    assert result["evaluated"] == 4
+    labels = sorted({r["policy"] for r in result["rows"]})
+    assert labels == ["COMA:flat", "COMA:hierarchy"]
+    md = result["markdown"]
+    assert (
+        "| COMA | yes | tiny0 | COMA:hierarchy | 1 |" in md and "| COMA | no | tiny1 | COMA:flat | 1 |" in md
+    )
+    assert "Not run (no checkpoint given): COMA+Comm, COMA+Comm+Attention." in md
+    assert_png(out / "table3.png")
+    # the paper's Table III values join our rows of the same map size (from 80x80 on)
+    bigger = dict(scale="80x80/32", map_height="80", map_width="80", num_agents="32")
+    at_80 = [{**r, **bigger} for r in result["rows"]]
+    jobs = plan(config("table3", out, f"checkpoints.coma={checkpoint}", "baselines=[]"))
+    md80 = table3_markdown(jobs, at_80)
+    assert "| COMA | yes | 80x80/32 | COMA:hierarchy | 2 |" in md80 and md80.count("| 0.95 | 96.30 |") == 1
+    assert "| 0.90 | 139.13 |" in md80  # COMA without the hierarchy at 80
+
+
+def test_fig5_evaluates_each_region_size(tmp_path, checkpoint, tiny):
+    out = tmp_path / "f5"
+    result = reproduce(
+        config(
+            "fig5", out, f"checkpoint={checkpoint}", f"instances={tiny}", "region_sizes=[4,8]", "baselines=[]"
+        )
+    )
+    assert result["evaluated"] == 4
+    assert sorted({r["policy"] for r in result["rows"]}) == ["helsa:smoke:region4", "helsa:smoke:region8"]
+    assert (
+        "| 8 | helsa:smoke:region8 |" in result["markdown"] and "plot without numbers" in result["markdown"]
+    )
+    assert_png(out / "fig5.png")
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (["checkpoint=/no/such.pt"], "checkpoint = '/no/such.pt': no such checkpoint file"),
+        ([], "table2 needs checkpoint=PATH"),
+        (["baselines=[nosuch]"], "unknown policy 'nosuch'"),
+        (["shield=cbs"], "shield must be null or one of \\['pibt'\\], got 'cbs'"),
+    ],
+)
+def test_bad_settings_fail_before_any_work(tmp_path, overrides, message):
+    with pytest.raises(ValueError, match=message):
+        reproduce(config("table2", tmp_path / "x", *overrides))
+    assert not (tmp_path / "x").exists()
+
+
+def test_table3_needs_a_variant_checkpoint(tmp_path):
+    with pytest.raises(ValueError, match="table3 needs at least one of checkpoints"):
+        reproduce(config("table3", tmp_path / "x"))
+
+
+def test_cli_rejects_a_wrong_table_name_and_unknown_keys(tmp_path):
+    env = {**os.environ, "HYDRA_FULL_ERROR": "0"}
+
+    def run(*args):
+        cmd = [sys.executable, "-m", "helsa_torchrl.reproduce", *args]
+        return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300, env=env)
+
+    proc = run("table4", f"out_dir={tmp_path}")
+    assert (
+        proc.returncode == 2
+        and "unknown table 'table4'; use one of ['table2', 'table3', 'fig5']" in proc.stderr
+    )
+    proc = run("table2", "checkpoint=/no/such.pt", f"hydra.run.dir={tmp_path / 'h'}")
+    assert proc.returncode == 2 and "no such checkpoint file" in proc.stderr
+    assert not any(tmp_path.iterdir()) or not (tmp_path / "results.csv").exists()
