@@ -37,13 +37,13 @@ from omegaconf import DictConfig, OmegaConf
 
 CONFIG_NAME = "config"
 LOGGERS = ("csv", "tensorboard", "wandb")
+SHIELDS = ("pibt",)  # evaluation-time collision shields (`shield=null`: none)
 OPTIMIZERS = ("rmsprop", "adam")
 TARGET_UPDATES = ("soft", "hard")
 CRITIC_LOSSES = ("l2", "smooth_l1", "l1")
 ACTOR_LOSSES = ("sampled", "expected")
 COMM_MERGES = ("concat", "sum")
 META_CONTROLLERS = ("learned", "shortest_route")
-SHIELDS = ("pibt",)  # evaluation-time collision shields (`shield=null`: none)
 OPTIONS_ONLY_FIELDS = ("region_view", "extrinsic_reward", "invalid_subgoal", "region_progress_reward")
 _DEVICE = re.compile(r"^(auto|cpu|mps|cuda(:\d+)?)$")
 
