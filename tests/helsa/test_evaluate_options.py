@@ -68,10 +68,10 @@ def test_instances_run_one_case_per_scen(checkpoint, instances):
     )
     assert len(rows) == 1  # one .scen in the folder; eval_scales / cases unused
     row = rows[0]
-    assert (row["scale"], row["case"], row["seed"]) == ("random-32-32-20", "random-32-32-20-random-1", 7)
+    assert (row["scale"], row["case"], row["seed"]) == ("random-32-32-20/4", "random-32-32-20-random-1", 7)
     assert (row["map_height"], row["map_width"], row["num_agents"]) == (32, 32, 4)
     assert row["policy"] == "helsa:smoke" and row["steps"] <= 205  # 6.4 x 32: the env's limit
-    assert "| random-32-32-20 | helsa:smoke (ours) | 1 |" in table
+    assert "| random-32-32-20/4 | helsa:smoke (ours) | 1 |" in table
 
 
 @pytest.mark.parametrize(
@@ -116,7 +116,7 @@ def test_the_pibt_shield_removes_agent_collisions(checkpoint, crowded):
     assert plain[0]["collisions_agents"] > 0  # unshielded, these moves collide
     assert shielded[0]["collisions_agents"] == 0 and shielded[0]["collisions_obstacles"] == 0
     assert shielded[0]["policy"] == "helsa:smoke:pibt-shielded"
-    assert "| crowded | helsa:smoke:pibt-shielded (ours) | 1 |" in table
+    assert "| 8x8/6 | helsa:smoke:pibt-shielded (ours) | 1 |" in table
 
 
 def test_cli_takes_instances_and_shield(tmp_path, checkpoint):
@@ -129,6 +129,6 @@ def test_cli_takes_instances_and_shield(tmp_path, checkpoint):
         f"hydra.run.dir={tmp_path / 'hydra'}",
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "| tiny | helsa:smoke:pibt-shielded (ours) | 1 |" in proc.stdout
+    assert "| 8x8/2 | helsa:smoke:pibt-shielded (ours) | 1 |" in proc.stdout
     rows = (tmp_path / "eval" / "results.csv").read_text().splitlines()
-    assert len(rows) == 2 and rows[1].startswith("helsa:smoke:pibt-shielded,tiny,tiny,")
+    assert len(rows) == 2 and rows[1].startswith("helsa:smoke:pibt-shielded,8x8/2,tiny,")

@@ -105,7 +105,7 @@ def test_table3_runs_each_variant_with_and_without_the_hierarchy(tmp_path, check
     assert labels == ["COMA:flat", "COMA:hierarchy"]
     md = result["markdown"]
     assert (
-        "| COMA | yes | tiny0 | COMA:hierarchy | 1 |" in md and "| COMA | no | tiny1 | COMA:flat | 1 |" in md
+        "| COMA | yes | 8x8/3 | COMA:hierarchy | 2 |" in md and "| COMA | no | 8x8/3 | COMA:flat | 2 |" in md
     )
     assert "Not run (no checkpoint given): COMA+Comm, COMA+Comm+Attention." in md
     assert_png(out / "table3.png")
