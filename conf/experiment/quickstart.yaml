@@ -1,45 +1,62 @@
 # @package _global_
-# The README's main job on a 2-core CPU: train HELSA (both levels) at the paper's training scale
-# (40x40, 8 agents) for four minutes (max_train_time_s caps it), then evaluate 20 cases at 40 and 80
-# and print the table beside Table II.
+# The README's main job on a 2-core CPU, end to end in about 15 minutes: imitation of PIBT (the
+# lower level's warm start), COMA fine-tuning from it, then 20 evaluation cases at 40x40/8 and
+# 80x80/32 (fresh seeds), printed beside Table II.
 #   python -m helsa_torchrl.train +experiment=quickstart
 # No worker processes: on 2 cores a multi-process collector takes ~50 s just to start.
 #
-# Settings that are NOT the paper's, chosen from the measurements in docs/helsa.md ("Training on a
-# CPU for minutes"): with the paper's rewards and RMSProp 1e-3 the controller collapses onto "stay"
-# within the first minute. These keep it learning for the whole run; `+experiment=paper` keeps the
-# paper's settings.
+# Departures from the paper (docs/helsa.md, "Imitation warm start and fine-tuning"), all chosen from
+# measurements: the controller starts from behaviour cloning of PIBT (with DAgger rounds); the
+# subgoals come from the env's shortest region route (the upper level is not trained here: a few
+# minutes of IQL do not beat the route); collisions cost only the agents involved -0.5 each
+# (reward_mode=individual) instead of -5 for the whole team, so "stay" is not the optimal move;
+# Adam with a ramped actor lr and a decaying KL term toward the warm-start policy; moves are
+# sampled at evaluation (the argmax policy deadlocks head-on). `+experiment=paper` keeps the paper's.
 name: quickstart
 seed: 0
-total_frames: 60000
+total_frames: 8192
+hierarchy: true
+meta_controller: shortest_route
 num_workers: 0
 device: auto
-log_interval: 1024
-checkpoint_interval: 10240
-max_train_time_s: 240
+log_interval: 256
+checkpoint_interval: 0
+max_train_time_s: 720           # whole training (imitation included); evaluation comes after
 eval_after_train: true
 eval_cases: 20
 eval_scales: [40, 80]
-eval_greedy: false            # sampled moves: the argmax policy deadlocks head-on (measured below)
+eval_seed: 1000000              # case k uses eval_seed + k; training episodes use other seeds
+eval_greedy: false              # sampled moves (documented above)
 
 env:
-  progress_reward: 0.25       # dense shaping of the intrinsic reward (docs/env.md)
-  region_progress_reward: 0.2 # dense shaping of F (docs/options.md)
+  reward_mode: individual       # paper: team
+  collision_penalty: -0.5       # paper: -5, paid by the whole team
+  progress_reward: 0.1          # dense shaping of the intrinsic reward (docs/env.md)
 
 algorithm:
+  imitation:
+    episodes: 300
+    expert: pibt
+    epochs: 2
+    batch_size: 256
+    slice_len: 16
+    lr: 0.001
+    dagger_rounds: 2
+    dagger_episodes: 60
+    dagger_epochs: 1
+    kl_coef: 1.0
+    kl_decay_frames: 8192
+    actor_lr_ramp_frames: 4096
   lower:
-    optimizer: adam           # paper: RMSProp 1e-3 (collapses here)
-    lr: 0.0001
+    optimizer: adam             # paper: RMSProp 1e-3
+    lr: 0.00005
     critic_lr: 0.0003
     gamma: 0.8
-    actor_loss: expected      # every action's counterfactual advantage (COMALoss)
+    actor_loss: expected        # every action's counterfactual advantage (COMALoss)
     critic_warmup_frames: 1024
-    frames_per_batch: 256     # many small updates: an update costs ~40 ms whatever its size
-    minibatch_size: 32
-    num_epochs: 4
-  upper:
-    learning_starts: 256
-    eps_anneal_steps: 3000    # upper-level decisions: a four-minute run makes a few thousand
+    frames_per_batch: 256
+    minibatch_size: 64
+    num_epochs: 2
 
 model:
   own_cell_skip: true

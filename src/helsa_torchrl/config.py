@@ -41,6 +41,7 @@ OPTIMIZERS = ("rmsprop", "adam")
 TARGET_UPDATES = ("soft", "hard")
 CRITIC_LOSSES = ("l2", "smooth_l1", "l1")
 ACTOR_LOSSES = ("sampled", "expected")
+EXPERTS = ("pibt", "greedy")
 COMM_MERGES = ("concat", "sum")
 META_CONTROLLERS = ("learned", "shortest_route")
 OPTIONS_ONLY_FIELDS = ("region_view", "extrinsic_reward", "invalid_subgoal", "region_progress_reward")
@@ -138,10 +139,44 @@ class UpperLevelSchema:
 
 
 @dataclass
+class ImitationSchema:
+    """Imitation warm start of the lower level and the COMA fine-tuning that follows (not in the paper).
+
+    `episodes` > 0 turns the phase on: that many episodes of the primitive env driven by the `expert`
+    controller (`pibt`, or the `greedy` baseline) fill a replay buffer; the actor learns them by
+    behaviour cloning (Adam, `lr`, `epochs` passes of `batch_size`-frame minibatches made of
+    `slice_len`-step slices) while the COMA critic learns TD(lambda) targets on the same slices
+    (every `critic_every`-th minibatch).
+    `dagger_rounds` rounds then let the actor (sampling) drive `dagger_episodes` episodes each, the
+    expert labelling every state it visits, followed by `dagger_epochs` more passes over the buffer.
+    Fine-tuning (the COMA loop): the actor's lr ramps from 0 over `actor_lr_ramp_frames` after
+    `algorithm.lower.critic_warmup_frames`, and `kl_coef * KL(warm start || actor)` decays linearly
+    to 0 over `kl_decay_frames` (0: no KL term).
+    """
+
+    episodes: int = 0  # expert episodes; 0 = no imitation phase
+    expert: str = "pibt"
+    epochs: float = 2.0
+    batch_size: int = 256  # frames (all agents of one step) per minibatch
+    slice_len: int = 16  # consecutive steps per slice (the critic's TD(lambda) horizon)
+    lr: float = 1e-3
+    critic: bool = True  # pretrain the COMA critic on the same slices
+    critic_every: int = 1  # a critic update on every k-th minibatch (the critic costs ~2x BC)
+    buffer_size: int = 100_000  # frames
+    dagger_rounds: int = 0
+    dagger_episodes: int = 50
+    dagger_epochs: float = 1.0
+    kl_coef: float = 0.0
+    kl_decay_frames: int = 0
+    actor_lr_ramp_frames: int = 0
+
+
+@dataclass
 class AlgorithmSchema:
     name: str = "helsa"
     lower: LowerLevelSchema = field(default_factory=LowerLevelSchema)
     upper: UpperLevelSchema = field(default_factory=UpperLevelSchema)
+    imitation: ImitationSchema = field(default_factory=ImitationSchema)
 
 
 @dataclass
@@ -385,6 +420,30 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
     at_least("algorithm.lower.num_epochs", low.num_epochs, 1)
     positive("algorithm.lower.max_grad_norm", low.max_grad_norm)
     at_least("algorithm.lower.critic_warmup_frames", low.critic_warmup_frames, 0)
+
+    imi = cfg.algorithm.imitation
+    at_least("algorithm.imitation.episodes", imi.episodes, 0)
+    one_of("algorithm.imitation.expert", imi.expert, EXPERTS)
+    for key in ("epochs", "dagger_epochs"):
+        if not (_is_number(imi[key]) and math.isfinite(imi[key]) and imi[key] >= 0):
+            bad(f"algorithm.imitation.{key}", imi[key], "must be >= 0")
+    at_least("algorithm.imitation.slice_len", imi.slice_len, 1)
+    at_least("algorithm.imitation.batch_size", imi.batch_size, 1)
+    if _is_int(imi.batch_size) and _is_int(imi.slice_len) and imi.batch_size % max(imi.slice_len, 1):
+        bad(
+            "algorithm.imitation.batch_size",
+            imi.batch_size,
+            f"must be a multiple of slice_len = {imi.slice_len}",
+        )
+    positive("algorithm.imitation.lr", imi.lr)
+    at_least("algorithm.imitation.buffer_size", imi.buffer_size, 1)
+    at_least("algorithm.imitation.critic_every", imi.critic_every, 1)
+    at_least("algorithm.imitation.dagger_rounds", imi.dagger_rounds, 0)
+    at_least("algorithm.imitation.dagger_episodes", imi.dagger_episodes, 1)
+    if not (_is_number(imi.kl_coef) and math.isfinite(imi.kl_coef) and imi.kl_coef >= 0):
+        bad("algorithm.imitation.kl_coef", imi.kl_coef, "must be >= 0")
+    at_least("algorithm.imitation.kl_decay_frames", imi.kl_decay_frames, 0)
+    at_least("algorithm.imitation.actor_lr_ramp_frames", imi.actor_lr_ramp_frames, 0)
 
     up = cfg.algorithm.upper
     one_of("algorithm.upper.optimizer", up.optimizer, OPTIMIZERS)

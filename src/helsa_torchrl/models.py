@@ -69,11 +69,16 @@ def set_torch_threads(processes: int = 1) -> int:
     """Give torch ``cpu_count // processes`` intra-op threads (at least 1) and 1 inter-op thread.
 
     On a 2-core machine torch's default is fine for one process, but every collection worker takes
-    the same default and they oversubscribe the cores; the entry points call this once. Returns the
-    thread count set.
+    the same default and they oversubscribe the cores; the entry points call this once. A positive
+    ``OMP_NUM_THREADS`` in the environment caps the count, as it caps torch's own default: on a machine
+    other jobs share, one thread per process avoids OpenMP threads waiting on descheduled peers (many
+    times slower per update there). Returns the thread count set.
     """
     cores = os.cpu_count() or 1
     threads = max(1, cores // max(1, processes))
+    cap = os.environ.get("OMP_NUM_THREADS", "")
+    if cap.isdigit() and int(cap) > 0:
+        threads = min(threads, int(cap))
     torch.set_num_threads(threads)
     try:
         torch.set_num_interop_threads(1)

@@ -53,12 +53,14 @@ part that does learn on a small map.
 
 from __future__ import annotations
 
+import copy
 import functools
 import math
 import random
 import sys
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -79,14 +81,35 @@ from tqdm import tqdm
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import conf_dir, config_to_dict, env_kwargs, resolve_device, resolve_out_dir, validate
 from .envs import GROUP, make_batched_env, make_options_env, make_primitive_env
+from .imitation import collect_rollouts, fit, make_buffer, make_expert
 from .models import HELSAPolicy, LearnedMetaController, build_models, set_torch_threads
 from .modules import retain_freed_memory
 from .modules.policy import upper_qvalue_actor
-from .objectives import COMALoss, IQLLoss, make_egreedy, make_replay_buffer, make_target_updater
+from .objectives import (
+    BCLoss,
+    COMALoss,
+    IQLLoss,
+    make_egreedy,
+    make_replay_buffer,
+    make_target_updater,
+    policy_kl,
+)
 
-__all__ = ["decision_spec", "decision_transitions", "epsilon_at", "main", "train"]
+__all__ = [
+    "Run",
+    "build_run",
+    "decision_spec",
+    "decision_transitions",
+    "epsilon_at",
+    "imitation_phase",
+    "lower_phase",
+    "main",
+    "train",
+    "upper_phase",
+]
 
 CHECKPOINT_NAME = "last.pt"
+IMITATION_CHECKPOINT_NAME = "imitation.pt"  # the policy right after the imitation phase
 METRICS = ("success", "average_steps", "makespan", "collisions_agents", "collisions_obstacles")
 
 
@@ -183,23 +206,76 @@ def _grad_step(
         opt.step()
 
 
-# --------------------------------------------------------------------------------------------- train
-def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
-    """Train HELSA as `cfg` says; returns the counters, the last logged scalars, the checkpoint path, the
-    seconds spent per phase (``timing``) and (with ``eval_after_train``) the evaluation rows and table.
-    Raises `ValueError` for a bad config before any work (nothing written)."""
-    validate(cfg)
+# ------------------------------------------------------------------------------------------ the run
+@dataclass
+class Run:
+    """Everything one training run holds: config, networks, losses, optimisers, envs, counters, logger."""
 
-    # ---------------------------------------------------------------- setup
+    cfg: DictConfig
+    out: Path
+    device: torch.device
+    models: Any
+    coma: COMALoss
+    coma_target: HardUpdate | SoftUpdate
+    actor_opt: torch.optim.Optimizer
+    critic_opt: torch.optim.Optimizer
+    iql: IQLLoss
+    iql_target: HardUpdate
+    upper_opt: torch.optim.Optimizer
+    rb: Any
+    meta: LearnedMetaController | None
+    env: Any
+    collector: Collector
+    batches: Iterator[TensorDictBase]
+    options_env: Any
+    upper_policy: Any
+    egreedy: Any
+    reference: nn.Module | None  # the warm-start actor (logits), frozen, for the fine-tuning KL term
+    counters: dict[str, int]
+    modules: dict[str, nn.Module]
+    optimizers: dict[str, torch.optim.Optimizer]
+    logger: Any
+    scalars: dict[str, float] = field(default_factory=dict)
+    timing: dict[str, float] = field(default_factory=dict)
+    success_ema: float | None = None
+
+    @property
+    def learn_upper(self) -> bool:
+        return bool(self.cfg.hierarchy) and self.cfg.meta_controller == "learned"
+
+    def log(self, step: int) -> None:
+        if self.logger is not None:
+            for key, value in self.scalars.items():
+                self.logger.log_scalar(key, value, step=step)
+
+    def save(self, path: Path) -> Path:
+        self.counters["coma_target_counter"] = int(getattr(self.coma_target, "counter", 0))
+        self.counters["iql_target_counter"] = int(self.iql_target.counter)
+        return save_checkpoint(
+            path,
+            modules=self.modules,
+            optimizers=self.optimizers,
+            counters=self.counters,
+            replay_buffers={"upper": self.rb} if self.learn_upper else None,
+            config=self.cfg,
+        )
+
+    def close(self) -> None:
+        self.collector.shutdown()
+        if self.options_env is not None:
+            self.options_env.close()
+
+
+def build_run(cfg: DictConfig, out_dir: str | Path | None) -> Run:
+    """Networks, losses, optimisers, envs, collector and logger for `cfg`; restores ``cfg.resume``."""
     retain_freed_memory()
     workers = int(cfg.num_workers)
     set_torch_threads(max(1, workers))
     device = torch.device(resolve_device(cfg.device))
     out = Path(out_dir) if out_dir is not None else resolve_out_dir(cfg)
     out.mkdir(parents=True, exist_ok=True)
-    checkpoint_path = out / CHECKPOINT_NAME
     seed_everything(int(cfg.seed))
-    low, up = cfg.algorithm.lower, cfg.algorithm.upper
+    low, up, imi = cfg.algorithm.lower, cfg.algorithm.upper, cfg.algorithm.imitation
     learn_upper = bool(cfg.hierarchy) and cfg.meta_controller == "learned"
     models = build_models(cfg).to(device)
 
@@ -270,22 +346,32 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
         upper_policy = TensorDictSequential(
             upper_qvalue_actor(options_env.full_action_spec, models.qnet), egreedy
         )
+    reference = None
+    if int(imi.episodes) > 0:  # the warm-start policy, filled after the imitation phase
+        reference = copy.deepcopy(models.actor_logits).requires_grad_(False)
 
-    # ------------------------------------------------------- counters, resume, logging
-    counters = {
-        "frames": 0,
-        "iterations": 0,
-        "episodes": 0,
-        "lower_updates": 0,
-        "upper_updates": 0,
-        "decisions": 0,
-        "upper_episodes": 0,
-        "upper_frames": 0,
-        "train_ms": 0,
-        "coma_target_counter": 0,
-        "iql_target_counter": 0,
-    }
+    counters = dict.fromkeys(
+        (
+            "frames",
+            "iterations",
+            "episodes",
+            "lower_updates",
+            "upper_updates",
+            "decisions",
+            "upper_episodes",
+            "upper_frames",
+            "train_ms",
+            "coma_target_counter",
+            "iql_target_counter",
+            "imitation_done",
+            "imitation_frames",
+            "imitation_updates",
+        ),
+        0,
+    )
     modules = {**models.modules(), "coma_loss": coma, "iql_loss": iql}
+    if reference is not None:
+        modules["reference_actor"] = reference
     optimizers = {"actor": actor_opt, "critic": critic_opt, "qnet": upper_opt}
     if cfg.resume:  # after everything that draws random numbers at construction: the RNG states match
         restored = load_checkpoint(cfg.resume, modules, optimizers, {"upper": rb} if learn_upper else None)
@@ -293,150 +379,301 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
         if isinstance(coma_target, HardUpdate):
             coma_target.counter = counters["coma_target_counter"]
         iql_target.counter = counters["iql_target_counter"]
-
-    def save(path: Path) -> Path:
-        counters["coma_target_counter"] = int(getattr(coma_target, "counter", 0))
-        counters["iql_target_counter"] = int(iql_target.counter)
-        return save_checkpoint(
-            path,
-            modules=modules,
-            optimizers=optimizers,
-            counters=counters,
-            replay_buffers={"upper": rb} if learn_upper else None,
-            config=cfg,
-        )
-
     logger = get_logger(
         cfg.logger,
         logger_name=str(out),
         experiment_name="logs",
         wandb_kwargs={"project": "helsa", "name": str(cfg.name), "config": config_to_dict(cfg)},
     )
-    scalars: dict[str, float] = {}
-    next_log = (counters["frames"] // cfg.log_interval + 1) * cfg.log_interval
-    interval = int(cfg.checkpoint_interval)
-    next_checkpoint = (counters["frames"] // interval + 1) * interval if interval else None
-    bar = tqdm(
-        total=int(cfg.total_frames),
-        initial=counters["frames"],
-        disable=not progress,
-        unit="frame",
-        desc=cfg.name,
+    return Run(
+        cfg=cfg,
+        out=out,
+        device=device,
+        models=models,
+        coma=coma,
+        coma_target=coma_target,
+        actor_opt=actor_opt,
+        critic_opt=critic_opt,
+        iql=iql,
+        iql_target=iql_target,
+        upper_opt=upper_opt,
+        rb=rb,
+        meta=meta,
+        env=env,
+        collector=collector,
+        batches=iter(collector),
+        options_env=options_env,
+        upper_policy=upper_policy,
+        egreedy=egreedy,
+        reference=reference,
+        counters=counters,
+        modules=modules,
+        optimizers=optimizers,
+        logger=logger,
+        timing=dict.fromkeys(("collect_s", "lower_update_s", "upper_rollout_s", "upper_update_s"), 0.0),
     )
-    started = time.perf_counter() - counters["train_ms"] / 1000.0
-    batches: Iterator[TensorDictBase] = iter(collector)
-    success_ema: float | None = None
-    timing = dict.fromkeys(("collect_s", "lower_update_s", "upper_rollout_s", "upper_update_s"), 0.0)
 
-    # ------------------------------------------------------------------ the loop
+
+# -------------------------------------------------------------------------------- imitation phase
+def imitation_phase(run: Run, progress: bool = True) -> None:
+    """Expert episodes -> replay buffer -> BC (actor) + TD (critic); then DAgger rounds (the actor
+    drives, sampling; the expert labels). Writes ``imitation.pt`` (the imitation-only policy)."""
+    cfg, imi, models = run.cfg, run.cfg.algorithm.imitation, run.models
+    seed = int(cfg.seed)
+    env_options = env_kwargs(
+        cfg
+    )  # the env's own region route sets subgoals (the upper level is not trained yet)
+    expert = functools.partial(make_expert, str(imi.expert))
+    rb = make_buffer(int(imi.buffer_size), int(imi.batch_size), int(imi.slice_len))
+    bc = BCLoss(models.actor_logits)
+    bc_opt = torch.optim.Adam(models.actor.parameters(), lr=float(imi.lr))
+    learner = HELSAPolicy(models.actor, meta_mode="goal", greedy=False, device=run.device).low_level
+    rounds = [(int(imi.episodes), float(imi.epochs), None)]
+    rounds += [(int(imi.dagger_episodes), float(imi.dagger_epochs), learner)] * int(imi.dagger_rounds)
+    run.timing.update(imitation_collect_s=0.0, imitation_update_s=0.0)
+    episodes = 0
+    for k, (count, epochs, driver) in enumerate(rounds):
+        tick = time.perf_counter()
+        seeds = [iteration_seed(seed, episodes + i, 2) for i in range(count)]
+        with torch.no_grad():
+            rows, stats = collect_rollouts(env_options, expert, seeds, learner=driver, first_episode=episodes)
+        episodes += count
+        rb.extend(rows)
+        run.counters["imitation_frames"] += rows.numel()
+        run.timing["imitation_collect_s"] += time.perf_counter() - tick
+        tick = time.perf_counter()
+        updates = max(1, round(epochs * len(rb) / int(imi.batch_size)))
+        fitted = fit(
+            rb,
+            updates,
+            bc,
+            bc_opt,
+            models.actor,
+            int(imi.slice_len),
+            run.coma if imi.critic else None,
+            run.critic_opt,
+            models.critic,
+            run.coma_target,
+            float(cfg.algorithm.lower.max_grad_norm),
+            int(imi.critic_every),
+        )
+        run.counters["imitation_updates"] += updates
+        run.timing["imitation_update_s"] += time.perf_counter() - tick
+        name = "expert" if driver is None else f"dagger{k}"
+        run.scalars.update(
+            {
+                "imitation/round": float(k),
+                "imitation/driver_success": stats["success"],  # the expert's (round 0) or the actor's SR
+                "imitation/buffer": float(len(rb)),
+                **{f"imitation/{key}": value for key, value in fitted.items()},
+            }
+        )
+        run.log(run.counters["imitation_updates"])
+        if progress:
+            print(
+                f"imitation {name}: {count} episodes (driver SR {stats['success']:.2f}), buffer {len(rb)}, "
+                f"{updates} updates: BC loss {fitted['loss_bc']:.3f} accuracy {fitted['accuracy']:.3f}",
+                file=sys.stderr,
+            )
+    if run.reference is not None:
+        run.reference.load_state_dict(models.actor_logits.state_dict())
+    run.counters["imitation_done"] = 1
+    run.save(run.out / IMITATION_CHECKPOINT_NAME)
+
+
+# ------------------------------------------------------------------------ lower phase: COMA
+def _fine_tuning(run: Run) -> tuple[bool, float]:
+    """Whether the actor learns now, and the KL coefficient toward the warm-start policy."""
+    low, imi = run.cfg.algorithm.lower, run.cfg.algorithm.imitation
+    frames = run.counters["frames"]
+    actor_learns = frames > low.critic_warmup_frames  # the critic ranks actions first
+    ramp = int(imi.actor_lr_ramp_frames)
+    scale = min(1.0, (frames - low.critic_warmup_frames) / ramp) if ramp else 1.0
+    for group in run.actor_opt.param_groups:
+        group["lr"] = float(low.lr) * max(scale, 0.0)
+    kl = 0.0
+    if run.reference is not None and int(imi.kl_decay_frames) > 0:
+        kl = float(imi.kl_coef) * max(0.0, 1.0 - frames / int(imi.kl_decay_frames))
+    return actor_learns, kl
+
+
+def lower_phase(run: Run, iteration: int) -> TensorDictBase:
+    """Collect ``frames_per_batch`` frames with the current actor, then COMA updates on time slices."""
+    cfg, low, models = run.cfg, run.cfg.algorithm.lower, run.models
+    run.collector.set_seed(iteration_seed(int(cfg.seed), iteration, 0))  # this iteration's episodes
+    tick = time.perf_counter()
+    batch = next(run.batches)
+    collect_s = time.perf_counter() - tick
+    run.timing["collect_s"] += collect_s
+    run.counters["frames"] += batch.numel()
+    lower = episode_metrics(batch)
+    run.counters["episodes"] += int(lower.get("episodes", 0))
+    time_len = batch.shape[-1]
+    chunk = max(1, int(low.minibatch_size) // max(1, batch.numel() // time_len))
+    actor_learns, kl_coef = _fine_tuning(run)
+    kl_sum = 0.0
+    for _ in range(int(low.num_epochs)):
+        for start in range(0, time_len, chunk):
+            minibatch = batch[..., start : start + chunk]
+            loss = run.coma(minibatch)
+            if actor_learns:
+                total = loss["loss_actor"] + loss["loss_critic"] + loss.get("loss_entropy", 0.0)
+                if kl_coef > 0:
+                    kl = reference_kl(run, minibatch)
+                    total = total + kl_coef * kl
+                    kl_sum += float(kl.detach())
+                _grad_step(
+                    total, [run.actor_opt, run.critic_opt], [models.actor, models.critic], low.max_grad_norm
+                )
+            else:
+                _grad_step(loss["loss_critic"], [run.critic_opt], [models.critic], low.max_grad_norm)
+            run.coma_target.step()
+            run.counters["lower_updates"] += 1
+    run.timing["lower_update_s"] += time.perf_counter() - tick - collect_s
+    s = run.scalars
+    for key in ("loss_actor", "loss_critic", "entropy", "advantage_std"):
+        s[f"lower/{key}"] = float(loss[key].detach())
+    s.update(behaviour_scalars(batch))
+    s["lower/kl_coef"] = kl_coef
+    s["lower/kl"] = kl_sum / max(1, int(low.num_epochs) * math.ceil(time_len / chunk))
+    s["lower/actor_lr"] = float(run.actor_opt.param_groups[0]["lr"]) if actor_learns else 0.0
+    s.update({f"lower/episode_{k}": v for k, v in lower.items() if k != "episodes"})
+    if "success" in lower:
+        ema = run.success_ema
+        run.success_ema = lower["success"] if ema is None else 0.9 * ema + 0.1 * lower["success"]
+    s["fps"] = batch.numel() / max(collect_s, 1e-9)
+    return batch
+
+
+def reference_kl(run: Run, minibatch: TensorDictBase) -> torch.Tensor:
+    """KL(warm-start policy || actor) on a minibatch's observations (gradient into the actor)."""
+    keys = [*run.models.actor_logits.in_keys]
+    td = minibatch.select(*keys, strict=False)
+    with torch.no_grad():
+        ref = run.reference(td.clone(False)).get((GROUP, "logits"))
+    cur = run.models.actor_logits(td.clone(False)).get((GROUP, "logits"))
+    return policy_kl(ref, cur, minibatch.get((GROUP, "action_mask")))
+
+
+def behaviour_scalars(batch: TensorDictBase) -> dict[str, float]:
+    """What the collected moves look like, so that a collapse shows: the share of "stay" among agents
+    not on their subgoal (any heuristic bit set at their cell), the share of agent-steps whose move
+    the env undid (a conflict), and the mean policy entropy over the allowed moves."""
+    group = batch.get(GROUP)
+    action = group.get("action")
+    heuristic = group.get(("observation", "heuristic"))
+    c = heuristic.shape[-1] // 2
+    away = heuristic[..., c, c].to(torch.bool).any(-1)
+    stay = ((action == 0) & away).sum() / away.sum().clamp_min(1)
+    collided = batch.get(("next", GROUP, "info", "collided")).to(torch.bool)
+    log_prob = group.get("action_log_prob", None)
+    out = {
+        "lower/stay_share": float(stay),
+        "lower/conflict_rate": float(collided.float().mean()),
+    }
+    if log_prob is not None:
+        out["lower/neg_log_prob"] = float(-log_prob.mean())  # a sample estimate of the entropy
+    return out
+
+
+# ----------------------------------------------------------------------- upper phase: IQL
+def upper_phase(run: Run, iteration: int, epsilon: float) -> None:
+    """Options-env episodes with the current actor below, IQL on the decisions (one update per row)."""
+    cfg, up, counters = run.cfg, run.cfg.algorithm.upper, run.counters
+    run.egreedy.eps.fill_(epsilon)
+    run.options_env.set_seed(iteration_seed(int(cfg.seed), iteration, 1))
+    upper_losses: list[float] = []
+    for _ in range(int(up.episodes_per_iteration)):
+        tick = time.perf_counter()
+        with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+            traj = run.options_env.rollout(
+                int(cfg.env.max_episode_steps),
+                run.upper_policy,
+                break_when_any_done=True,
+                auto_reset=True,
+            )
+        rows = decision_transitions(traj)
+        counters["upper_episodes"] += 1
+        counters["upper_frames"] += int(traj.get(("next", GROUP, "info", "metrics_steps"))[-1, 0])
+        counters["decisions"] += rows.numel()
+        run.scalars.update(
+            {f"upper/episode_{k}": v for k, v in episode_metrics(traj).items() if k != "episodes"}
+        )
+        run.rb.extend(rows)
+        run.timing["upper_rollout_s"] += time.perf_counter() - tick
+        if len(run.rb) < max(int(up.learning_starts), int(up.batch_size)):
+            continue
+        tick = time.perf_counter()
+        for _ in range(rows.numel()):  # Algorithm 1: one update per stored decision
+            sample = run.rb.sample()
+            out_iql = run.iql(sample)
+            _grad_step(out_iql["loss"], [run.upper_opt], [run.models.qnet], up.max_grad_norm)
+            run.rb.update_tensordict_priority(sample)
+            run.iql_target.step()
+            counters["upper_updates"] += 1
+            upper_losses.append(float(out_iql["loss"].detach()))
+        run.timing["upper_update_s"] += time.perf_counter() - tick
+    if upper_losses:
+        run.scalars["upper/loss"] = float(np.mean(upper_losses))
+    run.scalars["upper/epsilon"] = epsilon
+    run.scalars["upper/buffer"] = float(len(run.rb))
+
+
+def _set_meta_epsilon(run: Run, epsilon: float) -> None:
+    """The learned meta controller's epsilon (and, in worker processes, its weights)."""
+    if run.meta is None:
+        return
+    if int(run.cfg.num_workers) > 1:  # the workers hold copies of the meta controller
+        run.env.core.meta_controller.load_state_dict(run.models.qnet.state_dict())
+        run.env.core.meta_controller.set_epsilon(epsilon)
+    else:
+        run.meta.set_epsilon(epsilon)
+
+
+# --------------------------------------------------------------------------------------------- train
+def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
+    """Train HELSA as `cfg` says; returns the counters, the last logged scalars, the checkpoint path, the
+    seconds spent per phase (``timing``) and (with ``eval_after_train``) the evaluation rows and table.
+    Raises `ValueError` for a bad config before any work (nothing written)."""
+    validate(cfg)
+    run = build_run(cfg, out_dir)
+    counters, up = run.counters, cfg.algorithm.upper
+    started = time.perf_counter() - counters["train_ms"] / 1000.0
+    if int(cfg.algorithm.imitation.episodes) > 0 and not counters["imitation_done"]:
+        imitation_phase(run, progress)
+        counters["train_ms"] = int((time.perf_counter() - started) * 1000)
+    interval = int(cfg.checkpoint_interval)
+    next_log = (counters["frames"] // cfg.log_interval + 1) * cfg.log_interval
+    next_checkpoint = (counters["frames"] // interval + 1) * interval if interval else None
+    bar = tqdm(total=int(cfg.total_frames), initial=counters["frames"], disable=not progress, unit="frame")
+    bar.set_description(str(cfg.name))
+
     while counters["frames"] < cfg.total_frames:
         iteration = counters["iterations"]
         epsilon = epsilon_at(counters["decisions"], up.eps_start, up.eps_end, up.eps_anneal_steps)
-        if meta is not None:  # before reseeding: the reset below already draws subgoals
-            if workers > 1:  # the workers hold copies of the meta controller: send weights and epsilon
-                env.core.meta_controller.load_state_dict(models.qnet.state_dict())
-                env.core.meta_controller.set_epsilon(epsilon)
-            else:
-                meta.set_epsilon(epsilon)
-        collector.set_seed(iteration_seed(int(cfg.seed), iteration, 0))  # this iteration's episodes
-
-        # (a) lower level: collect with the current actor, then COMA updates
-        tick = time.perf_counter()
-        batch = next(batches)
-        collect_s = time.perf_counter() - tick
-        timing["collect_s"] += collect_s
-        counters["frames"] += batch.numel()
-        lower = episode_metrics(batch)
-        counters["episodes"] += int(lower.get("episodes", 0))
-        time_len = batch.shape[-1]
-        chunk = max(1, int(low.minibatch_size) // max(1, batch.numel() // time_len))
-        actor_learns = counters["frames"] > low.critic_warmup_frames  # the critic ranks actions first
-        for _ in range(int(low.num_epochs)):
-            for start in range(0, time_len, chunk):
-                loss = coma(batch[..., start : start + chunk])
-                if actor_learns:
-                    total = loss["loss_actor"] + loss["loss_critic"] + loss.get("loss_entropy", 0.0)
-                    _grad_step(
-                        total, [actor_opt, critic_opt], [models.actor, models.critic], low.max_grad_norm
-                    )
-                else:
-                    _grad_step(loss["loss_critic"], [critic_opt], [models.critic], low.max_grad_norm)
-                coma_target.step()
-                counters["lower_updates"] += 1
-        timing["lower_update_s"] += time.perf_counter() - tick - collect_s
-        for key in ("loss_actor", "loss_critic", "entropy", "advantage_std"):
-            scalars[f"lower/{key}"] = float(loss[key].detach())
-        scalars.update({f"lower/episode_{k}": v for k, v in lower.items() if k != "episodes"})
-        if "success" in lower:
-            success_ema = (
-                lower["success"] if success_ema is None else 0.9 * success_ema + 0.1 * lower["success"]
-            )
-
-        # (b) upper level: options-env episodes with the current actor below, IQL on the decisions
-        if learn_upper:
-            egreedy.eps.fill_(epsilon)
-            options_env.set_seed(iteration_seed(int(cfg.seed), iteration, 1))
-            upper_losses: list[float] = []
-            for _ in range(int(up.episodes_per_iteration)):
-                tick = time.perf_counter()
-                with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
-                    traj = options_env.rollout(
-                        int(cfg.env.max_episode_steps),
-                        upper_policy,
-                        break_when_any_done=True,
-                        auto_reset=True,
-                    )
-                rows = decision_transitions(traj)
-                counters["upper_episodes"] += 1
-                counters["upper_frames"] += int(traj.get(("next", GROUP, "info", "metrics_steps"))[-1, 0])
-                counters["decisions"] += rows.numel()
-                scalars.update(
-                    {f"upper/episode_{k}": v for k, v in episode_metrics(traj).items() if k != "episodes"}
-                )
-                rb.extend(rows)
-                timing["upper_rollout_s"] += time.perf_counter() - tick
-                if len(rb) < max(int(up.learning_starts), int(up.batch_size)):
-                    continue
-                tick = time.perf_counter()
-                for _ in range(rows.numel()):  # Algorithm 1: one update per stored decision
-                    sample = rb.sample()
-                    out_iql = iql(sample)
-                    _grad_step(out_iql["loss"], [upper_opt], [models.qnet], up.max_grad_norm)
-                    rb.update_tensordict_priority(sample)
-                    iql_target.step()
-                    counters["upper_updates"] += 1
-                    upper_losses.append(float(out_iql["loss"].detach()))
-                timing["upper_update_s"] += time.perf_counter() - tick
-            if upper_losses:
-                scalars["upper/loss"] = float(np.mean(upper_losses))
-            scalars["upper/epsilon"] = epsilon
-            scalars["upper/buffer"] = float(len(rb))
+        _set_meta_epsilon(run, epsilon)  # before reseeding: the collector's reset already draws subgoals
+        batch = lower_phase(run, iteration)  # (a) COMA on the primitive env
+        if run.learn_upper:
+            upper_phase(run, iteration, epsilon)  # (b) IQL on the options env
 
         counters["iterations"] += 1
         elapsed = time.perf_counter() - started
         counters["train_ms"] = int(elapsed * 1000)
-        scalars.update(
-            {
-                "frames": float(counters["frames"]),
-                "fps": batch.numel() / max(collect_s, 1e-9),
-                "agent_steps_per_s": counters["frames"]
-                * batch.get((GROUP, "action")).shape[-1]
-                / max(elapsed, 1e-9),
-            }
-        )
-        if logger is not None and counters["frames"] >= next_log:
-            for key, value in scalars.items():
-                logger.log_scalar(key, value, step=counters["frames"])
+        m = batch.get((GROUP, "action")).shape[-1]
+        run.scalars["frames"] = float(counters["frames"])
+        run.scalars["agent_steps_per_s"] = counters["frames"] * m / max(elapsed, 1e-9)
+        if counters["frames"] >= next_log:
+            run.log(counters["frames"])
             next_log = (counters["frames"] // cfg.log_interval + 1) * cfg.log_interval
         bar.update(batch.numel())
         bar.set_postfix(
-            SR=f"{success_ema:.2f}" if success_ema is not None else "-",
-            critic=f"{scalars['lower/loss_critic']:.3f}",
+            SR=f"{run.success_ema:.2f}" if run.success_ema is not None else "-",
+            stay=f"{run.scalars['lower/stay_share']:.2f}",
+            conflicts=f"{run.scalars['lower/conflict_rate']:.3f}",
             eps=f"{epsilon:.2f}",
-            fps=f"{scalars['fps']:.0f}",
         )
         if next_checkpoint is not None and counters["frames"] >= next_checkpoint:
-            save(checkpoint_path)
+            run.save(run.out / CHECKPOINT_NAME)
             next_checkpoint = (counters["frames"] // interval + 1) * interval
         if cfg.max_train_time_s is not None and elapsed >= cfg.max_train_time_s:
             print(
@@ -445,18 +682,14 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
             break
 
     bar.close()
-    collector.shutdown()
-    if options_env is not None:
-        options_env.close()
-    save(checkpoint_path)
+    run.close()
+    checkpoint_path = run.save(run.out / CHECKPOINT_NAME)
     result: dict[str, Any] = {
         "counters": dict(counters),
-        "scalars": dict(scalars),
+        "scalars": dict(run.scalars),
         "checkpoint": checkpoint_path,
-        "timing": timing,  # seconds of this call (not of a resumed run's earlier part), per phase
+        "timing": run.timing,  # seconds of this call (not of a resumed run's earlier part), per phase
     }
-
-    # ------------------------------------------------------------- evaluation
     if cfg.eval_after_train:
         from .evaluate import evaluate_checkpoint
 
@@ -466,7 +699,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
             int(cfg.eval_cases),
             seed=int(cfg.eval_seed),
             workers=int(cfg.eval_workers),
-            out_dir=out / "eval",
+            out_dir=run.out / "eval",
             progress=progress,
             greedy=bool(cfg.eval_greedy),
         )

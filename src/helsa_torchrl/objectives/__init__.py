@@ -1,5 +1,7 @@
-"""HELSA objectives: COMA for the lower level (paper III-B.3) and dueling IQL for the upper level (III-A)."""
+"""HELSA objectives: COMA for the lower level (paper III-B.3), dueling IQL for the upper level (III-A), and
+behaviour cloning for the lower level's imitation warm start (not in the paper)."""
 
+from .bc import BCLoss, policy_kl
 from .coma import COMALoss, counterfactual_advantage, masked_log_softmax
 from .iql import (
     IQLLoss,
@@ -11,6 +13,7 @@ from .iql import (
 )
 
 __all__ = [
+    "BCLoss",
     "COMALoss",
     "IQLLoss",
     "SMDPMultiStepTransform",
@@ -19,5 +22,6 @@ __all__ = [
     "make_replay_buffer",
     "make_target_updater",
     "masked_log_softmax",
+    "policy_kl",
     "smdp_nstep_return",
 ]
