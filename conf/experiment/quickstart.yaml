@@ -5,23 +5,27 @@
 #   python -m helsa_torchrl.train +experiment=quickstart
 # No worker processes: on 2 cores a multi-process collector takes ~50 s just to start.
 #
-# Departures from the paper (docs/helsa.md, "Imitation warm start and fine-tuning"), all chosen from
-# measurements: the controller starts from behaviour cloning of PIBT (with DAgger rounds); the
-# subgoals come from the env's shortest region route (the upper level is not trained here: a few
-# minutes of IQL do not beat the route); collisions cost only the agents involved -0.5 each
-# (reward_mode=individual) instead of -5 for the whole team, so "stay" is not the optimal move;
-# Adam with a ramped actor lr and a decaying KL term toward the warm-start policy; moves are
-# sampled at evaluation (the argmax policy deadlocks head-on). `+experiment=paper` keeps the paper's.
+# Departures from the paper (docs/helsa.md, section 7), all chosen from measurements:
+# - the controller starts from behaviour cloning of PIBT, with a DAgger round (PIBT labels the
+#   states the sampling actor visits); COMA then fine-tunes it;
+# - flat (hierarchy=false, Table III's "w/o hierarchy": every subgoal is the goal vertex, no upper
+#   level): imitation under the region route reached SR 0.70 at 80x80/32 where flat reached 0.90;
+# - collisions cost only the agents involved, -0.5 each (reward_mode=individual), instead of -5 for
+#   the whole team, so "stay" is not the optimal move;
+# - Adam, the actor's lr ramped from 0 after a critic-only warm-up, a KL term toward the warm-start
+#   policy that decays to 0;
+# - moves are sampled from the policy at evaluation (temperature 1): argmax, or temperatures 0.5 and
+#   0.25, deadlock (SR 0.40-0.50 at 40x40/8, 0.00 at 80x80/32).
+# `+experiment=paper` keeps the paper's settings.
 name: quickstart
 seed: 0
 total_frames: 8192
-hierarchy: true
-meta_controller: shortest_route
+hierarchy: false
 num_workers: 0
 device: auto
 log_interval: 256
 checkpoint_interval: 0
-max_train_time_s: 720           # whole training (imitation included); evaluation comes after
+max_train_time_s: 540           # whole training (imitation included); evaluation comes after
 eval_after_train: true
 eval_cases: 20
 eval_scales: [40, 80]
@@ -35,13 +39,14 @@ env:
 
 algorithm:
   imitation:
-    episodes: 300
+    episodes: 250
     expert: pibt
     epochs: 2
     batch_size: 256
     slice_len: 16
     lr: 0.001
-    dagger_rounds: 2
+    critic_every: 4             # the critic learns on every 4th minibatch (it costs ~2x BC)
+    dagger_rounds: 1
     dagger_episodes: 60
     dagger_epochs: 1
     kl_coef: 1.0

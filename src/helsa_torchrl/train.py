@@ -238,14 +238,15 @@ class Run:
     scalars: dict[str, float] = field(default_factory=dict)
     timing: dict[str, float] = field(default_factory=dict)
     success_ema: float | None = None
+    imitation: dict[str, float] = field(default_factory=dict)  # the imitation phase's last round
 
     @property
     def learn_upper(self) -> bool:
         return bool(self.cfg.hierarchy) and self.cfg.meta_controller == "learned"
 
-    def log(self, step: int) -> None:
+    def log(self, step: int, scalars: dict[str, float] | None = None) -> None:
         if self.logger is not None:
-            for key, value in self.scalars.items():
+            for key, value in (self.scalars if scalars is None else scalars).items():
                 self.logger.log_scalar(key, value, step=step)
 
     def save(self, path: Path) -> Path:
@@ -460,15 +461,13 @@ def imitation_phase(run: Run, progress: bool = True) -> None:
         run.counters["imitation_updates"] += updates
         run.timing["imitation_update_s"] += time.perf_counter() - tick
         name = "expert" if driver is None else f"dagger{k}"
-        run.scalars.update(
-            {
-                "imitation/round": float(k),
-                "imitation/driver_success": stats["success"],  # the expert's (round 0) or the actor's SR
-                "imitation/buffer": float(len(rb)),
-                **{f"imitation/{key}": value for key, value in fitted.items()},
-            }
-        )
-        run.log(run.counters["imitation_updates"])
+        run.imitation = {
+            "imitation/round": float(k),
+            "imitation/driver_success": stats["success"],  # the expert's (round 0) or the actor's SR
+            "imitation/buffer": float(len(rb)),
+            **{f"imitation/{key}": value for key, value in fitted.items()},
+        }
+        run.log(run.counters["imitation_updates"], run.imitation)
         if progress:
             print(
                 f"imitation {name}: {count} episodes (driver SR {stats['success']:.2f}), buffer {len(rb)}, "
@@ -687,6 +686,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
     result: dict[str, Any] = {
         "counters": dict(counters),
         "scalars": dict(run.scalars),
+        "imitation": dict(run.imitation),
         "checkpoint": checkpoint_path,
         "timing": run.timing,  # seconds of this call (not of a resumed run's earlier part), per phase
     }

@@ -76,8 +76,12 @@ def test_policy_kl_hand_checked():
 
 
 def test_bad_imitation_config_names_the_field():
-    cfg = load_config(["+experiment=smoke", "algorithm.imitation.batch_size=20", "algorithm.imitation.slice_len=8"])
-    with pytest.raises(ValueError, match=r"algorithm.imitation.batch_size = 20 \(must be a multiple of slice_len"):
+    cfg = load_config(
+        ["+experiment=smoke", "algorithm.imitation.batch_size=20", "algorithm.imitation.slice_len=8"]
+    )
+    with pytest.raises(
+        ValueError, match=r"algorithm.imitation.batch_size = 20 \(must be a multiple of slice_len"
+    ):
         validate(cfg)
     with pytest.raises(ValueError, match="algorithm.imitation.expert = 'lacam'"):
         validate(load_config(["+experiment=smoke", "algorithm.imitation.expert=lacam"]))

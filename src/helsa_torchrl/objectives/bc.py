@@ -83,7 +83,9 @@ class BCLoss(LossModule):
         log_probs = masked_log_softmax(td.get(keys.logits), action_mask)  # [*B, n, A]
         expert = td.get(keys.expert_action, None)
         if expert is None:
-            raise KeyError(f"BCLoss: no expert actions at {keys.expert_action} (see set_keys(expert_action=...))")
+            raise KeyError(
+                f"BCLoss: no expert actions at {keys.expert_action} (see set_keys(expert_action=...))"
+            )
         expert = expert.long()
         if expert.ndim == log_probs.ndim:
             expert = expert.squeeze(-1)
