@@ -1,31 +1,35 @@
 # @package _global_
-# The README's main job on a 2-core CPU, end to end in about 15 minutes: imitation of PIBT (the
-# lower level's warm start), COMA fine-tuning from it, then 20 evaluation cases at 40x40/8 and
+# The README's main job on a 2-core CPU, in about 10 minutes end to end: imitation of PIBT (the
+# lower level's behaviour cloning, with DAgger rounds), then 20 evaluation cases at 40x40/8 and
 # 80x80/32 (fresh seeds), printed beside Table II.
 #   python -m helsa_torchrl.train +experiment=quickstart
+#   python -m helsa_torchrl.train +experiment=quickstart total_frames=8192   # + COMA fine-tuning
+# COMA fine-tuning is off here (total_frames: 0) because it made the policy worse in every run
+# measured (docs/helsa.md, section 7: SR 0.95 -> 0.40 at 40x40/8 after 8192 frames); the settings
+# below are the ones measured, for `total_frames > 0`.
 # No worker processes: on 2 cores a multi-process collector takes ~50 s just to start.
 #
 # Departures from the paper (docs/helsa.md, section 7), all chosen from measurements:
-# - the controller starts from behaviour cloning of PIBT, with a DAgger round (PIBT labels the
-#   states the sampling actor visits); COMA then fine-tunes it;
+# - the controller is behaviour cloning of PIBT, with DAgger rounds (PIBT labels the states the
+#   sampling actor visits);
 # - flat (hierarchy=false, Table III's "w/o hierarchy": every subgoal is the goal vertex, no upper
 #   level): imitation under the region route reached SR 0.70 at 80x80/32 where flat reached 0.90;
 # - collisions cost only the agents involved, -0.5 each (reward_mode=individual), instead of -5 for
-#   the whole team, so "stay" is not the optimal move;
-# - Adam, the actor's lr ramped from 0 after a critic-only warm-up, a KL term toward the warm-start
-#   policy that decays to 0;
+#   the whole team, so "stay" is not the optimal move (the critic learns these rewards);
+# - fine-tuning (when on): Adam, the actor's lr ramped from 0 after a critic-only warm-up, a KL term
+#   toward the warm-start policy that decays to 0;
 # - moves are sampled from the policy at evaluation (temperature 1): argmax, or temperatures 0.5 and
 #   0.25, deadlock (SR 0.40-0.50 at 40x40/8, 0.00 at 80x80/32).
 # `+experiment=paper` keeps the paper's settings.
 name: quickstart
 seed: 0
-total_frames: 8192
+total_frames: 0                 # COMA fine-tuning frames after imitation (see above)
 hierarchy: false
 num_workers: 0
 device: auto
 log_interval: 256
 checkpoint_interval: 0
-max_train_time_s: 540           # whole training (imitation included); evaluation comes after
+max_train_time_s: 600           # whole training (imitation included); evaluation comes after
 eval_after_train: true
 eval_cases: 20
 eval_scales: [40, 80]
@@ -39,14 +43,14 @@ env:
 
 algorithm:
   imitation:
-    episodes: 250
+    episodes: 300
     expert: pibt
     epochs: 2
     batch_size: 256
     slice_len: 16
     lr: 0.001
     critic_every: 4             # the critic learns on every 4th minibatch (it costs ~2x BC)
-    dagger_rounds: 1
+    dagger_rounds: 3
     dagger_episodes: 60
     dagger_epochs: 1
     kl_coef: 1.0

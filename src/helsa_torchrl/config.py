@@ -345,7 +345,8 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
             bad(path, value, f"must be one of {list(choices)}")
 
     # root
-    at_least("total_frames", cfg.total_frames, 1)
+    imitation_only = _is_int(cfg.algorithm.imitation.episodes) and cfg.algorithm.imitation.episodes > 0
+    at_least("total_frames", cfg.total_frames, 0 if imitation_only else 1)  # 0: imitation, no COMA
     at_least("num_workers", cfg.num_workers, 0)
     at_least("log_interval", cfg.log_interval, 1)
     at_least("checkpoint_interval", cfg.checkpoint_interval, 0)

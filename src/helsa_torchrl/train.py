@@ -1,7 +1,15 @@
 """`python -m helsa_torchrl.train +experiment=NAME`: HELSA's two levels trained together (Algorithm 1).
 
-One loop, one iteration at a time (``train`` below reads top to bottom):
+`train` reads top to bottom: `build_run` (networks, losses, optimisers, envs, collector, logger; a
+resumed run's state), the optional `imitation_phase`, then a loop of `lower_phase` and `upper_phase`
+one iteration at a time, then the checkpoint and the evaluation.
 
+(0) **Imitation warm start** (``algorithm.imitation.episodes`` > 0; not in the paper, see
+    `helsa_torchrl.imitation`). Expert episodes (PIBT) of the primitive env, played on its arrays,
+    fill a TorchRL replay buffer; the actor learns them by behaviour cloning (`BCLoss`) while the
+    COMA critic learns TD(lambda) targets on the same slices; DAgger rounds let the actor drive while
+    the expert labels. The phase ends with ``imitation.pt`` (the imitation-only policy) and a frozen
+    copy of the actor for the fine-tuning's KL term; a resumed run after it does not repeat it.
 (a) **Lower level, COMA** (III-B.3). A TorchRL `Collector` plays ``frames_per_batch`` steps of the
     primitive env with the current actor (sampling). With the hierarchy, the env's meta controller is
     the learned one (`LearnedMetaController`: epsilon-greedy over the masked upper Q values, the same
@@ -37,18 +45,11 @@ the same counters and, in-process (``num_workers <= 1``), the same parameters as
 Units: a *frame* is one step of the collector's primitive env (all agents). ``total_frames`` counts
 those; the options env's primitive steps are counted separately (``upper_frames``).
 
-Learning speed on 2 CPU cores (docs/helsa.md, section 6, has the measurements): with the paper's
-RMSProp (lr 1e-3, which without bias correction takes ~10x larger first steps) the actor collapses
-onto a deterministic policy, mostly "stay", within tens of updates, and a deterministic policy's
-counterfactual advantage is exactly 0, so it never recovers. At 40x40 / 8 a lower actor lr, the
-all-action estimator (``algorithm.lower.actor_loss=expected``), dense shaping (``env.progress_reward``),
-many cheap updates per frame (``minibatch_size`` < ``frames_per_batch``, ``num_epochs`` > 1),
-``critic_warmup_frames`` and ``model.own_cell_skip`` keep it learning (slowly) to follow the
-heuristic through the quickstart's four minutes; faster settings reach the point where agents block
-one another, the collisions surge and the policy collapses as well. No setting tried solves episodes
-in minutes. The learning test
-(``tests/helsa/test_train.py::test_lower_level_training_raises_the_subgoal_success_rate``) pins the
-part that does learn on a small map.
+Fine-tuning (after imitation): the actor learns only after ``critic_warmup_frames``, its lr ramps
+from 0 over ``algorithm.imitation.actor_lr_ramp_frames``, and ``kl_coef * KL(warm start || actor)``
+decays to 0 over ``kl_decay_frames``. Every logged iteration records the share of "stay" among agents
+off their subgoal, the share of agent-steps whose move the env undid (conflicts) and the entropy, so a
+collapse onto "stay" (docs/helsa.md, section 6: COMA from scratch on these CPUs) shows in the CSV logs.
 """
 
 from __future__ import annotations
