@@ -50,7 +50,7 @@ algorithm:
     slice_len: 16
     lr: 0.001
     critic_every: 4             # the critic learns on every 4th minibatch (it costs ~2x BC)
-    dagger_rounds: 3
+    dagger_rounds: 6             # none starts after max_train_time_s
     dagger_episodes: 60
     dagger_epochs: 1
     kl_coef: 1.0

@@ -417,9 +417,10 @@ def build_run(cfg: DictConfig, out_dir: str | Path | None) -> Run:
 
 
 # -------------------------------------------------------------------------------- imitation phase
-def imitation_phase(run: Run, progress: bool = True) -> None:
+def imitation_phase(run: Run, progress: bool = True, deadline: float | None = None) -> None:
     """Expert episodes -> replay buffer -> BC (actor) + TD (critic); then DAgger rounds (the actor
-    drives, sampling; the expert labels). Writes ``imitation.pt`` (the imitation-only policy)."""
+    drives, sampling; the expert labels), none started after `deadline` (``time.perf_counter``).
+    Writes ``imitation.pt`` (the imitation-only policy)."""
     cfg, imi, models = run.cfg, run.cfg.algorithm.imitation, run.models
     seed = int(cfg.seed)
     env_options = env_kwargs(
@@ -436,6 +437,9 @@ def imitation_phase(run: Run, progress: bool = True) -> None:
     episodes = 0
     for k, (count, epochs, driver) in enumerate(rounds):
         tick = time.perf_counter()
+        if k and deadline is not None and tick >= deadline:
+            print(f"imitation: the time cap ends the DAgger rounds after {k - 1}", file=sys.stderr)
+            break
         seeds = [iteration_seed(seed, episodes + i, 2) for i in range(count)]
         with torch.no_grad():
             rows, stats = collect_rollouts(env_options, expert, seeds, learner=driver, first_episode=episodes)
@@ -640,7 +644,8 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
     counters, up = run.counters, cfg.algorithm.upper
     started = time.perf_counter() - counters["train_ms"] / 1000.0
     if int(cfg.algorithm.imitation.episodes) > 0 and not counters["imitation_done"]:
-        imitation_phase(run, progress)
+        cap = cfg.max_train_time_s
+        imitation_phase(run, progress, None if cap is None else started + float(cap))
         counters["train_ms"] = int((time.perf_counter() - started) * 1000)
     interval = int(cfg.checkpoint_interval)
     next_log = (counters["frames"] // cfg.log_interval + 1) * cfg.log_interval
