@@ -144,7 +144,8 @@ def _success(low_level, cfg, seeds) -> float:
 
 def test_imitation_raises_the_success_rate(tmp_path):
     """Fixed seeds; fails unless a short PIBT imitation lifts the sampled actor's episode success rate
-    clearly above the untrained one's. Measured on the 2-core dev machine: see the assertion message."""
+    clearly above the untrained one's. Measured on the 2-core dev machine (other jobs running, ~45 s):
+    untrained 0.00, imitation 0.95."""
     cfg = load_config(IMITATE)
     seeds = list(range(50_000, 50_020))  # training episodes use other seeds (iteration_seed)
     torch.manual_seed(0)
