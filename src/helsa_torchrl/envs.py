@@ -41,12 +41,11 @@ COMA critic read to find neighbours; `PositionTransform` builds it from the ``ro
 reset and at every step (``position=False`` in the factories leaves it out).
 
 Speed: the stock `PettingZooWrapper` works agent by agent in Python (spec indexing, encoding, one
-``torch.tensor`` per agent and info value), about 5-8 ms per step at 8 agents on a 2-core CPU against
-~0.2 ms for the env's own step. The factories therefore build `StackedPettingZooWrapper`, a subclass
-that fills the same tensordict from the env's stacked arrays (``reset_arrays`` / ``step_arrays``),
-one copy per key: 3.5-4.5x faster per TorchRL step at 8 agents (5.4 -> 1.2 ms at the primitive
-level, `benchmarks/torchrl_wrapper_step.py`), identical output (tested leaf by leaf against the
-stock wrapper).
+``torch.tensor`` per agent and info value), which costs far more than the env's own step. The
+factories therefore build `StackedPettingZooWrapper`, a subclass that fills the same tensordict from
+the env's stacked arrays (``reset_arrays`` / ``step_arrays``), one copy per key, with identical
+output (tested leaf by leaf against the stock wrapper); docs/benchmarks.md has the timing
+(`benchmarks/torchrl_wrapper_step.py`).
 """
 
 from __future__ import annotations
@@ -195,8 +194,8 @@ class StackedPettingZooWrapper(PettingZooWrapper):
     """`PettingZooWrapper` that moves whole (M, ...) arrays instead of one agent at a time.
 
     The stock wrapper encodes every agent's observation through its spec, deep-copies the observation
-    dicts and builds one ``torch.tensor`` per agent and info value: ~10 ms per step at 8 agents on a
-    2-core CPU, far more than our env's own step. When the env offers ``reset_arrays`` / ``step_arrays``
+    dicts and builds one ``torch.tensor`` per agent and info value, far more work than our env's own
+    step. When the env offers ``reset_arrays`` / ``step_arrays``
     (`TorchRLInfoAdapter` over our envs), every agent sits in one group in the env's order and no agent
     leaves early (``use_mask=False``), this class fills the same output tensordict from the stacked
     arrays with one copy per key; the specs, keys, dtypes and values are the stock wrapper's (tested
