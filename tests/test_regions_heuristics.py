@@ -96,6 +96,7 @@ def test_a_wall_splits_a_region_into_parts_and_maps_stay_inside_the_part():
         ((25, 25), 0.35, 5, 9, True),
         ((30, 20), 0.1, 7, 5, True),
         ((30, 30), 0.2, 30, 7, False),  # one region: scipy's BFS over the whole map
+        ((41, 26), 0.35, (41, 26), 5, False),  # flat, odd sides, several components
         ((12, 80), 0.2, (6, 70), 5, True),  # regions wider than a word: scipy's BFS per domain
     ],
 )

@@ -291,12 +291,11 @@ class HeuristicCache:
         padded = np.full((1, hw + 2, ww + 2), INF, dtype=np.int32)
         for k in range(keys.size):
             src = src_all[owner == k]
-            if inside is None:
-                dist = _bfs_distances(graph, src)
-            else:
-                dist = _bfs_distances(_int32_graph(grid_graph(~inside[k])), src)
-                dist[~inside[k].ravel()] = INF
-            padded[0, 1:-1, 1:-1] = dist.reshape(hw, ww)
+            g = graph if inside is None else _int32_graph(grid_graph(~inside[k]))
+            rank = _bfs_ranks(g, src)
+            if inside is not None:
+                rank[~inside[k].ravel()] = INF
+            padded[0, 1:-1, 1:-1] = rank.reshape(hw, ww)
             yield channels(padded, 1, (hw, ww))[0]
 
     def _window_graph(self, top: np.ndarray, shape: tuple[int, int]) -> sparse.csr_matrix:
@@ -321,26 +320,23 @@ def _int32_graph(graph) -> sparse.csr_matrix:
     return g
 
 
-def _bfs_distances(graph: sparse.csr_matrix, sources: np.ndarray) -> np.ndarray:
-    """(n,) int32 hop counts from the nearest source (INF where unreached)."""
+def _bfs_ranks(graph: sparse.csr_matrix, sources: np.ndarray) -> np.ndarray:
+    """(n,) int32 values that order every neighbouring pair as their BFS distances from the sources
+    do (INF where unreached), for `channels`.
+
+    From one source: the position in BFS order. Order positions never decrease with the distance,
+    and two neighbours of a grid graph (bipartite) never share a distance, so between neighbours
+    "earlier in the order" is exactly "nearer". That skips computing depths. Several sources may
+    sit on both colours of the grid, so they get real hop counts.
+    """
     n = graph.shape[0]
     if sources.size != 1:
         d = dijkstra(graph, indices=sources, unweighted=True, min_only=True)
         return np.where(np.isfinite(d), d, INF).astype(np.int32)
-    order, pred = breadth_first_order(graph, int(sources[0]), directed=True, return_predecessors=True)
-    # BFS order lists the nodes level by level and parents in order, so each level's end is where the
-    # parent position first reaches the previous level's end
-    pos = np.empty(n, dtype=np.int32)
-    pos[order] = np.arange(order.size, dtype=np.int32)
-    parent = pos[pred[order[1:]]]  # non-decreasing
-    below = np.bincount(parent, minlength=order.size + 1).cumsum()  # below[x - 1]: parents < x
-    ends = [0, 1]
-    while ends[-1] < order.size:
-        ends.append(1 + int(below[ends[-1] - 1]))
-    depth = np.repeat(np.arange(len(ends) - 1, dtype=np.int32), np.diff(ends))
-    dist = np.full(n, INF, dtype=np.int32)
-    dist[order] = depth
-    return dist
+    order = breadth_first_order(graph, int(sources[0]), directed=True, return_predecessors=False)
+    rank = np.full(n, INF, dtype=np.int32)
+    rank[order] = np.arange(order.size, dtype=np.int32)
+    return rank
 
 
 def channels(dist: np.ndarray, offset: int, shape: tuple[int, int]) -> np.ndarray:
