@@ -191,10 +191,21 @@ def test_region_observation_against_brute_force():
                 dist = {int(p): int(routes.distance(np.array([i]), np.array([p]))[0]) for p in parts}
                 part = int(core.part[i]) if (a, b) == (2, 2) else min(dist, key=lambda p: (dist[p], p))
                 here = int(routes.distance(np.array([i]), np.array([part]))[0])
+                # the env rule's choice: a hop closer, then crossings nearest the goal in a straight line
+                goal_r, goal_c = divmod(int(core.sim.goal[i]), core.sim.width)
+                cost = []
                 for d in range(4):
                     out = np.flatnonzero((regions.edge_src == part) & (regions.edge_dir == d + 1))
-                    there = routes.distance(np.array([i]), regions.edge_dst[out])
-                    lower = here < UNREACHABLE and bool((there < here).any())
+                    best = (UNREACHABLE, 0)
+                    for e in out:
+                        rows, cols = np.divmod(regions.edge_cells(e), core.sim.width)
+                        dr = max(rows.min() - goal_r, goal_r - rows.max(), 0)
+                        dc = max(cols.min() - goal_c, goal_c - cols.max(), 0)
+                        hops = int(routes.distance(np.array([i]), regions.edge_dst[e : e + 1])[0])
+                        best = min(best, (hops, dr * dr + dc * dc))
+                    cost.append(best)
+                for d in range(4):
+                    lower = here < UNREACHABLE and cost[d][0] < here and cost[d] == min(cost)
                     assert obs["heuristic"][i, d, a, b] == lower, (i, reg, d)
         mask = core.valid_directions(np.array([i]))[0]
         assert obs["action_mask"][i].tolist() == mask.astype(int).tolist()

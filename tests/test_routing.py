@@ -116,12 +116,19 @@ def test_options_route_policy_agrees_with_the_env_rule():
     core = env.core
     away = np.flatnonzero(core.part != core.routes.goal_part)
     chosen = ShortestRoutePolicy(0)(obs)[away]
-    _, dist = core.routes.next_edges(away, core.part[away])
-    best = dist.min(axis=1)
-    assert (dist[np.arange(away.size), chosen - 1] == best).all()  # one hop closer, as shortest_route
+    _, hops, cost = core.routes.next_edges(away, core.part[away])
+    best = cost.min(axis=1)
+    rows = np.arange(away.size)
+    # the policy reads the set the env rule draws from: its lowest-cost directions, one hop closer
+    c = obs["heuristic"].shape[-1] // 2
+    h = obs["heuristic"][away, :, c, c].astype(bool)
+    assert np.array_equal(h, cost == best[:, None])
+    assert (cost[rows, chosen - 1] == best).all()
     rule = shortest_route(core, away)
-    assert (dist[np.arange(away.size), rule - 1] == best).all()
-    assert (best == core.routes.distance(away, core.part[away]) - 1).all()
+    assert (cost[rows, rule - 1] == best).all()
+    assert (hops[rows, rule - 1] == core.routes.distance(away, core.part[away]) - 1).all()
+    unique = (cost == best[:, None]).sum(axis=1) == 1
+    assert unique.mean() > 0.5 and (chosen[unique] == rule[unique]).all()
 
 
 def test_flat_mode_cache_is_bounded():

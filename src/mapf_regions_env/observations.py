@@ -82,9 +82,9 @@ class RegionObserver:
     ) -> dict[str, np.ndarray]:
         """agents (M, k, k): agents now in each region; targets (M, k, k): agents heading into it
         (next region != own region); heuristic (M, 4, k, k): moving up/down/left/right from that region
-        lowers the part-graph distance to the agent's goal part (from the agent's own `part` at the
-        centre, from the region's part closest to the goal elsewhere); off_map (M, k, k): 1 outside
-        the region grid."""
+        is the env's own route choice toward the agent's goal part, one hop closer with the crossings
+        nearest the goal (`RegionRoutes.next_edges`; from the agent's own `part` at the centre, from the
+        region's part closest to the goal elsewhere); off_map (M, k, k): 1 outside the region grid."""
         n = self.regions.num_regions
         m = region.size
         counts = np.bincount(region, minlength=n)
@@ -100,8 +100,10 @@ class RegionObserver:
             parts[:, self.half, self.half] = part
             valid[:, self.half, self.half] = True
         dist = routes.distance(agents_, parts)  # (M, k, k)
-        _, nbr_dist = routes.next_edges(agents_, parts)  # (M, k, k, 4)
-        lower = (nbr_dist < dist[..., None]) & valid[..., None]
+        _, nbr_hops, cost = routes.next_edges(agents_, parts)  # (M, k, k, 4)
+        # the directions the env's own rule draws from there: a hop closer, crossings nearest the goal
+        best = cost.min(axis=-1, keepdims=True)
+        lower = (cost == best) & (nbr_hops < dist[..., None]) & valid[..., None]
         return {
             "agents": np.where(off, 0, counts[safe]).astype(np.int32),
             "targets": np.where(off, 0, incoming[safe]).astype(np.int32),

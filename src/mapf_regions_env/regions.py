@@ -108,6 +108,13 @@ class Regions:
         self.edge_dir = (edge_key // pn) % 5
         self.edge_dst = edge_key % pn
         self.edge_ptr = np.append(first, key.size)  # crossings of edge e: [edge_ptr[e], edge_ptr[e + 1])
+        # edge_box[e]: (min row, max row, min col, max col) of e's target cells (a segment of one border)
+        tr, tc = np.divmod(self.crossing_target, w)
+        self.edge_box = np.zeros((self.num_edges, 4), dtype=np.int64)
+        if self.num_edges:
+            ops = [(tr, np.minimum), (tr, np.maximum), (tc, np.minimum), (tc, np.maximum)]
+            for j, (x, op) in enumerate(ops):
+                self.edge_box[:, j] = op.reduceat(x, first)
         # region edges: some part of r has an edge in direction d
         self.edges = np.zeros((self.num_regions, 5), dtype=bool)
         self.edges[self.part_region[self.edge_src], self.edge_dir] = True
@@ -153,11 +160,21 @@ class Regions:
 
 
 class RegionRoutes:
-    """Part-graph hop counts toward each agent's goal part, and the next part in each direction."""
+    """Part-graph hop counts toward each agent's goal part, and the next part in each direction.
+
+    Among the edges with the fewest hops left, routes prefer the one whose crossings lie nearest the
+    goal in a straight line (squared Euclidean distance from the goal to the crossings' border
+    segment): hop counts alone tie between many region routes, and this keeps the route near the
+    line to the goal, where a 4-connected walk through the regions loses least. The hop count still
+    drops by one at every step of the route."""
 
     def __init__(self, regions: Regions, goal_cells: np.ndarray):
         self.regions = regions
         self.goal_cell = np.asarray(goal_cells, dtype=np.int64)
+        self.goal_rc = np.stack(np.divmod(self.goal_cell, regions.shape[1]), axis=-1)  # (M, 2)
+        self.scale = regions.shape[0] ** 2 + regions.shape[1] ** 2 + 1  # > any squared distance
+        # one spare row for missing edges (-1): their hop count is UNREACHABLE anyway
+        self._edge_box = np.concatenate([regions.edge_box, np.zeros((1, 4), dtype=np.int64)])
         self.goal_region = regions.cell_region_flat[self.goal_cell].astype(np.int64)
         self.goal_part = regions.cell_part[self.goal_cell]
         goal_parts, self.row = np.unique(self.goal_part, return_inverse=True)
@@ -196,19 +213,26 @@ class RegionRoutes:
         """The part of `region` closest to each agent's goal part."""
         return self.region_part[self._row(agents, region), region]
 
-    def next_edges(self, agents: np.ndarray, part: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(edge, distance), each (..., 4): for each direction 1..4, the part edge out of `part` whose
-        destination is closest to the agent's goal part (-1 and UNREACHABLE where there is none)."""
+    def next_edges(self, agents: np.ndarray, part: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(edge, hops, cost), each (..., 4): for each direction 1..4, the part edge out of `part` with
+        the lowest route cost, its destination's hop count to the agent's goal part, and that cost =
+        hops * `scale` + the squared distance from the goal to the edge's crossings (-1, UNREACHABLE
+        and >= UNREACHABLE * scale where there is no edge)."""
         reg = self.regions
         cand = reg.direction_edges[part]  # (..., 4, L)
         row = self.row[agents] if np.ndim(part) == 1 else self._row(agents, part)
+        goal = self.goal_rc[agents].reshape(row.shape + (2,))[..., None, None, :]
         # destinations, with the sentinel column num_parts (always UNREACHABLE) for missing edges
-        dist = self._dist_ext[row[..., None, None], reg.direction_dst[part]]
+        hops = self._dist_ext[row[..., None, None], reg.direction_dst[part]]
+        box = self._edge_box[cand]  # (..., 4, L, 4)
+        dr = np.maximum(np.maximum(box[..., 0] - goal[..., 0], goal[..., 0] - box[..., 1]), 0)
+        dc = np.maximum(np.maximum(box[..., 2] - goal[..., 1], goal[..., 1] - box[..., 3]), 0)
+        gap = dr * dr + dc * dc
+        cost = hops.astype(np.int64) * self.scale + gap
         if cand.shape[-1] == 1:
-            return cand[..., 0], dist[..., 0]
-        pick = np.argmin(dist, axis=-1)
-        flat = pick.ravel() + np.arange(pick.size) * cand.shape[-1]
-        return cand.ravel()[flat].reshape(pick.shape), dist.ravel()[flat].reshape(pick.shape)
+            return cand[..., 0], hops[..., 0], cost[..., 0]
+        pick = np.argmin(cost, axis=-1)[..., None]
+        return tuple(np.take_along_axis(x, pick, axis=-1)[..., 0] for x in (cand, hops, cost))
 
     def _row(self, agents: np.ndarray, other: np.ndarray) -> np.ndarray:
         row = self.row[agents]

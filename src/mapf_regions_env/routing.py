@@ -20,7 +20,8 @@ class MetaController(Protocol):
 
 
 def shortest_route(core: MAPFCore, agents: np.ndarray) -> np.ndarray:
-    """A direction whose next part is one hop closer to the goal part (random among ties, with the
+    """A direction whose next part is one hop closer to the goal part, the one whose crossings lie
+    nearest the goal among those (`RegionRoutes.next_edges`' cost; random among exact ties, with the
     environment's seeded generator). The hop count drops by one at every region entry and the
     subgoal maps never leave the agent's part, so a lone agent never goes round a cycle."""
     return route_choice(core, agents)[0]
@@ -28,7 +29,7 @@ def shortest_route(core: MAPFCore, agents: np.ndarray) -> np.ndarray:
 
 def route_choice(core: MAPFCore, agents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """`shortest_route`'s directions and the part edge each one takes."""
-    edges, dist = core.routes.next_edges(agents, core.part[agents])
-    # hop counts are integers: the noise < 1 only breaks ties (missing edges stay at UNREACHABLE)
-    pick = np.argmin(dist + core.np_random.random(dist.shape) * 0.5, axis=1)
+    edges, _, cost = core.routes.next_edges(agents, core.part[agents])
+    # costs are integers: the noise < 1 only breaks exact ties (missing edges stay far above)
+    pick = np.argmin(cost + core.np_random.random(cost.shape) * 0.5, axis=1)
     return pick + 1, edges.ravel()[pick + 4 * np.arange(pick.size)]
