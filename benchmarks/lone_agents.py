@@ -8,6 +8,8 @@
    (size, region size, density) setting, alone, with the follower: how many fail to arrive.
 3. Flat mode reset: `MAPFCore.reset` with `region_size` = map side at every Table I scale, in a
    fresh process each, with the process's peak RSS.
+4. Step cost (`--step-time`): `MAPFCore.step` with random actions (drawn up front) and the options
+   level's observation (`observe`, the region triads with H~) under the default hierarchy, per call.
 
     nice -n 10 python benchmarks/lone_agents.py --json benchmarks/results/lone_agents.json
 """
@@ -95,6 +97,27 @@ def flat_reset(side: int) -> dict:
     )
 
 
+def step_time(side: int, steps: int = 200) -> dict:
+    """Mean wall time of `MAPFCore.step` (random actions) and of the options level's `observe`."""
+    from mapf_regions_env import OptionsJointEnv
+
+    env = OptionsJointEnv(map_size=side)
+    env.reset(seed=0)
+    core = env.core
+    actions = np.random.default_rng(0).integers(0, 5, size=(steps + 10, core.num_agents))
+    for a in actions[:10]:
+        core.step(a)
+    t = time.perf_counter()
+    for a in actions[10:]:
+        core.step(a)
+    step_ms = (time.perf_counter() - t) / steps * 1e3
+    t = time.perf_counter()
+    for _ in range(steps // 4):
+        env.options.observe()
+    observe_ms = (time.perf_counter() - t) / (steps // 4) * 1e3
+    return dict(side=side, agents=core.num_agents, core_step_ms=step_ms, options_observe_ms=observe_ms)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scales", default="160,240,320,400")
@@ -104,7 +127,12 @@ def main() -> None:
     p.add_argument("--json", default="benchmarks/results/lone_agents.json")
     p.add_argument("--flat-one", type=int, help=argparse.SUPPRESS)
     p.add_argument("--random-maps", action="store_true", help="only the random small-map check")
+    p.add_argument("--step-time", action="store_true", help="only the step cost at 40/8 and 400/800")
     a = p.parse_args()
+    if a.step_time:
+        for side in (40, 400):
+            print(json.dumps(step_time(side)), flush=True)
+        return
     if a.random_maps:
         print(json.dumps(random_maps()))
         return

@@ -171,10 +171,15 @@ class RegionRoutes:
     def __init__(self, regions: Regions, goal_cells: np.ndarray):
         self.regions = regions
         self.goal_cell = np.asarray(goal_cells, dtype=np.int64)
-        self.goal_rc = np.stack(np.divmod(self.goal_cell, regions.shape[1]), axis=-1)  # (M, 2)
         self.scale = regions.shape[0] ** 2 + regions.shape[1] ** 2 + 1  # > any squared distance
-        # one spare row for missing edges (-1): their hop count is UNREACHABLE anyway
-        self._edge_box = np.concatenate([regions.edge_box, np.zeros((1, 4), dtype=np.int64)])
+        # gap[i, e]: squared distance from agent i's goal to edge e's crossings (the border segment
+        # they lie on), with a spare column for missing edges (-1), whose hop count is UNREACHABLE
+        gr, gc = (x[:, None].astype(np.int32) for x in np.divmod(self.goal_cell, regions.shape[1]))
+        box = regions.edge_box.T[:, None, :].astype(np.int32)
+        dr = np.maximum(np.maximum(box[0] - gr, gr - box[1]), 0)
+        dc = np.maximum(np.maximum(box[2] - gc, gc - box[3]), 0)
+        self.gap = np.zeros((self.goal_cell.size, regions.num_edges + 1), dtype=np.int32)
+        self.gap[:, :-1] = dr * dr + dc * dc
         self.goal_region = regions.cell_region_flat[self.goal_cell].astype(np.int64)
         self.goal_part = regions.cell_part[self.goal_cell]
         goal_parts, self.row = np.unique(self.goal_part, return_inverse=True)
@@ -215,24 +220,24 @@ class RegionRoutes:
 
     def next_edges(self, agents: np.ndarray, part: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(edge, hops, cost), each (..., 4): for each direction 1..4, the part edge out of `part` with
-        the lowest route cost, its destination's hop count to the agent's goal part, and that cost =
-        hops * `scale` + the squared distance from the goal to the edge's crossings (-1, UNREACHABLE
-        and >= UNREACHABLE * scale where there is no edge)."""
+        the lowest route cost = hops * `scale` + the squared distance from the agent's goal to the
+        edge's crossings (hops: from the edge's destination to the goal part), with its hop count and
+        cost (-1, UNREACHABLE and >= UNREACHABLE * scale where there is no edge)."""
         reg = self.regions
         cand = reg.direction_edges[part]  # (..., 4, L)
         row = self.row[agents] if np.ndim(part) == 1 else self._row(agents, part)
-        goal = self.goal_rc[agents].reshape(row.shape + (2,))[..., None, None, :]
         # destinations, with the sentinel column num_parts (always UNREACHABLE) for missing edges
-        hops = self._dist_ext[row[..., None, None], reg.direction_dst[part]]
-        box = self._edge_box[cand]  # (..., 4, L, 4)
-        dr = np.maximum(np.maximum(box[..., 0] - goal[..., 0], goal[..., 0] - box[..., 1]), 0)
-        dc = np.maximum(np.maximum(box[..., 2] - goal[..., 1], goal[..., 1] - box[..., 3]), 0)
-        gap = dr * dr + dc * dc
+        dst = reg.direction_dst[part]
+        hops = self._dist_ext.ravel()[row[..., None, None] * self._dist_ext.shape[1] + dst]
+        agent = np.asarray(agents).reshape(row.shape)[..., None, None]
+        # flat gather (faster than 2-D fancy indexing); edge -1 reads the spare column: agent i's
+        # index i * (E + 1) - 1 is agent i - 1's spare column (agent 0's: the last one), all zero
+        gap = self.gap.ravel()[agent * self.gap.shape[1] + cand]
         cost = hops.astype(np.int64) * self.scale + gap
         if cand.shape[-1] == 1:
             return cand[..., 0], hops[..., 0], cost[..., 0]
-        pick = np.argmin(cost, axis=-1)[..., None]
-        return tuple(np.take_along_axis(x, pick, axis=-1)[..., 0] for x in (cand, hops, cost))
+        flat = np.argmin(cost, axis=-1).ravel() + np.arange(0, cost.size, cand.shape[-1])
+        return tuple(x.ravel()[flat].reshape(cand.shape[:-1]) for x in (cand, hops, cost))
 
     def _row(self, agents: np.ndarray, other: np.ndarray) -> np.ndarray:
         row = self.row[agents]
