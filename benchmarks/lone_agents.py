@@ -7,7 +7,8 @@
 2. Random small maps (`--random-maps`): every agent of 150 generated 20x20 / 30x30 maps per
    (size, region size, density) setting, alone, with the follower: how many fail to arrive.
 3. Flat mode reset: `MAPFCore.reset` with `region_size` = map side at every Table I scale, in a
-   fresh process each, with the process's peak RSS.
+   fresh process each: wall and CPU time (the CPU time is what an idle machine would take) and the
+   process's peak RSS.
 4. Step cost (`--step-time`): `MAPFCore.step` with random actions (drawn up front) and the options
    level's observation (`observe`, the region triads with H~) under the default hierarchy, per call.
 
@@ -84,14 +85,15 @@ def random_maps(seeds: int = 150, agents: int = 4) -> dict:
 def flat_reset(side: int) -> dict:
     """Run in a fresh process: one flat reset at a Table I scale, timed, with the peak RSS."""
     core = MAPFCore(EnvConfig(map_size=side, region_size=side))
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     core.reset(seed=0)
-    seconds = time.perf_counter() - t
+    seconds, cpu = time.perf_counter() - t, time.process_time() - cpu
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return dict(
         side=side,
         agents=core.num_agents,
         reset_s=seconds,
+        reset_cpu_s=cpu,  # the process's own CPU time: what a machine free of other jobs would take
         peak_rss_mb=peak,
         cache_mb=core.cache.store.nbytes / 2**20,
     )

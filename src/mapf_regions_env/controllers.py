@@ -80,8 +80,8 @@ def _contenders(agents: np.ndarray, c: int) -> np.ndarray:
 
 class ShortestRoutePolicy:
     """Options-level baseline: a direction whose region heuristic channel (at the agent's own region)
-    says it lowers the part-graph distance to the goal part, random among ties; 0 in the goal part.
-    Same choices as the primitive level's `routing.shortest_route`: every chosen hop is one closer
+    is set, random among ties; 0 in the goal part. H~ marks the set the primitive level's
+    `routing.shortest_route` draws from, so the choices are the same: every chosen hop is one closer
     to the goal, so a lone agent never goes round a cycle."""
 
     def __init__(self, seed: int | None = 0):
@@ -103,8 +103,9 @@ class ShortestRoutePolicy:
 
 
 class CongestionAwarePolicy(ShortestRoutePolicy):
-    """Options-level baseline that uses N and T: among the directions that lower the part-graph
-    distance, take the neighbour region with the fewest agents in it plus agents heading into it."""
+    """Options-level baseline that uses N and T: among the directions H~ marks (the env rule's
+    choice set, several only on exact ties), take the neighbour region with the fewest agents in it
+    plus agents heading into it."""
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         c = obs["agents"].shape[-1] // 2
