@@ -141,3 +141,25 @@ def test_flat_mode_cache_is_bounded():
     # over budget the store holds exactly the maps in use, no more
     assert cache.num_used == 72 and len(cache.store) == 72
     assert cache.store.nbytes == 72 * 130 * 130 * 4
+
+
+def test_route_prefers_the_crossings_nearest_the_goal_and_h_tilde_marks_it():
+    # open 30x30 map, 10x10 regions: from region (2, 0) to region (0, 1) up and right both take 3 hops;
+    # the up border's crossings (row 19, cols 0-9) lie nearer the goal (2, 14) than the right one's
+    free = np.zeros((30, 30), dtype=bool)
+    inst = Instance(free, np.array([[25, 5], [25, 25]]), np.array([[2, 14], [28, 2]]))
+    env = OptionsJointEnv(instance=inst, region_size=10)
+    obs, _ = env.reset(seed=0)
+    core = env.core
+    both = np.arange(2)
+    _, hops, cost = core.routes.next_edges(both, core.part)
+    assert hops[0, [0, 3]].tolist() == [2, 2] and cost[0, 0] < cost[0, 3]  # up: (19-2)^2 + (14-9)^2
+    assert cost[0, 0] - 2 * core.routes.scale == 17**2 + 5**2
+    for seed in range(5):  # not a random tie-break: always up, for the env rule and the options policy
+        core.np_random = np.random.default_rng(seed)
+        assert shortest_route(core, both)[0] == 1
+        assert ShortestRoutePolicy(seed)(obs)[0] == 1
+    assert obs["heuristic"][0, :, 2, 2].tolist() == [1, 0, 0, 0]
+    # agent 1: goal two regions to the left in the same region row: only left is one hop closer
+    assert obs["heuristic"][1, :, 2, 2].tolist() == [0, 0, 1, 0]
+    assert lone_run(inst, 10, HeuristicFollower())[1] == 23 + 9  # a shortest path
