@@ -7,7 +7,10 @@
 2. Random small maps (`--random-maps`): every agent of 150 generated 20x20 / 30x30 maps per
    (size, region size, density) setting, alone, with the follower: how many fail to arrive.
 3. Flat mode reset: `MAPFCore.reset` with `region_size` = map side at every Table I scale, in a
-   fresh process each, with the process's peak RSS.
+   fresh process each: wall and CPU time (the CPU time is what an idle machine would take) and the
+   process's peak RSS.
+4. Step cost (`--step-time`): `MAPFCore.step` with random actions (drawn up front) and the options
+   level's observation (`observe`, the region triads with H~) under the default hierarchy, per call.
 
     nice -n 10 python benchmarks/lone_agents.py --json benchmarks/results/lone_agents.json
 """
@@ -82,17 +85,39 @@ def random_maps(seeds: int = 150, agents: int = 4) -> dict:
 def flat_reset(side: int) -> dict:
     """Run in a fresh process: one flat reset at a Table I scale, timed, with the peak RSS."""
     core = MAPFCore(EnvConfig(map_size=side, region_size=side))
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     core.reset(seed=0)
-    seconds = time.perf_counter() - t
+    seconds, cpu = time.perf_counter() - t, time.process_time() - cpu
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return dict(
         side=side,
         agents=core.num_agents,
         reset_s=seconds,
+        reset_cpu_s=cpu,  # the process's own CPU time: what a machine free of other jobs would take
         peak_rss_mb=peak,
         cache_mb=core.cache.store.nbytes / 2**20,
     )
+
+
+def step_time(side: int, steps: int = 200) -> dict:
+    """Mean wall time of `MAPFCore.step` (random actions) and of the options level's `observe`."""
+    from mapf_regions_env import OptionsJointEnv
+
+    env = OptionsJointEnv(map_size=side)
+    env.reset(seed=0)
+    core = env.core
+    actions = np.random.default_rng(0).integers(0, 5, size=(steps + 10, core.num_agents))
+    for a in actions[:10]:
+        core.step(a)
+    t = time.perf_counter()
+    for a in actions[10:]:
+        core.step(a)
+    step_ms = (time.perf_counter() - t) / steps * 1e3
+    t = time.perf_counter()
+    for _ in range(steps // 4):
+        env.options.observe()
+    observe_ms = (time.perf_counter() - t) / (steps // 4) * 1e3
+    return dict(side=side, agents=core.num_agents, core_step_ms=step_ms, options_observe_ms=observe_ms)
 
 
 def main() -> None:
@@ -104,7 +129,12 @@ def main() -> None:
     p.add_argument("--json", default="benchmarks/results/lone_agents.json")
     p.add_argument("--flat-one", type=int, help=argparse.SUPPRESS)
     p.add_argument("--random-maps", action="store_true", help="only the random small-map check")
+    p.add_argument("--step-time", action="store_true", help="only the step cost at 40/8 and 400/800")
     a = p.parse_args()
+    if a.step_time:
+        for side in (40, 400):
+            print(json.dumps(step_time(side)), flush=True)
+        return
     if a.random_maps:
         print(json.dumps(random_maps()))
         return

@@ -116,12 +116,19 @@ def test_options_route_policy_agrees_with_the_env_rule():
     core = env.core
     away = np.flatnonzero(core.part != core.routes.goal_part)
     chosen = ShortestRoutePolicy(0)(obs)[away]
-    _, dist = core.routes.next_edges(away, core.part[away])
-    best = dist.min(axis=1)
-    assert (dist[np.arange(away.size), chosen - 1] == best).all()  # one hop closer, as shortest_route
+    _, hops, cost = core.routes.next_edges(away, core.part[away])
+    best = cost.min(axis=1)
+    rows = np.arange(away.size)
+    # the policy reads the set the env rule draws from: its lowest-cost directions, one hop closer
+    c = obs["heuristic"].shape[-1] // 2
+    h = obs["heuristic"][away, :, c, c].astype(bool)
+    assert np.array_equal(h, cost == best[:, None])
+    assert (cost[rows, chosen - 1] == best).all()
     rule = shortest_route(core, away)
-    assert (dist[np.arange(away.size), rule - 1] == best).all()
-    assert (best == core.routes.distance(away, core.part[away]) - 1).all()
+    assert (cost[rows, rule - 1] == best).all()
+    assert (hops[rows, rule - 1] == core.routes.distance(away, core.part[away]) - 1).all()
+    unique = (cost == best[:, None]).sum(axis=1) == 1
+    assert unique.mean() > 0.5 and (chosen[unique] == rule[unique]).all()
 
 
 def test_flat_mode_cache_is_bounded():
@@ -134,3 +141,25 @@ def test_flat_mode_cache_is_bounded():
     # over budget the store holds exactly the maps in use, no more
     assert cache.num_used == 72 and len(cache.store) == 72
     assert cache.store.nbytes == 72 * 130 * 130 * 4
+
+
+def test_route_prefers_the_crossings_nearest_the_goal_and_h_tilde_marks_it():
+    # open 30x30 map, 10x10 regions: from region (2, 0) to region (0, 1) up and right both take 3 hops;
+    # the up border's crossings (row 19, cols 0-9) lie nearer the goal (2, 14) than the right one's
+    free = np.zeros((30, 30), dtype=bool)
+    inst = Instance(free, np.array([[25, 5], [25, 25]]), np.array([[2, 14], [28, 2]]))
+    env = OptionsJointEnv(instance=inst, region_size=10)
+    obs, _ = env.reset(seed=0)
+    core = env.core
+    both = np.arange(2)
+    _, hops, cost = core.routes.next_edges(both, core.part)
+    assert hops[0, [0, 3]].tolist() == [2, 2] and cost[0, 0] < cost[0, 3]  # up: (19-2)^2 + (14-9)^2
+    assert cost[0, 0] - 2 * core.routes.scale == 17**2 + 5**2
+    for seed in range(5):  # not a random tie-break: always up, for the env rule and the options policy
+        core.np_random = np.random.default_rng(seed)
+        assert shortest_route(core, both)[0] == 1
+        assert ShortestRoutePolicy(seed)(obs)[0] == 1
+    assert obs["heuristic"][0, :, 2, 2].tolist() == [1, 0, 0, 0]
+    # agent 1: goal two regions to the left in the same region row: only left is one hop closer
+    assert obs["heuristic"][1, :, 2, 2].tolist() == [0, 0, 1, 0]
+    assert lone_run(inst, 10, HeuristicFollower())[1] == 23 + 9  # a shortest path
