@@ -1,0 +1,541 @@
+"""B primitive-level instances stepped together: one vectorised call per step for all B x M agents.
+
+Every instance has the same map side and agent count but its own map, agents and seed. Instance b's
+cells, agents and heuristic slots live at offsets b * H * W, b * M and b * S of flat index spaces
+(parts and edges are per-instance ids into tables padded to the largest instance), so the simulator's
+conflict resolution, the FoV gathers, the rewards and the subgoal rule run once over all agents: no
+move, claim or gather crosses instances. Each sub-instance is reset by its own `MAPFCore` (same
+instance, same regions, heuristics and subgoals, same generator), and then behaves exactly like the
+single env reset with that seed. Only the env's own subgoal rule is supported (no meta controller)
+and every heuristic map must fit the cache budget (they are all computed at reset).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from ..config import EnvConfig
+from ..regions import UNREACHABLE
+from .core import MAPFCore
+from .joint import joint_observation_space
+from .primitive import make_core
+
+METRIC_NAMES = (
+    "success",
+    "average_steps",
+    "makespan",
+    "collisions_agents",
+    "collisions_obstacles",
+    "average_steps_lb",
+    "makespan_lb",
+    "average_steps_ratio",
+    "makespan_ratio",
+    "average_moves",
+    "steps",
+)
+
+
+class BatchedCore:
+    """`num_envs` independent `MAPFCore` episodes as (B, M) arrays, stepped by one vectorised call."""
+
+    def __init__(self, config: EnvConfig, num_envs: int):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+        self.num_envs = b = int(num_envs)
+        self.cores = [MAPFCore(config) for _ in range(b)]
+        self.config = cfg = self.cores[0].config
+        self.num_agents = m = cfg.num_agents
+        self.height, self.width = h, w = cfg.map_size
+        self.hw = h * w
+        self.fov = cfg.fov
+        self.radius = r = cfg.fov // 2
+        n = b * m
+        self.inst = np.repeat(np.arange(b), m)  # instance of each global agent
+        self.ids = np.arange(n)
+        self.cell_base = self.inst * self.hw
+        self.next_cell = np.zeros(b * self.hw * 5, dtype=np.int64)
+        self.blocked = np.zeros(b * self.hw * 5, dtype=bool)
+        self.mask_table = np.zeros((b * self.hw, 5), dtype=np.int8)
+        self.occ = np.full(b * self.hw, -1, dtype=np.int64)
+        self._claim = np.empty(b * self.hw, dtype=np.int64)
+        self.obstacle_grid = np.ones((b, h + 2 * r, w + 2 * r), dtype=np.uint8)
+        self.agent_grid = np.zeros((b, h + 2 * r, w + 2 * r), dtype=np.uint8)
+        self._obstacle_view = np.lib.stride_tricks.sliding_window_view(self.obstacle_grid, (cfg.fov,) * 2, (1, 2))
+        self._agent_view = np.lib.stride_tricks.sliding_window_view(self.agent_grid, (cfg.fov,) * 2, (1, 2))
+        rows, cols = np.divmod(np.arange(b * self.hw) % self.hw, w)
+        pad = (h + 2 * r) * (w + 2 * r)
+        self._grid_index = np.arange(b * self.hw) // self.hw * pad + (rows + r) * (w + 2 * r) + cols + r
+        self.cell_part = np.full(b * self.hw, -1, dtype=np.int64)
+        self.cap = {"parts": 0, "edges": 0, "width": 0, "slots": 0}
+        self.loaded = np.zeros(b, dtype=bool)
+        self.t = np.zeros(b, dtype=np.int64)
+        self.collisions_agents = np.zeros(b, dtype=np.int64)
+        self.collisions_obstacles = np.zeros(b, dtype=np.int64)
+        self.num_on_goal = np.zeros(b, dtype=np.int64)
+        for name, dtype in (
+            ("pos", np.int64),
+            ("goal", np.int64),
+            ("row", np.int64),
+            ("col", np.int64),
+            ("on_goal", bool),
+            ("arrival", np.int64),
+            ("moves", np.int64),
+            ("lower_bound", np.float64),
+            ("region", np.int64),
+            ("part", np.int64),
+            ("sub_part", np.int64),
+            ("sub_dir", np.int64),
+            ("sub_target", np.int64),
+            ("came_from", np.int64),
+            ("goal_part", np.int64),
+            ("goal_slot", np.int64),
+            ("slot", np.int64),  # global slot: instance * slot capacity + the instance's own slot
+            ("collided", bool),
+            ("paid_goal", bool),
+        ):
+            setattr(self, name, np.zeros(n, dtype=dtype))
+        self.goal_origin = np.zeros((n, 2), dtype=np.int64)
+        self.heuristic_offset = np.zeros((n, 2), dtype=np.int64)
+        self.rewards = np.zeros((b, m), dtype=np.float64)
+        self.paid_region = np.zeros((n, 1), dtype=bool)
+        self._frozen = np.zeros(b, dtype=bool)
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, seed: int | None = None, envs: np.ndarray | None = None) -> None:
+        """Reset instances `envs` (all by default): instance i with `seed + i` when a seed is given, else
+        each with the next instance of its own generator (as the single env's unseeded reset)."""
+        which = np.arange(self.num_envs) if envs is None else np.flatnonzero(envs)
+        for i in which:
+            self.cores[i].reset(None if seed is None else int(seed) + int(i))
+        self._fit_capacity(which)
+        for i in which:
+            self._load_tables(int(i))
+            self._load_state(int(i))
+        self.loaded[which] = True
+
+    def _fit_capacity(self, which: np.ndarray) -> None:
+        """Grow the padded per-instance tables when an instance needs more parts, edges or slots."""
+        need = dict(self.cap)
+        for i in which:
+            core = self.cores[i]
+            keys = core.regions.num_edges + core.num_agents
+            if keys > core.cache.max_slots:
+                raise ValueError(
+                    f"heuristic_cache_mb = {core.config.heuristic_cache_mb} holds {core.cache.max_slots} maps, "
+                    f"but the batched env needs all {keys} of an instance precomputed; raise it"
+                )
+            reg = core.regions
+            need["parts"] = max(need["parts"], reg.num_parts)
+            need["edges"] = max(need["edges"], reg.num_edges, 1)
+            need["width"] = max(need["width"], reg.direction_edges.shape[-1])
+            need["slots"] = max(need["slots"], core.cache.num_used)
+        if all(need[k] <= self.cap[k] for k in need):
+            return
+        old_slots = self.cap["slots"]
+        self.cap = {k: max(v, self.cap[k]) + (v > self.cap[k]) * (v // 4) for k, v in need.items()}
+        b, n, c = self.num_envs, self.num_agents * self.num_envs, self.cap
+        ih, iw = self.cores[0].cache.interior_shape
+        self.part_edges = np.zeros((b, c["parts"], 5), dtype=bool)
+        self.direction_edges = np.full((b, c["parts"], 4, c["width"]), -1, dtype=np.int64)
+        self.direction_dst = np.full((b, c["parts"], 4, c["width"]), c["parts"], dtype=np.int64)
+        self.edge_dst = np.zeros((b, c["edges"]), dtype=np.int64)
+        self.edge_slot = np.zeros((b, c["edges"]), dtype=np.int64)
+        self.num_edges = np.zeros(b, dtype=np.int64)
+        self.agent_dist = np.full((n, c["parts"] + 1), UNREACHABLE, dtype=np.int32)
+        self.store = np.zeros((b * c["slots"], ih, iw, 4), dtype=np.uint8)
+        self._store_view = np.lib.stride_tricks.sliding_window_view(self.store, (self.fov,) * 2, (1, 2))
+        if old_slots:  # instances already running keep their own slots, at the new offsets
+            self.slot = self.slot - self.inst * old_slots + self.inst * c["slots"]
+            self.goal_slot = self.goal_slot - self.inst * old_slots + self.inst * c["slots"]
+        for i in np.flatnonzero(self.loaded):
+            if i not in which:
+                self._load_tables(int(i))
+
+    def _load_tables(self, i: int) -> None:
+        """Instance i's per-map tables into the flat / padded arrays."""
+        core = self.cores[i]
+        hw, m, c = self.hw, self.num_agents, self.cap
+        reg, cache, sim = core.regions, core.cache, core.sim
+        cells = slice(i * hw, (i + 1) * hw)
+        self.next_cell[i * hw * 5 : (i + 1) * hw * 5] = sim.next_cell + i * hw
+        self.blocked[i * hw * 5 : (i + 1) * hw * 5] = sim.blocked
+        self.mask_table[cells] = core.observer.mask_table
+        self.obstacle_grid[i] = np.pad(core.instance.obstacles.astype(np.uint8), self.radius, constant_values=1)
+        self.cell_part[cells] = reg.cell_part
+        p, e, width = reg.num_parts, reg.num_edges, reg.direction_edges.shape[-1]
+        self.part_edges[i] = False
+        self.part_edges[i, :p] = reg.part_edges
+        self.direction_edges[i] = -1
+        self.direction_edges[i, :p, :, :width] = reg.direction_edges
+        self.direction_dst[i] = c["parts"]
+        self.direction_dst[i, :p, :, :width] = np.where(reg.direction_dst >= p, c["parts"], reg.direction_dst)
+        self.num_edges[i] = e
+        self.edge_dst[i, :e] = reg.edge_dst
+        self.edge_slot[i, :e] = cache.key_slot[:e]
+        agents = slice(i * m, (i + 1) * m)
+        self.agent_dist[agents] = UNREACHABLE
+        self.agent_dist[agents, :p] = core.routes.dist[core.routes.row]
+        s = c["slots"]
+        self.store[i * s : i * s + cache.num_used] = cache.store[: cache.num_used]
+
+    def _load_state(self, i: int) -> None:
+        """Instance i's episode state right after its core's reset."""
+        core, sim = self.cores[i], self.cores[i].sim
+        m, hw, s = self.num_agents, self.hw, self.cap["slots"]
+        a = slice(i * m, (i + 1) * m)
+        old = self.pos[a]
+        if self.loaded[i]:
+            self.occ[old] = -1
+        self.pos[a] = sim.pos + i * hw
+        self.occ[self.pos[a]] = np.arange(i * m, (i + 1) * m)
+        self.goal[a] = sim.goal + i * hw
+        self.row[a], self.col[a] = sim.row, sim.col
+        self.on_goal[a] = sim.on_goal
+        self.arrival[a] = 0
+        self.moves[a] = 0
+        self.lower_bound[a] = sim.lower_bounds()
+        self.t[i] = 0
+        self.collisions_agents[i] = self.collisions_obstacles[i] = 0
+        self.num_on_goal[i] = sim.num_on_goal
+        self.collided[a] = False
+        for name in ("region", "part", "sub_part", "sub_dir", "sub_target", "came_from"):
+            getattr(self, name)[a] = getattr(core, name)
+        self.goal_part[a] = core.routes.goal_part
+        self.goal_origin[a] = core.goal_origin
+        self.goal_slot[a] = core.cache.key_slot[core.cache.goal_key(sim.goal)] + i * s
+        self.slot[a] = core.slots + i * s
+        self.heuristic_offset[a] = core.heuristic_offset
+        self.rewards[i] = 0.0
+        if self.config.subgoal_reward_once:
+            nr = core.regions.num_regions
+            if self.paid_region.shape[1] != nr:
+                self.paid_region = np.zeros((self.num_agents * self.num_envs, nr), dtype=bool)
+            self.paid_region[a] = core.reward._paid_region
+            self.paid_goal[a] = core.reward._paid_goal
+        self.agent_grid[i] = 0
+        self.agent_grid.reshape(-1)[self._grid_index[self.pos[a]]] = 1
+        self._regions = core.regions  # the region grid is the same for every instance of one map side
+
+    # ------------------------------------------------------------------- step
+    def step(self, actions: np.ndarray, frozen: np.ndarray | None = None) -> np.ndarray:
+        """Advance every instance one primitive step with (B, M) int64 actions; returns (B, M) rewards.
+        `frozen` instances (about to be reset) draw nothing from their generators."""
+        cfg = self.config
+        b, m = self.num_envs, self.num_agents
+        a = actions.reshape(-1)
+        pos = self.pos
+        channels = None
+        if cfg.progress_reward:
+            centre = self.heuristic_offset + self.radius
+            channels = self.store[self.slot, self.row + centre[:, 0], self.col + centre[:, 1]]
+        # --- the simulator's collision rules (simulator.Simulator.step), counts per instance
+        move = pos * 5 + a
+        target = self.next_cell[move]
+        hit_obstacle = self.blocked[move]
+        moved = target != pos
+        hit_agent = np.zeros(pos.size, dtype=bool)
+        ca = np.zeros(b, dtype=np.int64)
+        other = self.occ[target]
+        swap = moved & (other >= 0)
+        if np.count_nonzero(swap):
+            swap[swap] = target[other[swap]] == pos[swap]
+            if np.count_nonzero(swap):
+                ca += np.bincount(self.inst[swap], minlength=b) // 2
+                target[swap] = pos[swap]
+                hit_agent = swap
+                moved &= ~swap
+        claim, ids = self._claim, self.ids
+        claim[target] = ids
+        if np.count_nonzero(claim[target] != ids):
+            hit_agent = hit_agent.copy()
+            ca += self._undo_vertex_conflicts(target, pos, hit_agent)
+            moved = target != pos
+        self.occ[pos] = -1
+        self.occ[target] = ids
+        self.moves += moved
+        flat = self.agent_grid.reshape(-1)
+        flat[self._grid_index[pos]] = 0
+        flat[self._grid_index[target]] = 1
+        self.pos = target
+        self.row, self.col = np.divmod(target - self.cell_base, self.width)
+        self.t += 1
+        on_goal = target == self.goal
+        arrived = on_goal > self.on_goal
+        self.arrival[arrived] = self.t[self.inst[arrived]]
+        self.on_goal = on_goal
+        self.num_on_goal = np.count_nonzero(on_goal.reshape(b, m), axis=1)
+        co = np.count_nonzero(hit_obstacle.reshape(b, m), axis=1)
+        self.collisions_agents += ca
+        self.collisions_obstacles += co
+        collided = hit_obstacle | hit_agent
+        self.collided = collided
+        # --- the intrinsic reward (rewards.IntrinsicReward), per instance
+        region = self._regions.cell_region_flat[target - self.cell_base].astype(np.int64)
+        changed = region != self.region
+        any_changed = np.count_nonzero(changed) > 0
+        bonus = None
+        if any_changed or np.count_nonzero(arrived):
+            entered = changed & (region == self.sub_target)
+            paid_arrival = arrived
+            if cfg.subgoal_reward_once:
+                e = np.flatnonzero(entered)
+                entered[e] = ~self.paid_region[e, region[e]]
+                self.paid_region[e, region[e]] = True
+                paid_arrival = arrived & ~self.paid_goal
+                self.paid_goal |= arrived
+            bonus = cfg.subgoal_reward * (entered.astype(np.float64) + paid_arrival)
+        if cfg.progress_reward:
+            closer = channels[self.ids, np.maximum(a - 1, 0)] > 0
+            progress = cfg.progress_reward * np.where(moved, np.where(closer, 1.0, -1.0), 0.0)
+            bonus = progress if bonus is None else bonus + progress
+        hit = (ca + co) > 0
+        if cfg.reward_mode == "team":
+            value = cfg.step_penalty * (m - self.num_on_goal) / m
+            if bonus is not None:
+                value = value + bonus.reshape(b, m).sum(axis=1) / m
+            value = np.where(hit, cfg.collision_penalty, value)
+            rewards = np.repeat(value[:, None], m, axis=1)
+        else:
+            rewards = cfg.step_penalty * ~on_goal
+            if bonus is not None:
+                rewards = rewards + bonus
+            rewards[collided] = cfg.collision_penalty
+            rewards = rewards.reshape(b, m)
+        self.rewards = rewards
+        # --- subgoals of the agents that entered another region (the env's own rule)
+        if any_changed:
+            self.came_from[changed] = self.region[changed]
+            self.region = region
+            moved_on = np.flatnonzero(changed)
+            self.part[moved_on] = self.cell_part[target[moved_on]]
+            self._route_subgoals(moved_on, frozen)
+        return rewards
+
+    def _undo_vertex_conflicts(self, target: np.ndarray, pos: np.ndarray, hit_agent: np.ndarray) -> np.ndarray:
+        """`Simulator._undo_vertex_conflicts` over all instances at once; CA pairs per instance."""
+        ca = np.zeros(self.num_envs, dtype=np.int64)
+        while True:
+            order = np.argsort(target, kind="stable")
+            st = target[order]
+            dup = st[1:] == st[:-1]
+            if not dup.any():
+                return ca
+            in_group = np.zeros(target.size, dtype=bool)
+            in_group[1:] |= dup
+            in_group[:-1] |= dup
+            cells, counts = np.unique(st[in_group], return_counts=True)
+            ca += np.bincount(cells // self.hw, weights=counts * (counts - 1) // 2, minlength=self.num_envs).astype(
+                np.int64
+            )
+            members = order[in_group]
+            movers = members[target[members] != pos[members]]
+            target[movers] = pos[movers]
+            hit_agent[movers] = True
+
+    def _route_subgoals(self, g: np.ndarray, frozen: np.ndarray | None) -> None:
+        """`routing.route_choice` + `MAPFCore.set_subgoals` for global agents `g` (ascending)."""
+        inst = self.inst[g]
+        part = self.part[g]
+        away = part != self.goal_part[g]
+        d = np.zeros(g.size, dtype=np.int64)
+        edge = np.full(g.size, -1, dtype=np.int64)
+        if np.count_nonzero(away):
+            ga, ia, pa = g[away], inst[away], part[away]
+            cand = self.direction_edges[ia, pa]  # (k, 4, L)
+            dist = self.agent_dist[ga[:, None, None], self.direction_dst[ia, pa]]
+            if cand.shape[-1] == 1:
+                cand, dist = cand[..., 0], dist[..., 0]
+            else:
+                pick = np.argmin(dist, axis=-1)
+                cand = np.take_along_axis(cand, pick[..., None], -1)[..., 0]
+                dist = np.take_along_axis(dist, pick[..., None], -1)[..., 0]
+            # tie-break noise from each instance's own generator, in agent order, as the single env draws it
+            noise = np.zeros(dist.shape)
+            first = np.flatnonzero(np.r_[True, ia[1:] != ia[:-1]])
+            bounds = np.r_[first, ia.size]
+            for j, i in enumerate(ia[first]):
+                if frozen is None or not frozen[i]:
+                    lo, hi = bounds[j], bounds[j + 1]
+                    noise[lo:hi] = self.cores[i].np_random.random((hi - lo, 4))
+            pick = np.argmin(dist + noise * 0.5, axis=1)
+            d[away] = pick + 1
+            edge[away] = cand[np.arange(pick.size), pick]
+        region = self.region[g]
+        next_part = np.where(d == 0, part, self.edge_dst[inst, edge])
+        self.sub_dir[g] = d
+        self.sub_target[g] = self._regions.neighbor[region, d]
+        self.sub_part[g] = next_part
+        if self.config.goal_approach:
+            gm = next_part == self.goal_part[g]
+        else:
+            gm = d == 0
+        self.slot[g] = np.where(gm, self.goal_slot[g], self.edge_slot[inst, edge] + inst * self.cap["slots"])
+        anchor = np.where(gm[:, None], self.goal_origin[g], self._regions.origin[region])
+        self.heuristic_offset[g] = self.cores[0].cache.reach - anchor
+
+    # ---------------------------------------------------------------- reading
+    def observe(self) -> dict[str, np.ndarray]:
+        """(B, M, ...) observations, as `FovObserver.observe` per instance."""
+        b, m, r, fov = self.num_envs, self.num_agents, self.radius, self.fov
+        row, col, off = self.row, self.col, self.heuristic_offset
+        agents = self._agent_view[self.inst, row, col]
+        agents[:, r, r] = 0
+        heuristic = self._store_view[self.slot, row + off[:, 0], col + off[:, 1]]
+        return {
+            "agents": agents.reshape(b, m, fov, fov),
+            "obstacles": self._obstacle_view[self.inst, row, col].reshape(b, m, fov, fov),
+            "heuristic": heuristic.reshape(b, m, 4, fov, fov),
+            "action_mask": self.mask_table[self.pos].reshape(b, m, 5),
+        }
+
+    @property
+    def terminated(self) -> np.ndarray:
+        return self.num_on_goal == self.num_agents
+
+    @property
+    def truncated(self) -> np.ndarray:
+        return (self.t >= self.config.max_episode_steps) & (self.num_on_goal < self.num_agents)
+
+    def check_actions(self, actions: object) -> np.ndarray:
+        """(B, M) int64 actions, or a ValueError naming the bad value."""
+        a = np.asarray(actions)
+        shape = (self.num_envs, self.num_agents)
+        if a.shape != shape:
+            raise ValueError(f"actions must have shape {shape}, got {a.shape}")
+        if a.dtype.kind not in "iu":
+            raise ValueError(f"actions must be integers in [0, 5), got dtype {a.dtype}")
+        if a.min() < 0 or a.max() > 4:
+            i, j = np.argwhere((a < 0) | (a > 4))[0]
+            raise ValueError(f"action {a[i, j].item()!r} for agent {j} of env {i} is outside [0, 5)")
+        return a.astype(np.int64, copy=False)
+
+    def metrics(self) -> dict[str, np.ndarray]:
+        """`Simulator.metrics` of every instance, each a (B,) float64 array."""
+        b, m = self.num_envs, self.num_agents
+        arrival = np.where(self.on_goal, self.arrival, self.t[self.inst]).reshape(b, m)
+        lb = self.lower_bound.reshape(b, m)
+        avg, ms = arrival.mean(axis=1), arrival.max(axis=1).astype(np.float64)
+        avg_lb, ms_lb = lb.mean(axis=1), lb.max(axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            avg_ratio = np.where(avg_lb > 0, avg / avg_lb, np.nan)
+            ms_ratio = np.where(ms_lb > 0, ms / ms_lb, np.nan)
+        return {
+            "success": (self.num_on_goal == m).astype(np.float64),
+            "average_steps": avg,
+            "makespan": ms,
+            "collisions_agents": self.collisions_agents.astype(np.float64),
+            "collisions_obstacles": self.collisions_obstacles.astype(np.float64),
+            "average_steps_lb": avg_lb,
+            "makespan_lb": ms_lb,
+            "average_steps_ratio": avg_ratio,
+            "makespan_ratio": ms_ratio,
+            "average_moves": self.moves.reshape(b, m).mean(axis=1),
+            "steps": self.t.astype(np.float64),
+        }
+
+    def agent_info(self) -> dict[str, np.ndarray]:
+        """`MAPFCore.agent_info` of every instance, each (B, M)."""
+        shape = (self.num_envs, self.num_agents)
+        return {
+            "row": self.row.reshape(shape).copy(),
+            "col": self.col.reshape(shape).copy(),
+            "region": self.region.reshape(shape).copy(),
+            "subgoal_region": self.sub_target.reshape(shape).copy(),
+            "subgoal_direction": self.sub_dir.reshape(shape).copy(),
+            "collided": self.collided.reshape(shape).copy(),
+        }
+
+    def positions(self) -> np.ndarray:
+        """(B, M, 2) int64 (row, col)."""
+        return np.stack([self.row, self.col], axis=1).reshape(self.num_envs, self.num_agents, 2)
+
+    def state(self) -> np.ndarray:
+        """(B, 3, H, W) uint8: obstacles, agents, goals of every instance."""
+        out = np.zeros((3, self.num_envs * self.hw), dtype=np.uint8)
+        out[0] = self.obstacle_grid[:, self.radius : self.radius + self.height, self.radius : self.radius + self.width].reshape(-1)
+        out[1, self.pos] = 1
+        out[2, self.goal] = 1
+        return out.reshape(3, self.num_envs, self.height, self.width).transpose(1, 0, 2, 3).copy()
+
+
+class PrimitiveVectorEnv(VectorEnv):
+    """The gymnasium joint view (`PrimitiveJointEnv`) of `num_envs` instances as one `VectorEnv`.
+
+    Autoreset: `AutoresetMode.NEXT_STEP` (gymnasium's default): the step after sub-env i terminated or
+    truncated resets it (its actions are ignored) and returns its first observation, reward 0 and
+    neither flag. `reset(seed=s)` seeds sub-env i with s + i; a sub-env's later resets draw the next
+    instances of its own generator, exactly as the single env's unseeded resets. Rewards are
+    `rewards.team_reward` per sub-env; infos hold the (num_envs, M) per-agent arrays of the single env
+    (each with its `_key` mask) and, where an episode ended this step, `metrics` of that episode.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+
+    def __init__(self, num_envs: int = 1, max_cycles: int | None = None, **options: Any):
+        if options.pop("render_mode", None) is not None:
+            raise ValueError("render_mode: the vector env does not render; render a single env")
+        for name in ("instance", "meta_controller"):
+            if options.get(name) is not None:
+                raise ValueError(f"{name}: the vector env draws its own instances with the env's own subgoal rule")
+            options.pop(name, None)
+        config = make_core(None, None, max_cycles, options).config
+        self.core = BatchedCore(config, num_envs)
+        self.num_envs = self.core.num_envs
+        self.config = self.core.config
+        m = self.core.num_agents
+        self.single_observation_space = joint_observation_space(m, self.config.fov)
+        self.single_action_space = spaces.MultiDiscrete([5] * m)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.render_mode = None
+        self._autoreset = np.zeros(self.num_envs, dtype=bool)
+
+    def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
+        if isinstance(seed, (list, tuple)):
+            if len(seed) != self.num_envs:
+                raise ValueError(f"seed: a list of {self.num_envs} seeds, got {len(seed)}")
+            for i, s in enumerate(seed):
+                self.core.reset(None if s is None else int(s) - i, envs=np.arange(self.num_envs) == i)
+            base = seed[0]
+        else:
+            self.core.reset(seed)
+            base = seed
+        if base is not None:
+            self._np_random, self._np_random_seed = gymnasium.utils.seeding.np_random(base)
+            self.action_space.seed(base)
+        self._autoreset[:] = False
+        return self.core.observe(), self._info(np.zeros((self.num_envs, self.core.num_agents)), None)
+
+    def step(self, actions):
+        core = self.core
+        if not core.loaded.all():
+            raise RuntimeError("call reset() before step()")
+        again = self._autoreset
+        rewards = core.step(core.check_actions(actions), frozen=again if again.any() else None)
+        term, trunc = core.terminated.copy(), core.truncated.copy()
+        done = term | trunc
+        metrics = core.metrics() if done.any() else None
+        if again.any():
+            core.reset(envs=again)
+            rewards[again] = 0.0
+            term[again] = trunc[again] = False
+            done[again] = False
+        self._autoreset = done
+        return core.observe(), rewards.mean(axis=1), term, trunc, self._info(rewards, metrics, done)
+
+    def _info(self, rewards: np.ndarray, metrics: dict | None, done: np.ndarray | None = None) -> dict:
+        info: dict[str, Any] = self.core.agent_info()
+        info["rewards"] = rewards
+        every = np.ones(self.num_envs, dtype=bool)
+        for key in list(info):
+            info["_" + key] = every
+        if metrics is not None:
+            info["metrics"] = metrics
+            info["_metrics"] = done
+        return info
