@@ -44,7 +44,7 @@ METRIC_NAMES = (
 class BatchedCore:
     """`num_envs` independent `MAPFCore` episodes as (B, M) arrays, stepped by one vectorised call."""
 
-    def __init__(self, config: EnvConfig, num_envs: int):
+    def __init__(self, config: EnvConfig, num_envs: int, block_size: int = 1024):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
         self.num_envs = b = int(num_envs)
@@ -64,10 +64,10 @@ class BatchedCore:
         self.mask_table = np.zeros((b * self.hw, 5), dtype=np.int8)
         self.occ = np.full(b * self.hw, -1, dtype=np.int64)
         self._claim = np.empty(b * self.hw, dtype=np.int64)
-        self.obstacle_grid = np.ones((b, h + 2 * r, w + 2 * r), dtype=np.uint8)
-        self.agent_grid = np.zeros((b, h + 2 * r, w + 2 * r), dtype=np.uint8)
-        self._obstacle_view = np.lib.stride_tricks.sliding_window_view(self.obstacle_grid, (cfg.fov,) * 2, (1, 2))
-        self._agent_view = np.lib.stride_tricks.sliding_window_view(self.agent_grid, (cfg.fov,) * 2, (1, 2))
+        self._mark = np.zeros(b * self.hw, dtype=bool)
+        # one padded grid per instance for both FoV maps: 1 obstacle (and off the map), 2 agent, else 0
+        self.grid = np.ones((b, h + 2 * r, w + 2 * r), dtype=np.uint8)
+        self._grid_view = np.lib.stride_tricks.sliding_window_view(self.grid, (cfg.fov,) * 2, (1, 2))
         rows, cols = np.divmod(np.arange(b * self.hw) % self.hw, w)
         pad = (h + 2 * r) * (w + 2 * r)
         self._grid_index = np.arange(b * self.hw) // self.hw * pad + (rows + r) * (w + 2 * r) + cols + r
@@ -104,7 +104,9 @@ class BatchedCore:
         self.heuristic_offset = np.zeros((n, 2), dtype=np.int64)
         self.rewards = np.zeros((b, m), dtype=np.float64)
         self.paid_region = np.zeros((n, 1), dtype=bool)
-        self._frozen = np.zeros(b, dtype=bool)
+        self._block = np.zeros((b, max(block_size, 4 * m)))
+        self._block_state: list[dict | None] = [None] * b
+        self._used = np.zeros(b, dtype=np.int64)
 
     # ------------------------------------------------------------------ reset
     def reset(self, seed: int | None = None, envs: np.ndarray | None = None) -> None:
@@ -112,7 +114,12 @@ class BatchedCore:
         each with the next instance of its own generator (as the single env's unseeded reset)."""
         which = np.arange(self.num_envs) if envs is None else np.flatnonzero(envs)
         for i in which:
+            if seed is None:
+                self._sync_generator(int(i))
+            else:
+                self._block_state[i] = None
             self.cores[i].reset(None if seed is None else int(seed) + int(i))
+            self._draw_block(int(i))
         self._fit_capacity(which)
         for i in which:
             self._load_tables(int(i))
@@ -166,7 +173,6 @@ class BatchedCore:
         self.next_cell[i * hw * 5 : (i + 1) * hw * 5] = sim.next_cell + i * hw
         self.blocked[i * hw * 5 : (i + 1) * hw * 5] = sim.blocked
         self.mask_table[cells] = core.observer.mask_table
-        self.obstacle_grid[i] = np.pad(core.instance.obstacles.astype(np.uint8), self.radius, constant_values=1)
         self.cell_part[cells] = reg.cell_part
         p, e, width = reg.num_parts, reg.num_edges, reg.direction_edges.shape[-1]
         self.part_edges[i] = False
@@ -189,9 +195,8 @@ class BatchedCore:
         core, sim = self.cores[i], self.cores[i].sim
         m, hw, s = self.num_agents, self.hw, self.cap["slots"]
         a = slice(i * m, (i + 1) * m)
-        old = self.pos[a]
-        if self.loaded[i]:
-            self.occ[old] = -1
+        old = self.pos[a] if self.loaded[i] else np.zeros(0, dtype=np.int64)
+        self.occ[old] = -1
         self.pos[a] = sim.pos + i * hw
         self.occ[self.pos[a]] = np.arange(i * m, (i + 1) * m)
         self.goal[a] = sim.goal + i * hw
@@ -218,8 +223,8 @@ class BatchedCore:
                 self.paid_region = np.zeros((self.num_agents * self.num_envs, nr), dtype=bool)
             self.paid_region[a] = core.reward._paid_region
             self.paid_goal[a] = core.reward._paid_goal
-        self.agent_grid[i] = 0
-        self.agent_grid.reshape(-1)[self._grid_index[self.pos[a]]] = 1
+        self.grid[i] = np.pad(core.instance.obstacles.astype(np.uint8), self.radius, constant_values=1)
+        self.grid.reshape(-1)[self._grid_index[self.pos[a]]] = 2
         self._regions = core.regions  # the region grid is the same for every instance of one map side
 
     # ------------------------------------------------------------------- step
@@ -259,9 +264,9 @@ class BatchedCore:
         self.occ[pos] = -1
         self.occ[target] = ids
         self.moves += moved
-        flat = self.agent_grid.reshape(-1)
+        flat = self.grid.reshape(-1)
         flat[self._grid_index[pos]] = 0
-        flat[self._grid_index[target]] = 1
+        flat[self._grid_index[target]] = 2
         self.pos = target
         self.row, self.col = np.divmod(target - self.cell_base, self.width)
         self.t += 1
@@ -320,23 +325,59 @@ class BatchedCore:
     def _undo_vertex_conflicts(self, target: np.ndarray, pos: np.ndarray, hit_agent: np.ndarray) -> np.ndarray:
         """`Simulator._undo_vertex_conflicts` over all instances at once; CA pairs per instance."""
         ca = np.zeros(self.num_envs, dtype=np.int64)
-        while True:
-            order = np.argsort(target, kind="stable")
-            st = target[order]
-            dup = st[1:] == st[:-1]
-            if not dup.any():
+        claim, ids, mark = self._claim, self.ids, self._mark
+        while True:  # claim[target] holds the last writer: a cell with 2+ agents has a loser
+            shared = target[claim[target] != ids]
+            if not shared.size:
                 return ca
-            in_group = np.zeros(target.size, dtype=bool)
-            in_group[1:] |= dup
-            in_group[:-1] |= dup
-            cells, counts = np.unique(st[in_group], return_counts=True)
-            ca += np.bincount(cells // self.hw, weights=counts * (counts - 1) // 2, minlength=self.num_envs).astype(
-                np.int64
-            )
-            members = order[in_group]
+            mark[shared] = True
+            members = np.flatnonzero(mark[target])
+            mark[shared] = False
+            cells, counts = np.unique(target[members], return_counts=True)
+            pairs = counts * (counts - 1) // 2
+            ca += np.bincount(cells // self.hw, weights=pairs, minlength=self.num_envs).astype(np.int64)
             movers = members[target[members] != pos[members]]
             target[movers] = pos[movers]
             hit_agent[movers] = True
+            claim[target] = ids
+
+    # ---------------------------------------------------------- random draws
+    # The single env breaks route ties with `rng.random((k, 4))` of its own generator (PCG64). Here each
+    # instance reads those doubles from a block drawn ahead; before the generator is used again (the
+    # next reset draws the next instance) it is put back where the single env's would be: the state
+    # before the block, advanced by the doubles used (one 64-bit draw each).
+    def _draw_block(self, i: int) -> None:
+        rng = self.cores[i].np_random
+        self._block_state[i] = rng.bit_generator.state
+        self._block[i] = rng.random(self._block.shape[1])
+        self._used[i] = 0
+
+    def _sync_generator(self, i: int) -> None:
+        start = self._block_state[i]
+        if start is None:
+            return
+        bits = self.cores[i].np_random.bit_generator
+        bits.state = start
+        bits.advance(int(self._used[i]))
+        state = bits.state
+        state["has_uint32"], state["uinteger"] = start["has_uint32"], start["uinteger"]
+        bits.state = state
+        self._block_state[i] = None
+
+    def _noise(self, inst: np.ndarray, frozen: np.ndarray | None) -> np.ndarray:
+        """(k, 4) uniform doubles for agents of instances `inst` (ascending), in each one's draw order."""
+        per = np.bincount(inst, minlength=self.num_envs)
+        count = per * 4
+        if frozen is not None:
+            count[frozen] = 0
+        size = self._block.shape[1]
+        for i in np.flatnonzero(self._used + count > size):  # rare: a fresh block
+            self._sync_generator(int(i))
+            self._draw_block(int(i))
+        rank = np.arange(inst.size) - (np.cumsum(per) - per)[inst]
+        idx = np.minimum(self._used[inst][:, None] + 4 * rank[:, None] + np.arange(4), size - 1)
+        self._used += count
+        return self._block[inst[:, None], idx]
 
     def _route_subgoals(self, g: np.ndarray, frozen: np.ndarray | None) -> None:
         """`routing.route_choice` + `MAPFCore.set_subgoals` for global agents `g` (ascending)."""
@@ -355,15 +396,7 @@ class BatchedCore:
                 pick = np.argmin(dist, axis=-1)
                 cand = np.take_along_axis(cand, pick[..., None], -1)[..., 0]
                 dist = np.take_along_axis(dist, pick[..., None], -1)[..., 0]
-            # tie-break noise from each instance's own generator, in agent order, as the single env draws it
-            noise = np.zeros(dist.shape)
-            first = np.flatnonzero(np.r_[True, ia[1:] != ia[:-1]])
-            bounds = np.r_[first, ia.size]
-            for j, i in enumerate(ia[first]):
-                if frozen is None or not frozen[i]:
-                    lo, hi = bounds[j], bounds[j + 1]
-                    noise[lo:hi] = self.cores[i].np_random.random((hi - lo, 4))
-            pick = np.argmin(dist + noise * 0.5, axis=1)
+            pick = np.argmin(dist + self._noise(ia, frozen) * 0.5, axis=1)
             d[away] = pick + 1
             edge[away] = cand[np.arange(pick.size), pick]
         region = self.region[g]
@@ -384,12 +417,13 @@ class BatchedCore:
         """(B, M, ...) observations, as `FovObserver.observe` per instance."""
         b, m, r, fov = self.num_envs, self.num_agents, self.radius, self.fov
         row, col, off = self.row, self.col, self.heuristic_offset
-        agents = self._agent_view[self.inst, row, col]
-        agents[:, r, r] = 0
+        cells = self._grid_view[self.inst, row, col].reshape(b, m, fov, fov)
+        agents = cells >> 1
+        agents[:, :, r, r] = 0  # "other agents": the centre is the observer itself
         heuristic = self._store_view[self.slot, row + off[:, 0], col + off[:, 1]]
         return {
-            "agents": agents.reshape(b, m, fov, fov),
-            "obstacles": self._obstacle_view[self.inst, row, col].reshape(b, m, fov, fov),
+            "agents": agents,
+            "obstacles": cells & 1,
             "heuristic": heuristic.reshape(b, m, 4, fov, fov),
             "action_mask": self.mask_table[self.pos].reshape(b, m, 5),
         }
@@ -458,7 +492,8 @@ class BatchedCore:
     def state(self) -> np.ndarray:
         """(B, 3, H, W) uint8: obstacles, agents, goals of every instance."""
         out = np.zeros((3, self.num_envs * self.hw), dtype=np.uint8)
-        out[0] = self.obstacle_grid[:, self.radius : self.radius + self.height, self.radius : self.radius + self.width].reshape(-1)
+        r = self.radius
+        out[0] = (self.grid[:, r : r + self.height, r : r + self.width] & 1).reshape(-1)
         out[1, self.pos] = 1
         out[2, self.goal] = 1
         return out.reshape(3, self.num_envs, self.height, self.width).transpose(1, 0, 2, 3).copy()
