@@ -82,7 +82,11 @@ class BatchedMAPFEnv(EnvBase):
             return Bounded(low=0, high=1, shape=(b, m, *shape), dtype=torch.uint8, device=dev)
 
         observation = Composite(
-            agents=box(fov, fov), heuristic=box(4, fov, fov), obstacles=box(fov, fov), shape=(b, m), device=dev
+            agents=box(fov, fov),
+            heuristic=box(4, fov, fov),
+            obstacles=box(fov, fov),
+            shape=(b, m),
+            device=dev,
         )
         info = {key: Unbounded(shape=(b, m), dtype=dtype, device=dev) for key, dtype in INFO_DTYPES.items()}
         if self.metrics:
@@ -104,12 +108,20 @@ class BatchedMAPFEnv(EnvBase):
             device=dev,
         )
         self.action_spec = Composite(
-            {GROUP: Composite(action=Categorical(n=5, shape=(b, m), dtype=torch.int64, device=dev), shape=(b, m))},
+            {
+                GROUP: Composite(
+                    action=Categorical(n=5, shape=(b, m), dtype=torch.int64, device=dev), shape=(b, m)
+                )
+            },
             shape=(b,),
             device=dev,
         )
         self.reward_spec = Composite(
-            {GROUP: Composite(reward=Unbounded(shape=(b, m, 1), dtype=torch.float32, device=dev), shape=(b, m))},
+            {
+                GROUP: Composite(
+                    reward=Unbounded(shape=(b, m, 1), dtype=torch.float32, device=dev), shape=(b, m)
+                )
+            },
             shape=(b,),
             device=dev,
         )

@@ -4,6 +4,7 @@ import mapf_regions_env
 env = mapf_regions_env.parallel_env(map_size=40, num_agents=8)      # PettingZoo ParallelEnv
 aec = mapf_regions_env.env()                                          # PettingZoo AECEnv
 gym = gymnasium.make("mapf_regions_env:mapf_regions_env/MAPF-v0")     # gymnasium joint view
+vec = gymnasium.make_vec("mapf_regions_env/MAPF-v0", num_envs=64)     # 64 instances, one call per step
 """
 
 from __future__ import annotations
@@ -49,17 +50,28 @@ def _register() -> None:
     import gymnasium
     import pettingzoo
 
-    for env_id, joint, parallel, aec in (
-        ("mapf_regions_env/MAPF-v0", "envs.joint:PrimitiveJointEnv", "parallel_env", "env"),
+    for env_id, joint, vector, parallel, aec in (
+        (
+            "mapf_regions_env/MAPF-v0",
+            "envs.joint:PrimitiveJointEnv",
+            "envs.batched:PrimitiveVectorEnv",
+            "parallel_env",
+            "env",
+        ),
         (
             "mapf_regions_env/MAPFOptions-v0",
             "envs.options:OptionsJointEnv",
+            "envs.batched:options_vector_env",
             "options_parallel_env",
             "options_env",
         ),
     ):
         if env_id not in gymnasium.registry:
-            gymnasium.register(id=env_id, entry_point=f"mapf_regions_env.{joint}")
+            gymnasium.register(
+                id=env_id,
+                entry_point=f"mapf_regions_env.{joint}",
+                vector_entry_point=f"mapf_regions_env.{vector}",
+            )
         if env_id not in pettingzoo.parallel_registry:
             pettingzoo.register("parallel", env_id, entry_point=f"mapf_regions_env:{parallel}")
             pettingzoo.register("aec", env_id, entry_point=f"mapf_regions_env:{aec}")

@@ -134,8 +134,8 @@ class BatchedCore:
             keys = core.regions.num_edges + core.num_agents
             if keys > core.cache.max_slots:
                 raise ValueError(
-                    f"heuristic_cache_mb = {core.config.heuristic_cache_mb} holds {core.cache.max_slots} maps, "
-                    f"but the batched env needs all {keys} of an instance precomputed; raise it"
+                    f"heuristic_cache_mb = {core.config.heuristic_cache_mb} holds {core.cache.max_slots} "
+                    f"maps, but the batched env needs all {keys} of an instance precomputed; raise it"
                 )
             reg = core.regions
             need["parts"] = max(need["parts"], reg.num_parts)
@@ -322,7 +322,9 @@ class BatchedCore:
             self._route_subgoals(moved_on, frozen)
         return rewards
 
-    def _undo_vertex_conflicts(self, target: np.ndarray, pos: np.ndarray, hit_agent: np.ndarray) -> np.ndarray:
+    def _undo_vertex_conflicts(
+        self, target: np.ndarray, pos: np.ndarray, hit_agent: np.ndarray
+    ) -> np.ndarray:
         """`Simulator._undo_vertex_conflicts` over all instances at once; CA pairs per instance."""
         ca = np.zeros(self.num_envs, dtype=np.int64)
         claim, ids, mark = self._claim, self.ids, self._mark
@@ -517,7 +519,9 @@ class PrimitiveVectorEnv(VectorEnv):
             raise ValueError("render_mode: the vector env does not render; render a single env")
         for name in ("instance", "meta_controller"):
             if options.get(name) is not None:
-                raise ValueError(f"{name}: the vector env draws its own instances with the env's own subgoal rule")
+                raise ValueError(
+                    f"{name}: the vector env draws its own instances with the env's own subgoal rule"
+                )
             options.pop(name, None)
         config = make_core(None, None, max_cycles, options).config
         self.core = BatchedCore(config, num_envs)
@@ -574,3 +578,20 @@ class PrimitiveVectorEnv(VectorEnv):
             info["metrics"] = metrics
             info["_metrics"] = done
         return info
+
+
+def options_vector_env(num_envs: int = 1, **options: Any) -> VectorEnv:
+    """The options level (`OptionsJointEnv`) of `num_envs` instances: gymnasium's `SyncVectorEnv`, so
+    each sub-env runs its own low level until its own options end (a Python loop over the sub-envs, not
+    the batched core); NEXT_STEP autoreset, sub-env i of `reset(seed=s)` seeded with s + i."""
+    from functools import partial
+
+    from gymnasium.vector import SyncVectorEnv
+
+    from .options import OptionsJointEnv
+
+    if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+        raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+    make = partial(OptionsJointEnv, **options)
+    make().close()  # bad options raise here, with the single env's message
+    return SyncVectorEnv([make] * int(num_envs), autoreset_mode=AutoresetMode.NEXT_STEP)

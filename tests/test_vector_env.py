@@ -1,0 +1,131 @@
+"""The batched primitive level (`BatchedCore`, `PrimitiveVectorEnv`): sub-env i behaves exactly like the
+single joint env reset with seed s + i, over whole episodes and across NEXT_STEP autoresets."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.vector import AutoresetMode, VectorEnv
+
+import mapf_regions_env  # noqa: F401  (registers the ids)
+from mapf_regions_env.envs.batched import BatchedCore, PrimitiveVectorEnv
+from mapf_regions_env.envs.joint import PrimitiveJointEnv
+
+INFO_KEYS = ("row", "col", "region", "subgoal_region", "subgoal_direction", "collided", "rewards")
+
+
+def heading_policy(obs: dict, rng: np.random.Generator) -> np.ndarray:
+    """Mostly along a heuristic channel at the agent's cell (so episodes also end in success)."""
+    h = obs["heuristic"]
+    c = h.shape[-1] // 2
+    here = h[..., c, c]
+    greedy = np.where(here.any(-1), here.argmax(-1) + 1, 0)
+    return np.where(rng.random(greedy.shape) < 0.25, rng.integers(0, 5, greedy.shape), greedy).astype(
+        np.int64
+    )
+
+
+def run_side_by_side(vec: PrimitiveVectorEnv, options: dict, seed: int, steps: int) -> dict[str, int]:
+    """Step `vec` and one single env per sub-env with the same actions; assert every output is equal."""
+    b = vec.num_envs
+    singles = [PrimitiveJointEnv(**options) for _ in range(b)]
+    obs, info = vec.reset(seed=seed)
+    single_obs = [env.reset(seed=seed + i)[0] for i, env in enumerate(singles)]
+    rng = np.random.default_rng(seed)
+    pending = np.zeros(b, dtype=bool)
+    ends = {"terminated": 0, "truncated": 0}
+    for t in range(steps):
+        for i in range(b):
+            for key, value in single_obs[i].items():
+                assert np.array_equal(obs[key][i], value), (t, i, key)
+        actions = heading_policy(obs, rng)
+        obs, reward, term, trunc, info = vec.step(actions)
+        for i, env in enumerate(singles):
+            if pending[i]:  # NEXT_STEP: this step reset sub-env i, ignoring its actions
+                single_obs[i] = env.reset()[0]
+                assert reward[i] == 0.0 and not term[i] and not trunc[i]
+                continue
+            single_obs[i], r, te, tr, single_info = env.step(actions[i])
+            assert (r, te, tr) == (reward[i], term[i], trunc[i]), (t, i)
+            for key in INFO_KEYS:
+                assert np.array_equal(single_info[key], info[key][i]), (t, i, key)
+            if te or tr:
+                ends["terminated" if te else "truncated"] += 1
+                assert info["_metrics"][i]
+                for key, value in env.core.metrics().items():
+                    np.testing.assert_equal(info["metrics"][key][i], value, err_msg=key)
+        pending = term | trunc
+    return ends
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        dict(map_size=16, num_agents=4, max_episode_steps=30),
+        dict(map_size=20, num_agents=6, max_episode_steps=40, reward_mode="individual", progress_reward=0.1),
+        dict(map_size=18, num_agents=5, max_episode_steps=30, goal_approach=False, subgoal_reward_once=False),
+    ],
+)
+def test_sub_envs_equal_single_envs_over_whole_episodes(options):
+    vec = PrimitiveVectorEnv(num_envs=4, **options)
+    ends = run_side_by_side(vec, options, seed=7, steps=150)
+    assert ends["terminated"] >= 2 and ends["truncated"] >= 2  # both kinds of ends, autoreset after each
+
+
+def test_route_noise_blocks_refilled_mid_episode_keep_the_single_envs_draws():
+    """A tiny block of drawn-ahead doubles runs out inside episodes; the generators still match."""
+    options = dict(map_size=20, num_agents=8, max_episode_steps=60)
+    vec = PrimitiveVectorEnv(num_envs=3, **options)
+    vec.core = BatchedCore(vec.config, 3, block_size=8)
+    assert vec.core._block.shape[1] == 32  # at least 4 doubles per agent
+    ends = run_side_by_side(vec, options, seed=3, steps=130)
+    assert sum(ends.values()) >= 3
+
+
+def test_make_vec_and_seeding():
+    vec = gymnasium.make_vec(
+        "mapf_regions_env/MAPF-v0",
+        num_envs=3,
+        vectorization_mode="vector_entry_point",
+        map_size=16,
+        num_agents=3,
+    )
+    assert isinstance(vec, VectorEnv) and isinstance(vec, PrimitiveVectorEnv)
+    assert vec.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+    obs, _ = vec.reset(seed=5)
+    assert vec.observation_space.contains(obs)
+    assert obs["heuristic"].shape == (3, 3, 4, 11, 11)
+    for i in range(3):  # sub-env i is the single env reset with seed 5 + i
+        single, _ = PrimitiveJointEnv(map_size=16, num_agents=3).reset(seed=5 + i)
+        for key in single:
+            assert np.array_equal(obs[key][i], single[key])
+    again, _ = vec.reset(seed=[6, 7, None])
+    for key in obs:
+        assert np.array_equal(again[key][:2], obs[key][1:])
+    _, reward, term, trunc, info = vec.step(vec.action_space.sample())
+    assert reward.shape == term.shape == trunc.shape == (3,) and info["rewards"].shape == (3, 3)
+    with pytest.raises(ValueError, match=r"actions must have shape \(3, 3\)"):
+        vec.step(np.zeros(3, dtype=np.int64))
+    with pytest.raises(ValueError, match="action 7 for agent 1 of env 2"):
+        vec.step(np.array([[0, 0, 0], [0, 0, 0], [0, 7, 0]]))
+    with pytest.raises(ValueError, match="num_envs must be an int >= 1, got 0"):
+        PrimitiveVectorEnv(num_envs=0)
+
+
+def test_make_vec_options_level_steps_each_sub_env_until_its_own_options_end():
+    kwargs = dict(map_size=20, num_agents=3, max_episode_steps=40)
+    vec = gymnasium.make_vec(
+        "mapf_regions_env/MAPFOptions-v0", num_envs=2, vectorization_mode="vector_entry_point", **kwargs
+    )
+    assert isinstance(vec, VectorEnv) and vec.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+    obs, _ = vec.reset(seed=2)
+    single = gymnasium.make("mapf_regions_env/MAPFOptions-v0", disable_env_checker=True, **kwargs)
+    first, _ = single.reset(seed=3)
+    for key in first:
+        assert np.array_equal(obs[key][1], first[key])
+    total = np.zeros(2)
+    for _ in range(30):
+        obs, reward, term, trunc, _ = vec.step(np.zeros((2, 3), dtype=np.int64))
+        total += reward
+    assert np.isfinite(total).all()
