@@ -27,6 +27,10 @@ Our APIs:
 * ``gymnasium-make``: the joint env through
   ``gymnasium.make("mapf_regions_env/MAPF-v0", map_size=side, disable_env_checker=True)``
   (adds gymnasium's OrderEnforcing wrapper only).
+* ``vector`` (only with ``--apis vector``): ``--num-envs`` B instances in one batched env,
+  ``gymnasium.make_vec("mapf_regions_env/MAPF-v0", num_envs=B, vectorization_mode="vector_entry_point",
+  map_size=side)``; ``env.step(actions[i])`` with (B, M) int64 actions; agent-steps count B x M per
+  step; sub-envs reset themselves (NEXT_STEP autoreset), counted in ``timed_resets``.
 
 If an episode ends (terminated or truncated) during warm-up or timing, the env is reset with the
 same seed and stepping goes on; that reset's time is included, and the number of such resets in
@@ -60,20 +64,21 @@ DEFAULT_POGEMA_PYTHON = os.path.join(os.path.dirname(HERE), ".pogema-venv", "bin
 DEFAULT_JSON = os.path.join("benchmarks", "results", "env_throughput.json")
 GYM_ID = "mapf_regions_env/MAPF-v0"
 
-APIS = ("pettingzoo", "joint", "gymnasium-make")
+APIS = ("pettingzoo", "joint", "gymnasium-make", "vector")
+DEFAULT_APIS = ("pettingzoo", "joint", "gymnasium-make")
 # The same scales, warm-up and memory reading as the POGEMA script (which imports nothing of ours).
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from pogema_throughput import SCALES, WARMUP_STEPS, _peak_rss_mb  # noqa: E402
 from policy_decision_time import cpu_model  # noqa: E402
 
 
-def measure_once(map_size: int, api: str, steps: int, seed: int) -> dict:
+def measure_once(map_size: int, api: str, steps: int, seed: int, num_envs: int = 1) -> dict:
     """Measure one scale with one of our APIs in the current process."""
     import numpy as np
 
     import mapf_regions_env as m
 
-    if api == "gymnasium-make":
+    if api in ("gymnasium-make", "vector"):
         import gymnasium
 
     t0 = time.perf_counter()
@@ -81,11 +86,16 @@ def measure_once(map_size: int, api: str, steps: int, seed: int) -> dict:
         env = m.parallel_env(map_size=map_size)
     elif api == "joint":
         env = m.PrimitiveJointEnv(map_size=map_size)
+    elif api == "vector":
+        env = gymnasium.make_vec(
+            GYM_ID, num_envs=num_envs, vectorization_mode="vector_entry_point", map_size=map_size
+        )
     else:
         env = gymnasium.make(GYM_ID, map_size=map_size, disable_env_checker=True)
     construct_s = time.perf_counter() - t0
 
     core = env.unwrapped.core if api == "gymnasium-make" else env.core
+    batch = num_envs if api == "vector" else 1
     num_agents = core.num_agents
     max_episode_steps = core.config.max_episode_steps
     expected = SCALES[map_size]
@@ -96,6 +106,8 @@ def measure_once(map_size: int, api: str, steps: int, seed: int) -> dict:
         )
     rng = np.random.default_rng(seed)
     actions = rng.integers(0, 5, size=(WARMUP_STEPS + steps, num_agents))
+    if api == "vector":
+        actions = rng.integers(0, 5, size=(WARMUP_STEPS + steps, num_envs, num_agents))
 
     t0 = time.perf_counter()
     env.reset(seed=seed)
@@ -112,6 +124,12 @@ def measure_once(map_size: int, api: str, steps: int, seed: int) -> dict:
                 env.reset(seed=seed)
                 return 1
             return 0
+
+    elif api == "vector":
+
+        def step(i: int) -> int:
+            _, _, terminated, truncated, _ = env.step(actions[i])
+            return int(np.count_nonzero(terminated | truncated))
 
     else:
 
@@ -137,13 +155,14 @@ def measure_once(map_size: int, api: str, steps: int, seed: int) -> dict:
         "max_episode_steps": max_episode_steps,
         "construct_s": construct_s,
         "reset_s": reset_s,
-        "agent_steps_per_s": num_agents * steps / elapsed,
+        "num_envs": batch,
+        "agent_steps_per_s": batch * num_agents * steps / elapsed,
         "peak_rss_mb": _peak_rss_mb(),
         "timed_resets": resets,
     }
 
 
-def run_in_subprocess(map_size: int, api: str, steps: int, seed: int) -> dict:
+def run_in_subprocess(map_size: int, api: str, steps: int, seed: int, num_envs: int = 1) -> dict:
     cmd = [
         sys.executable,
         os.path.abspath(__file__),
@@ -156,6 +175,8 @@ def run_in_subprocess(map_size: int, api: str, steps: int, seed: int) -> dict:
         str(steps),
         "--seed",
         str(seed),
+        "--num-envs",
+        str(num_envs),
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
@@ -167,6 +188,8 @@ def run_in_subprocess(map_size: int, api: str, steps: int, seed: int) -> dict:
 
 def aggregate(runs: list[dict], steps: int) -> dict:
     row = {k: runs[0][k] for k in ("system", "api", "map_size", "num_agents", "max_episode_steps")}
+    if runs[0].get("num_envs", 1) > 1:
+        row["num_envs"] = runs[0]["num_envs"]
     for key in ("construct_s", "reset_s", "agent_steps_per_s", "peak_rss_mb"):
         row[key] = statistics.median(r[key] for r in runs)
     row["agent_steps_per_s_runs"] = [r["agent_steps_per_s"] for r in runs]
@@ -300,6 +323,8 @@ def markdown_table(rows: list[dict]) -> str:
     for r in rows:
         pogema = r["system"].startswith("pogema")
         api = f"POGEMA {r['api']}" if pogema else r["api"]
+        if r.get("num_envs", 1) > 1:
+            api += f" (B = {r['num_envs']})"
         lines.append(
             f"| {r['map_size']} | {r['num_agents']} | {api} | {r['reset_s']:.3f} "
             f"| {r['agent_steps_per_s']:,.0f} | {r['peak_rss_mb']:.0f} "
@@ -318,8 +343,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, default=200, help="timed env steps")
     p.add_argument("--repeats", type=int, default=3, help="fresh processes per (scale, API)")
     p.add_argument(
-        "--apis", default=",".join(APIS), help=f"comma-separated subset of {','.join(APIS)} (default: all)"
+        "--apis",
+        default=",".join(DEFAULT_APIS),
+        help=f"comma-separated subset of {','.join(APIS)} (default: {','.join(DEFAULT_APIS)})",
     )
+    p.add_argument("--num-envs", type=int, default=64, help="instances of the `vector` API")
     p.add_argument("--seed", type=int, default=0, help="base seed (repeat r uses seed+r)")
     p.add_argument(
         "--pogema-python",
@@ -368,11 +396,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     if args.worker:
-        print(json.dumps(measure_once(args.scales[0], args.api, args.steps, args.seed)))
+        print(json.dumps(measure_once(args.scales[0], args.api, args.steps, args.seed, args.num_envs)))
         return
 
     date = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     machine = machine_facts(args.pogema_python)
+    machine["load_average_start"] = list(os.getloadavg())
     git = {"commit": args.commit, "dirty": []} if args.commit else git_state()
     source = {"git": git, "src_sha256_start": src_fingerprint()}
     rows: list[dict] = []
@@ -381,7 +410,7 @@ def main(argv: list[str] | None = None) -> None:
         for api in args.apis:
             runs = []
             for r in range(args.repeats):
-                runs.append(run_in_subprocess(map_size, api, args.steps, args.seed + r))
+                runs.append(run_in_subprocess(map_size, api, args.steps, args.seed + r, args.num_envs))
                 last = runs[-1]
                 print(
                     f"{map_size}/{last['num_agents']} {api} repeat {r + 1}/{args.repeats}: "
@@ -398,6 +427,7 @@ def main(argv: list[str] | None = None) -> None:
         rows.extend(ours)
         rows.extend(pogema)
 
+    machine["load_average_end"] = list(os.getloadavg())
     source["src_sha256_end"] = src_fingerprint()
     source["src_changed_during_run"] = source["src_sha256_end"] != source["src_sha256_start"]
     if source["src_changed_during_run"]:
