@@ -72,7 +72,7 @@ class BatchedCore:
         pad = (h + 2 * r) * (w + 2 * r)
         self._grid_index = np.arange(b * self.hw) // self.hw * pad + (rows + r) * (w + 2 * r) + cols + r
         self.cell_part = np.full(b * self.hw, -1, dtype=np.int64)
-        self.cap = {"parts": 0, "edges": 0, "width": 0, "slots": 0}
+        self.cap = {"parts": 0, "edges": 0, "slots": 0}
         self.loaded = np.zeros(b, dtype=bool)
         self.t = np.zeros(b, dtype=np.int64)
         self.collisions_agents = np.zeros(b, dtype=np.int64)
@@ -140,7 +140,6 @@ class BatchedCore:
             reg = core.regions
             need["parts"] = max(need["parts"], reg.num_parts)
             need["edges"] = max(need["edges"], reg.num_edges, 1)
-            need["width"] = max(need["width"], reg.direction_edges.shape[-1])
             need["slots"] = max(need["slots"], core.cache.num_used)
         if all(need[k] <= self.cap[k] for k in need):
             return
@@ -148,13 +147,13 @@ class BatchedCore:
         self.cap = {k: max(v, self.cap[k]) + (v > self.cap[k]) * (v // 4) for k, v in need.items()}
         b, n, c = self.num_envs, self.num_agents * self.num_envs, self.cap
         ih, iw = self.cores[0].cache.interior_shape
-        self.part_edges = np.zeros((b, c["parts"], 5), dtype=bool)
-        self.direction_edges = np.full((b, c["parts"], 4, c["width"]), -1, dtype=np.int64)
-        self.direction_dst = np.full((b, c["parts"], 4, c["width"]), c["parts"], dtype=np.int64)
+        # per agent and part of its instance: the part edge the env's rule takes in each direction 1..4
+        # (`RegionRoutes.next_edges`) and its destination's hop count to the agent's goal part
+        self.choice_edge = np.full((n, c["parts"], 4), -1, dtype=np.int64)
+        self.choice_dist = np.full((n, c["parts"], 4), UNREACHABLE, dtype=np.int32)
         self.edge_dst = np.zeros((b, c["edges"]), dtype=np.int64)
         self.edge_slot = np.zeros((b, c["edges"]), dtype=np.int64)
         self.num_edges = np.zeros(b, dtype=np.int64)
-        self.agent_dist = np.full((n, c["parts"] + 1), UNREACHABLE, dtype=np.int32)
         self.store = np.zeros((b * c["slots"], ih, iw, 4), dtype=np.uint8)
         self._store_view = np.lib.stride_tricks.sliding_window_view(self.store, (self.fov,) * 2, (1, 2))
         if old_slots:  # instances already running keep their own slots, at the new offsets
@@ -174,19 +173,17 @@ class BatchedCore:
         self.blocked[i * hw * 5 : (i + 1) * hw * 5] = sim.blocked
         self.mask_table[cells] = core.observer.mask_table
         self.cell_part[cells] = reg.cell_part
-        p, e, width = reg.num_parts, reg.num_edges, reg.direction_edges.shape[-1]
-        self.part_edges[i] = False
-        self.part_edges[i, :p] = reg.part_edges
-        self.direction_edges[i] = -1
-        self.direction_edges[i, :p, :, :width] = reg.direction_edges
-        self.direction_dst[i] = c["parts"]
-        self.direction_dst[i, :p, :, :width] = np.where(reg.direction_dst >= p, c["parts"], reg.direction_dst)
+        p, e = reg.num_parts, reg.num_edges
         self.num_edges[i] = e
         self.edge_dst[i, :e] = reg.edge_dst
         self.edge_slot[i, :e] = cache.key_slot[:e]
         agents = slice(i * m, (i + 1) * m)
-        self.agent_dist[agents] = UNREACHABLE
-        self.agent_dist[agents, :p] = core.routes.dist[core.routes.row]
+        parts = np.broadcast_to(np.arange(p), (m, p))
+        edge, dist = core.routes.next_edges(np.arange(m)[:, None], parts)
+        self.choice_edge[agents] = -1
+        self.choice_edge[agents, :p] = edge
+        self.choice_dist[agents] = UNREACHABLE
+        self.choice_dist[agents, :p] = dist
         s = c["slots"]
         self.store[i * s : i * s + cache.num_used] = cache.store[: cache.num_used]
 
@@ -389,18 +386,11 @@ class BatchedCore:
         d = np.zeros(g.size, dtype=np.int64)
         edge = np.full(g.size, -1, dtype=np.int64)
         if np.count_nonzero(away):
-            ga, ia, pa = g[away], inst[away], part[away]
-            cand = self.direction_edges[ia, pa]  # (k, 4, L)
-            dist = self.agent_dist[ga[:, None, None], self.direction_dst[ia, pa]]
-            if cand.shape[-1] == 1:
-                cand, dist = cand[..., 0], dist[..., 0]
-            else:
-                pick = np.argmin(dist, axis=-1)
-                cand = np.take_along_axis(cand, pick[..., None], -1)[..., 0]
-                dist = np.take_along_axis(dist, pick[..., None], -1)[..., 0]
-            pick = np.argmin(dist + self._noise(ia, frozen) * 0.5, axis=1)
+            ga, pa = g[away], part[away]
+            dist = self.choice_dist[ga, pa]  # (k, 4)
+            pick = np.argmin(dist + self._noise(inst[away], frozen) * 0.5, axis=1)
             d[away] = pick + 1
-            edge[away] = cand[np.arange(pick.size), pick]
+            edge[away] = self.choice_edge[ga, pa, pick]
         region = self.region[g]
         next_part = np.where(d == 0, part, self.edge_dst[inst, edge])
         self.sub_dir[g] = d
