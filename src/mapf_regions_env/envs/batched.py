@@ -58,20 +58,26 @@ class BatchedCore:
         n = b * m
         self.inst = np.repeat(np.arange(b), m)  # instance of each global agent
         self.ids = np.arange(n)
-        self.cell_base = self.inst * self.hw
-        self.next_cell = np.zeros(b * self.hw * 5, dtype=np.int64)
+        self._ids32 = self.ids.astype(np.int32)
+        # Per-cell tables in small dtypes: the step gathers from them at random cells, so their size
+        # (cache misses) matters more than a cast of the (B * M,) result.
+        local = np.arange(b * self.hw) % self.hw
+        rows, cols = np.divmod(local, w)
+        self._cell_row, self._cell_col = rows.astype(np.int32), cols.astype(np.int32)
+        self._cell_region = np.zeros(b * self.hw, dtype=np.int32)  # global cell -> its region
+        self.next_cell = np.zeros(b * self.hw * 5, dtype=np.int32)
         self.blocked = np.zeros(b * self.hw * 5, dtype=bool)
         self.mask_table = np.zeros((b * self.hw, 5), dtype=np.int8)
-        self.occ = np.full(b * self.hw, -1, dtype=np.int64)
-        self._claim = np.empty(b * self.hw, dtype=np.int64)
+        self.occ = np.full(b * self.hw, -1, dtype=np.int32)
+        self._claim = np.empty(b * self.hw, dtype=np.int32)
         self._mark = np.zeros(b * self.hw, dtype=bool)
         # one padded grid per instance for both FoV maps: 1 obstacle (and off the map), 2 agent, else 0
         self.grid = np.ones((b, h + 2 * r, w + 2 * r), dtype=np.uint8)
         self._grid_view = np.lib.stride_tricks.sliding_window_view(self.grid, (cfg.fov,) * 2, (1, 2))
-        rows, cols = np.divmod(np.arange(b * self.hw) % self.hw, w)
         pad = (h + 2 * r) * (w + 2 * r)
-        self._grid_index = np.arange(b * self.hw) // self.hw * pad + (rows + r) * (w + 2 * r) + cols + r
-        self.cell_part = np.full(b * self.hw, -1, dtype=np.int64)
+        grid_index = np.arange(b * self.hw) // self.hw * pad + (rows + r) * (w + 2 * r) + cols + r
+        self._grid_index = grid_index.astype(np.int32)
+        self.cell_part = np.full(b * self.hw, -1, dtype=np.int32)
         self.cap = {"parts": 0, "edges": 0, "slots": 0}
         self.loaded = np.zeros(b, dtype=bool)
         self.t = np.zeros(b, dtype=np.int64)
@@ -81,8 +87,8 @@ class BatchedCore:
         for name, dtype in (
             ("pos", np.int64),
             ("goal", np.int64),
-            ("row", np.int64),
-            ("col", np.int64),
+            ("row", np.int32),  # int32 like the cell tables; agent_info returns int64 copies
+            ("col", np.int32),
             ("on_goal", bool),
             ("arrival", np.int64),
             ("moves", np.int64),
@@ -223,6 +229,7 @@ class BatchedCore:
         self.grid[i] = np.pad(core.instance.obstacles.astype(np.uint8), self.radius, constant_values=1)
         self.grid.reshape(-1)[self._grid_index[self.pos[a]]] = 2
         self._regions = core.regions  # the region grid is the same for every instance of one map side
+        self._cell_region[i * hw : (i + 1) * hw] = core.regions.cell_region_flat
 
     # ------------------------------------------------------------------- step
     def step(self, actions: np.ndarray, frozen: np.ndarray | None = None) -> np.ndarray:
@@ -238,7 +245,7 @@ class BatchedCore:
             channels = self.store[self.slot, self.row + centre[:, 0], self.col + centre[:, 1]]
         # --- the simulator's collision rules (simulator.Simulator.step), counts per instance
         move = pos * 5 + a
-        target = self.next_cell[move]
+        target = self.next_cell[move].astype(np.int64)
         hit_obstacle = self.blocked[move]
         moved = target != pos
         hit_agent = np.zeros(pos.size, dtype=bool)
@@ -252,7 +259,7 @@ class BatchedCore:
                 target[swap] = pos[swap]
                 hit_agent = swap
                 moved &= ~swap
-        claim, ids = self._claim, self.ids
+        claim, ids = self._claim, self._ids32
         claim[target] = ids
         if np.count_nonzero(claim[target] != ids):
             hit_agent = hit_agent.copy()
@@ -265,7 +272,7 @@ class BatchedCore:
         flat[self._grid_index[pos]] = 0
         flat[self._grid_index[target]] = 2
         self.pos = target
-        self.row, self.col = np.divmod(target - self.cell_base, self.width)
+        self.row, self.col = self._cell_row[target], self._cell_col[target]
         self.t += 1
         on_goal = target == self.goal
         arrived = on_goal > self.on_goal
@@ -278,7 +285,7 @@ class BatchedCore:
         collided = hit_obstacle | hit_agent
         self.collided = collided
         # --- the intrinsic reward (rewards.IntrinsicReward), per instance
-        region = self._regions.cell_region_flat[target - self.cell_base].astype(np.int64)
+        region = self._cell_region[target].astype(np.int64)
         changed = region != self.region
         any_changed = np.count_nonzero(changed) > 0
         bonus = None
@@ -324,7 +331,7 @@ class BatchedCore:
     ) -> np.ndarray:
         """`Simulator._undo_vertex_conflicts` over all instances at once; CA pairs per instance."""
         ca = np.zeros(self.num_envs, dtype=np.int64)
-        claim, ids, mark = self._claim, self.ids, self._mark
+        claim, ids, mark = self._claim, self._ids32, self._mark
         while True:  # claim[target] holds the last writer: a cell with 2+ agents has a loser
             shared = target[claim[target] != ids]
             if not shared.size:
@@ -469,8 +476,8 @@ class BatchedCore:
         """`MAPFCore.agent_info` of every instance, each (B, M)."""
         shape = (self.num_envs, self.num_agents)
         return {
-            "row": self.row.reshape(shape).copy(),
-            "col": self.col.reshape(shape).copy(),
+            "row": self.row.reshape(shape).astype(np.int64),
+            "col": self.col.reshape(shape).astype(np.int64),
             "region": self.region.reshape(shape).copy(),
             "subgoal_region": self.sub_target.reshape(shape).copy(),
             "subgoal_direction": self.sub_dir.reshape(shape).copy(),
@@ -479,7 +486,8 @@ class BatchedCore:
 
     def positions(self) -> np.ndarray:
         """(B, M, 2) int64 (row, col)."""
-        return np.stack([self.row, self.col], axis=1).reshape(self.num_envs, self.num_agents, 2)
+        rc = np.stack([self.row, self.col], axis=1).astype(np.int64)
+        return rc.reshape(self.num_envs, self.num_agents, 2)
 
     def state(self) -> np.ndarray:
         """(B, 3, H, W) uint8: obstacles, agents, goals of every instance."""
