@@ -44,7 +44,7 @@ METRIC_NAMES = (
 class BatchedCore:
     """`num_envs` independent `MAPFCore` episodes as (B, M) arrays, stepped by one vectorised call."""
 
-    def __init__(self, config: EnvConfig, num_envs: int, block_size: int = 1024):
+    def __init__(self, config: EnvConfig, num_envs: int, block_size: int = 1024, headroom: float = 0.25):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
         self.num_envs = b = int(num_envs)
@@ -79,6 +79,7 @@ class BatchedCore:
         self._grid_index = grid_index.astype(np.int32)
         self.cell_part = np.full(b * self.hw, -1, dtype=np.int32)
         self.cap = {"parts": 0, "edges": 0, "slots": 0}
+        self.headroom = headroom  # spare capacity when the padded tables grow
         self.loaded = np.zeros(b, dtype=bool)
         self.t = np.zeros(b, dtype=np.int64)
         self.collisions_agents = np.zeros(b, dtype=np.int64)
@@ -150,7 +151,8 @@ class BatchedCore:
         if all(need[k] <= self.cap[k] for k in need):
             return
         old_slots = self.cap["slots"]
-        self.cap = {k: max(v, self.cap[k]) + (v > self.cap[k]) * (v // 4) for k, v in need.items()}
+        grow = {k: v > self.cap[k] for k, v in need.items()}
+        self.cap = {k: max(v, self.cap[k]) + int(grow[k] * v * self.headroom) for k, v in need.items()}
         b, n, c = self.num_envs, self.num_agents * self.num_envs, self.cap
         ih, iw = self.cores[0].cache.interior_shape
         # per agent and part of its instance: the part edge the env's rule takes in each direction 1..4
