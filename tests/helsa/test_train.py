@@ -90,7 +90,8 @@ def read_csv_rows(path: Path) -> list[list[str]]:
 
 # ------------------------------------------------------------------------------------------ resume
 def test_resumed_run_equals_an_unbroken_run(tmp_path):
-    base = ["+experiment=smoke", *QUIET]
+    # no wall-clock cap: the frame counts alone decide where each run stops, however loaded the machine
+    base = ["+experiment=smoke", *QUIET, "max_train_time_s=null"]
     whole = train(load_config([*base, "total_frames=320"]), out_dir=tmp_path / "whole", progress=False)
     part = train(load_config([*base, "total_frames=128"]), out_dir=tmp_path / "part", progress=False)
     assert part["counters"]["iterations"] == 2
