@@ -21,7 +21,6 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from ..config import EnvConfig
-from ..regions import UNREACHABLE
 from .core import MAPFCore
 from .joint import joint_observation_space
 from .primitive import make_core
@@ -39,6 +38,8 @@ METRIC_NAMES = (
     "average_moves",
     "steps",
 )
+
+NO_ROUTE = np.iinfo(np.int64).max // 4  # route cost of a part slot past an instance's own parts
 
 
 class BatchedCore:
@@ -156,9 +157,10 @@ class BatchedCore:
         b, n, c = self.num_envs, self.num_agents * self.num_envs, self.cap
         ih, iw = self.cores[0].cache.interior_shape
         # per agent and part of its instance: the part edge the env's rule takes in each direction 1..4
-        # (`RegionRoutes.next_edges`) and its destination's hop count to the agent's goal part
+        # (`RegionRoutes.next_edges`) and that edge's route cost (hops to the goal part, then the
+        # crossings' distance from the goal; `routing.route_choice` takes the cheapest)
         self.choice_edge = np.full((n, c["parts"], 4), -1, dtype=np.int64)
-        self.choice_dist = np.full((n, c["parts"], 4), UNREACHABLE, dtype=np.int32)
+        self.choice_cost = np.full((n, c["parts"], 4), NO_ROUTE, dtype=np.int64)
         self.edge_dst = np.zeros((b, c["edges"]), dtype=np.int64)
         self.edge_slot = np.zeros((b, c["edges"]), dtype=np.int64)
         self.num_edges = np.zeros(b, dtype=np.int64)
@@ -187,11 +189,11 @@ class BatchedCore:
         self.edge_slot[i, :e] = cache.key_slot[:e]
         agents = slice(i * m, (i + 1) * m)
         parts = np.broadcast_to(np.arange(p), (m, p))
-        edge, dist = core.routes.next_edges(np.arange(m)[:, None], parts)
+        edge, _, cost = core.routes.next_edges(np.arange(m)[:, None], parts)
         self.choice_edge[agents] = -1
         self.choice_edge[agents, :p] = edge
-        self.choice_dist[agents] = UNREACHABLE
-        self.choice_dist[agents, :p] = dist
+        self.choice_cost[agents] = NO_ROUTE
+        self.choice_cost[agents, :p] = cost
         s = c["slots"]
         self.store[i * s : i * s + cache.num_used] = cache.store[: cache.num_used]
 
@@ -396,8 +398,8 @@ class BatchedCore:
         edge = np.full(g.size, -1, dtype=np.int64)
         if np.count_nonzero(away):
             ga, pa = g[away], part[away]
-            dist = self.choice_dist[ga, pa]  # (k, 4)
-            pick = np.argmin(dist + self._noise(inst[away], frozen) * 0.5, axis=1)
+            cost = self.choice_cost[ga, pa]  # (k, 4)
+            pick = np.argmin(cost + self._noise(inst[away], frozen) * 0.5, axis=1)
             d[away] = pick + 1
             edge[away] = self.choice_edge[ga, pa, pick]
         region = self.region[g]
