@@ -12,6 +12,7 @@ from mapf_regions_env.controllers import GreedyController, HeuristicFollower, Sh
 from mapf_regions_env.envs.core import MAPFCore
 from mapf_regions_env.envs.options import OptionsJointEnv
 from mapf_regions_env.instances import generate_instance
+from mapf_regions_env.planners import PIBTController
 from mapf_regions_env.routing import shortest_route
 
 
@@ -25,7 +26,7 @@ def lone_run(inst: Instance, region, controller, agent: int = 0, **cfg):
     part = int(core.part[0])
     hops = [int(core.routes.distance(zero, core.part)[0])]
     while not (core.terminated or core.truncated):
-        obs, _ = core.step(controller(obs))
+        obs, _ = core.step(controller({**obs, "position": core.positions()}))
         if core.part[0] != part:
             part = int(core.part[0])
             hops.append(int(core.routes.distance(zero, core.part)[0]))
@@ -84,7 +85,7 @@ U_TURN = """
 )
 def test_lone_agent_escapes_the_hand_built_traps(text, region, start, goal):
     inst = make_instance(text, [start], [goal])
-    for controller in (HeuristicFollower(), GreedyController(seed=0)):
+    for controller in (HeuristicFollower(), GreedyController(seed=0), PIBTController(seed=0)):
         reached, steps, lb, hops = lone_run(inst, region, controller, max_episode_steps=200)
         assert reached and steps == lb, (controller, steps, lb, hops)  # shortest paths, here
         assert descends(hops), hops
@@ -108,6 +109,7 @@ def test_every_lone_agent_reaches_its_goal_on_random_maps(size, region, density)
             assert reached and descends(hops), (seed, agent, hops)
     inst = generate_instance(size, 4, density, seed=99)
     assert lone_run(inst, region, GreedyController(seed=0), 0)[0]
+    assert lone_run(inst, region, PIBTController(seed=0), 1)[0]
 
 
 def test_options_route_policy_agrees_with_the_env_rule():
