@@ -22,8 +22,9 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from mapf_regions_env.envs.batched import METRIC_NAMES, BatchedCore
+from mapf_regions_env.envs.batched import BatchedCore
 from mapf_regions_env.envs.primitive import make_core
+from mapf_regions_env.simulator import METRIC_NAMES
 
 from .envs import GROUP, METRICS_PREFIX
 

@@ -39,20 +39,9 @@ from .envs.options import OptionsJointEnv
 from .instances import TABLE_I, generate_instance
 from .movingai import load_movingai, read_scen
 from .planners import PIBTController
+from .simulator import METRIC_NAMES
 
-METRICS = (
-    "success",
-    "average_steps",
-    "makespan",
-    "collisions_agents",
-    "collisions_obstacles",
-    "average_steps_lb",
-    "makespan_lb",
-    "average_steps_ratio",
-    "makespan_ratio",
-    "average_moves",
-    "steps",
-)
+METRICS = METRIC_NAMES  # the CSV columns of every case's metrics
 
 
 @dataclass

@@ -19,6 +19,21 @@ import numpy as np
 from .instances import Instance
 from .regions import DELTAS
 
+# The keys of `Simulator.metrics()`, in order (the harness's CSV columns).
+METRIC_NAMES = (
+    "success",
+    "average_steps",
+    "makespan",
+    "collisions_agents",
+    "collisions_obstacles",
+    "average_steps_lb",
+    "makespan_lb",
+    "average_steps_ratio",
+    "makespan_ratio",
+    "average_moves",
+    "steps",
+)
+
 
 @dataclass
 class StepEvents:

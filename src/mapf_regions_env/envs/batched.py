@@ -25,20 +25,6 @@ from .core import MAPFCore
 from .joint import joint_observation_space
 from .primitive import make_core
 
-METRIC_NAMES = (
-    "success",
-    "average_steps",
-    "makespan",
-    "collisions_agents",
-    "collisions_obstacles",
-    "average_steps_lb",
-    "makespan_lb",
-    "average_steps_ratio",
-    "makespan_ratio",
-    "average_moves",
-    "steps",
-)
-
 NO_ROUTE = np.iinfo(np.int64).max // 4  # route cost of a part slot past an instance's own parts
 
 
