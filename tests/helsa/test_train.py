@@ -279,20 +279,26 @@ LEARN = [
 ]
 
 
-def test_lower_level_training_raises_the_subgoal_success_rate(tmp_path):
+def test_lower_level_training_raises_the_subgoal_success_rate(tmp_path, monkeypatch):
     """Fixed seeds; fails if training does not lift the controller clearly above the untrained one.
 
     Measured on the 2-core dev machine (deterministic in-process, greedy policies, 120 agent-episodes,
-    first subgoal within 6 steps): untrained 0.192, trained 0.283 (the same after 8192 or 10240 frames)
-    since H~ marks only the route's chosen directions (it was 0.158 -> 0.317 before); about 90 s.
+    first subgoal within 6 steps, one torch thread): untrained 0.192, trained 0.283 (also after 8192
+    or 10240 frames) since H~ marks only the route's chosen directions (0.158 -> 0.317 before); ~60 s.
     The imitation learning test (test_imitation.py) is the stronger check of learning."""
+    # one torch thread: the run is bit-for-bit deterministic only for a fixed thread count
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    threads = torch.get_num_threads()
     cfg = load_config([*LEARN, "total_frames=6144"])
     seeds, window = range(10_000, 10_040), 6
     torch.manual_seed(0)
     untrained = HELSAPolicy(build_models(cfg).actor, meta_mode="shortest_route")
     before = subgoal_success_rate(untrained.low_level, env_kwargs(cfg), seeds, window)
-    result = train(cfg, out_dir=tmp_path, progress=False)
-    trained = load_helsa_policy(result["checkpoint"])
-    after = subgoal_success_rate(trained.low_level, env_kwargs(cfg), seeds, window)
+    try:
+        result = train(cfg, out_dir=tmp_path, progress=False)
+        trained = load_helsa_policy(result["checkpoint"])
+        after = subgoal_success_rate(trained.low_level, env_kwargs(cfg), seeds, window)
+    finally:
+        torch.set_num_threads(threads)
     print(f"subgoal success within {window} steps: untrained {before:.3f}, trained {after:.3f}")
     assert after >= before + 0.075
