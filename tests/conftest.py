@@ -1,10 +1,12 @@
-"""Shared helpers: tiny hand-drawn maps and an independent plain-Python BFS."""
+"""Shared helpers: tiny hand-drawn maps, an independent plain-Python BFS, and (for the HELSA tests,
+importing torch lazily) an untrained smoke checkpoint and a one-torch-thread fixture."""
 
 from __future__ import annotations
 
 from collections import deque
 
 import numpy as np
+import pytest
 
 from mapf_regions_env.instances import Instance
 
@@ -53,3 +55,30 @@ def plain_channels(dist: np.ndarray, center, fov: int) -> np.ndarray:
                 if 0 <= nr < h and 0 <= nc < w and dist[nr, nc] < dist[r, c]:
                     out[ch, i, j] = 1
     return out
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Tiny networks on a few agents: one torch thread is faster than two that wait for each other."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """An untrained smoke-experiment checkpoint (its moves' values do not matter, its shape does)."""
+    import torch
+
+    from helsa_torchrl.checkpoint import save_checkpoint
+    from helsa_torchrl.config import load_config
+    from helsa_torchrl.models import build_models
+
+    smoke = load_config(["+experiment=smoke"])
+    torch.manual_seed(0)
+    models = build_models(smoke)
+    path = tmp_path_factory.mktemp("ckpt") / "untrained.pt"
+    return save_checkpoint(path, modules=models.modules(), optimizers={}, counters={}, config=smoke)

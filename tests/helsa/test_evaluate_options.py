@@ -13,12 +13,9 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 
-from helsa_torchrl.checkpoint import save_checkpoint
 from helsa_torchrl.config import load_config, validate
 from helsa_torchrl.evaluate import evaluate_checkpoint
-from helsa_torchrl.models import build_models
 from mapf_regions_env.instances import generate_instance
 from mapf_regions_env.movingai import save_movingai
 
@@ -28,22 +25,7 @@ _CANDIDATES = [base / "shared" / "data" / "movingai" for base in (REPO.parent, R
 DATA = next((path for path in _CANDIDATES if path.is_dir()), _CANDIDATES[0])
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    """Tiny networks on a few agents: one torch thread is faster than two that wait for each other."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory) -> Path:
-    smoke = load_config(["+experiment=smoke"])
-    torch.manual_seed(0)
-    models = build_models(smoke)
-    path = tmp_path_factory.mktemp("ckpt") / "untrained.pt"
-    return save_checkpoint(path, modules=models.modules(), optimizers={}, counters={}, config=smoke)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -12,13 +12,10 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 
 pytest.importorskip("matplotlib")
 
-from helsa_torchrl.checkpoint import save_checkpoint  # noqa: E402
 from helsa_torchrl.config import load_config  # noqa: E402
-from helsa_torchrl.models import build_models  # noqa: E402
 from helsa_torchrl.reproduce import plan, reproduce, table3_markdown  # noqa: E402
 from mapf_regions_env.instances import generate_instance  # noqa: E402
 from mapf_regions_env.movingai import save_movingai  # noqa: E402
@@ -27,22 +24,7 @@ REPO = Path(__file__).resolve().parents[2]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    """Tiny networks on a few agents: one torch thread is faster than two that wait for each other."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory) -> Path:
-    smoke = load_config(["+experiment=smoke"])
-    torch.manual_seed(0)
-    models = build_models(smoke)
-    path = tmp_path_factory.mktemp("ckpt") / "untrained.pt"
-    return save_checkpoint(path, modules=models.modules(), optimizers={}, counters={}, config=smoke)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
