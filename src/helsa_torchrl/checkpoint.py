@@ -18,6 +18,14 @@ buffers only from checkpoints you trust. `ReplayBuffer.dumps(dir)` / `loads(dir)
 a folder of memory-mapped files (and copy the trees element by element in Python), which does not fit
 a single atomic file.
 
+Provenance: a checkpoint may record the command that made the run (``command``) and the source's git
+commit (``git_commit``, None outside a git checkout); `checkpoint_info` returns both (None for files
+written before they were recorded).
+
+A *policy file* (`export_policy`, ``policy.pt`` beside a run's ``last.pt``) is the same format with
+only what inference needs: the policy networks' state dicts, the config, the counters and the
+provenance; no optimizers, replay buffers or RNG states.
+
 RNG states saved and restored: Python's `random`, NumPy's global generator (TorchRL's
 `PrioritizedSampler` draws from `np.random` when the buffer has no torch generator, so this matters for
 a reproducible resume), an optional `np.random.Generator` (`np_generator=`), torch's CPU generator, and
@@ -31,6 +39,7 @@ import io
 import numbers
 import os
 import random
+import subprocess
 import tempfile
 import time
 from collections import OrderedDict
@@ -48,6 +57,7 @@ VERSION = 1
 _REQUIRED = ("format", "version", "modules", "optimizers", "counters", "rng", "replay_buffers")
 _SAFE_SCALARS = (type(None), bool, int, float, str, bytes)  # exact types: subclasses do not load safely
 _SAFE_OBJECTS = (torch.Tensor, torch.Size, torch.dtype, torch.device)
+POLICY_MODULES = ("actor", "qnet")  # what `load_helsa_policy` restores: the controller and the upper Q net
 
 
 def save_checkpoint(
@@ -60,6 +70,8 @@ def save_checkpoint(
     config: Any = None,
     extra: Mapping[str, Any] | None = None,
     np_generator: np.random.Generator | None = None,
+    command: str | None = None,
+    git_commit: str | None = None,
 ) -> Path:
     """Write a checkpoint atomically to `path` (its folder is created); returns the path.
 
@@ -67,6 +79,7 @@ def save_checkpoint(
     (stored resolved, as plain containers). extra: anything `torch.load(weights_only=True)` reads back
     (None, bool, int, float, str, bytes, tensors, and lists/tuples/sets/dicts of them), e.g. an LR
     scheduler's `state_dict()`; anything else raises `TypeError` here rather than at load time.
+    command / git_commit: the run's provenance (e.g. `hydra_command`, `source_commit`).
     """
     path = Path(path)
     _check_mapping("modules", modules, nn.Module)
@@ -86,6 +99,9 @@ def save_checkpoint(
         torch.save(rb.state_dict(), blob)
         buffers[name] = {"class": type(rb).__qualname__, "capacity": _capacity(rb), "state": blob.getvalue()}
 
+    for key, value in (("command", command), ("git_commit", git_commit)):
+        if value is not None and not isinstance(value, str):
+            raise TypeError(f"{key} must be a str or None, got {type(value).__name__}")
     payload = {
         "format": FORMAT,
         "version": VERSION,
@@ -98,7 +114,61 @@ def save_checkpoint(
         "extra": extra_data,
         "rng": _rng_state(np_generator),
         "replay_buffers": buffers,
+        "command": command,
+        "git_commit": git_commit,
     }
+    return _write(path, payload)
+
+
+def export_policy(
+    src: str | os.PathLike, dst: str | os.PathLike, modules: tuple[str, ...] = POLICY_MODULES
+) -> Path:
+    """Write the policy file of checkpoint `src` to `dst` (atomically): its `modules`' state dicts, config,
+    counters, extra and provenance, without optimizers, replay buffers or RNG states; returns `dst`.
+    A `src` without one of `modules` raises `ValueError` naming it."""
+    src = Path(src)
+    data = _read(src, "cpu")
+    missing = [name for name in modules if name not in data["modules"]]
+    if missing:
+        raise ValueError(f"checkpoint {src} has no module(s) {missing} (has {sorted(data['modules'])})")
+    payload = {
+        "format": FORMAT,
+        "version": VERSION,
+        "created": data.get("created"),
+        "torch_version": data.get("torch_version"),
+        "modules": {name: data["modules"][name] for name in modules},
+        "optimizers": {},
+        "counters": dict(data["counters"]),
+        "config": data["config"],
+        "extra": data["extra"],
+        "rng": None,  # a policy file restores no RNG state
+        "replay_buffers": {},
+        "command": data.get("command"),
+        "git_commit": data.get("git_commit"),
+    }
+    return _write(Path(dst), payload)
+
+
+def source_commit() -> str | None:
+    """The git commit of this package's source checkout (None when it is not one, or git is missing)."""
+    package = Path(__file__).resolve().parent
+    try:
+        top = subprocess.run(
+            ["git", "-C", str(package), "rev-parse", "--show-toplevel", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.split()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    # an installed copy inside some other repository is not this package's checkout
+    if len(top) != 2 or Path(top[0]).resolve() / "src" / package.name != package:
+        return None
+    return top[1]
+
+
+def _write(path: Path, payload: dict[str, Any]) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -168,7 +238,9 @@ def load_checkpoint(
                 f"replay buffer {name!r} is unreadable ({type(err).__name__}: {_first_line(err)})"
             )
     rng = data["rng"]
-    if restore_rng and np_generator is not None:
+    if restore_rng and rng is None:
+        problems.append("no RNG states (a policy file): load it with restore_rng=False")
+    elif restore_rng and np_generator is not None:
         saved_gen = rng.get("np_generator")
         if saved_gen is None:
             problems.append("no np.random.Generator state (none was passed to save_checkpoint)")
@@ -194,12 +266,15 @@ def load_checkpoint(
         "extra": data["extra"],
         "created": data.get("created"),
         "torch_version": data.get("torch_version"),
+        "command": data.get("command"),
+        "git_commit": data.get("git_commit"),
     }
 
 
 def checkpoint_info(path: str | os.PathLike) -> dict[str, Any]:
-    """What a checkpoint holds, without restoring anything: counters, config, extra, and the names of its
-    modules, optimizers and replay buffers (e.g. to rebuild the networks from its config first)."""
+    """What a checkpoint holds, without restoring anything: counters, config, extra, the names of its
+    modules, optimizers and replay buffers (e.g. to rebuild the networks from its config first), the
+    provenance (``command``, ``git_commit``) and the file's size in bytes."""
     path = Path(path)
     data = _read(path, "cpu")
     return {
@@ -211,6 +286,9 @@ def checkpoint_info(path: str | os.PathLike) -> dict[str, Any]:
         "replay_buffers": sorted(data["replay_buffers"]),
         "created": data.get("created"),
         "torch_version": data.get("torch_version"),
+        "command": data.get("command"),
+        "git_commit": data.get("git_commit"),
+        "size_bytes": path.stat().st_size,
     }
 
 

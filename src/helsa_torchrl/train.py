@@ -2,7 +2,9 @@
 
 `train` reads top to bottom: `build_run` (networks, losses, optimisers, envs, collector, logger; a
 resumed run's state), the optional `imitation_phase`, then a loop of `lower_phase` and `upper_phase`
-one iteration at a time, then the checkpoint and the evaluation.
+one iteration at a time, then the checkpoint (``last.pt``; ``policy.pt``, its networks only, for
+inference) and the evaluation. Every checkpoint records the command line that made the run and the
+source's git commit (`checkpoint_info`).
 
 (0) **Imitation warm start** (``algorithm.imitation.episodes`` > 0; not in the paper, see
     `helsa_torchrl.imitation`). Expert episodes (PIBT) of the primitive env, played on its arrays,
@@ -58,6 +60,7 @@ import copy
 import functools
 import math
 import random
+import shlex
 import sys
 import time
 from collections.abc import Iterator
@@ -79,7 +82,7 @@ from torchrl.objectives import HardUpdate, SoftUpdate, ValueEstimators
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
-from .checkpoint import load_checkpoint, save_checkpoint
+from .checkpoint import export_policy, load_checkpoint, save_checkpoint, source_commit
 from .config import conf_dir, config_to_dict, env_kwargs, resolve_device, resolve_out_dir, validate
 from .envs import GROUP, make_batched_env, make_options_env, make_primitive_env
 from .imitation import collect_rollouts, fit, make_buffer, make_expert
@@ -106,12 +109,14 @@ __all__ = [
     "imitation_phase",
     "lower_phase",
     "main",
+    "run_command",
     "train",
     "upper_phase",
 ]
 
 CHECKPOINT_NAME = "last.pt"
 IMITATION_CHECKPOINT_NAME = "imitation.pt"  # the policy right after the imitation phase
+POLICY_NAME = "policy.pt"  # the run's result for inference only (`export_policy` of the last checkpoint)
 METRICS = ("success", "average_steps", "makespan", "collisions_agents", "collisions_obstacles")
 
 
@@ -178,6 +183,16 @@ def make_optimizer(
     return torch.optim.Adam(params, lr=lr, eps=eps)
 
 
+def run_command(module: str = "helsa_torchrl.train") -> str | None:
+    """``python -m MODULE override ...``, this run's command line rebuilt from Hydra's task overrides
+    (shell-quoted); None outside a Hydra run (e.g. `train` called in-process)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return None
+    return shlex.join(["python", "-m", module, *HydraConfig.get().overrides.task])
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
@@ -234,6 +249,8 @@ class Run:
     timing: dict[str, float] = field(default_factory=dict)
     success_ema: float | None = None
     imitation: dict[str, float] = field(default_factory=dict)  # the imitation phase's last round
+    command: str | None = None  # the command line that made the run (`run_command`)
+    git_commit: str | None = None  # the source's commit (`source_commit`)
 
     @property
     def learn_upper(self) -> bool:
@@ -254,6 +271,8 @@ class Run:
             counters=self.counters,
             replay_buffers={"upper": self.rb} if self.learn_upper else None,
             config=self.cfg,
+            command=self.command,
+            git_commit=self.git_commit,
         )
 
     def close(self) -> None:
@@ -406,6 +425,8 @@ def build_run(cfg: DictConfig, out_dir: str | Path | None) -> Run:
         optimizers=optimizers,
         logger=logger,
         timing=dict.fromkeys(("collect_s", "lower_update_s", "upper_rollout_s", "upper_update_s"), 0.0),
+        command=run_command(),
+        git_commit=source_commit(),
     )
 
 
@@ -629,9 +650,9 @@ def _set_meta_epsilon(run: Run, epsilon: float) -> None:
 
 # --------------------------------------------------------------------------------------------- train
 def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
-    """Train HELSA as `cfg` says; returns the counters, the last logged scalars, the checkpoint path, the
-    seconds spent per phase (``timing``) and (with ``eval_after_train``) the evaluation rows and table.
-    Raises `ValueError` for a bad config before any work (nothing written)."""
+    """Train HELSA as `cfg` says; returns the counters, the last logged scalars, the checkpoint and policy
+    file paths, the seconds spent per phase (``timing``) and (with ``eval_after_train``) the evaluation
+    rows and table. Raises `ValueError` for a bad config before any work (nothing written)."""
     validate(cfg)
     run = build_run(cfg, out_dir)
     counters, up = run.counters, cfg.algorithm.upper
@@ -682,11 +703,13 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
     bar.close()
     run.close()
     checkpoint_path = run.save(run.out / CHECKPOINT_NAME)
+    policy_path = export_policy(checkpoint_path, run.out / POLICY_NAME)
     result: dict[str, Any] = {
         "counters": dict(counters),
         "scalars": dict(run.scalars),
         "imitation": dict(run.imitation),
         "checkpoint": checkpoint_path,
+        "policy": policy_path,
         "timing": run.timing,  # seconds of this call (not of a resumed run's earlier part), per phase
     }
     if cfg.eval_after_train:
@@ -716,7 +739,7 @@ def main(cfg: DictConfig) -> None:
         print(f"helsa_torchrl.train: {err}", file=sys.stderr)
         sys.exit(2)
     result = train(cfg)
-    print(f"checkpoint: {result['checkpoint']}", file=sys.stderr)
+    print(f"checkpoint: {result['checkpoint']}, policy: {result['policy']}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ pytest.importorskip("torchrl")
 from torchrl.data import LazyTensorStorage, TensorDictPrioritizedReplayBuffer  # noqa: E402
 from torchrl.data import ReplayBuffer as PlainReplayBuffer  # noqa: E402
 
-from helsa_torchrl.checkpoint import checkpoint_info, load_checkpoint, save_checkpoint  # noqa: E402
+from helsa_torchrl.checkpoint import checkpoint_info, export_policy, load_checkpoint, save_checkpoint  # noqa: E402
 from helsa_torchrl.config import config_from_dict, load_config  # noqa: E402
 
 
@@ -154,6 +154,50 @@ def test_evaluation_loads_the_policy_only_and_reads_the_info(tmp_path, trained):
     load_checkpoint(path, {"actor": policy}, {}, restore_rng=False)
     assert torch.equal(policy[0].weight, net[0].weight)
     torch.load(path, weights_only=True)  # no pickled code outside the replay-buffer blobs
+
+
+def test_provenance_and_policy_export(tmp_path, trained):
+    """The command and commit are stored and exported; files written before they existed still load
+    (None); the export keeps the named networks only and refuses a file without one."""
+    net, opt = trained
+    path = save_checkpoint(
+        tmp_path / "c.pt",
+        modules={"actor": net, "qnet": make_net(hidden=16), "critic": make_net(hidden=32)},
+        optimizers={"actor": opt},
+        counters={"frames": 5},
+        replay_buffers={"upper": filled_buffer()},
+        config={"name": "x"},
+        command="python -m helsa_torchrl.train +experiment=x 'eval_scales=[40]'",
+        git_commit="0" * 40,
+    )
+    out = export_policy(path, tmp_path / "p.pt")
+    info = checkpoint_info(out)
+    assert info["modules"] == ["actor", "qnet"] and info["optimizers"] == info["replay_buffers"] == []
+    assert info["command"] == "python -m helsa_torchrl.train +experiment=x 'eval_scales=[40]'"
+    assert (
+        info["git_commit"] == "0" * 40
+        and info["config"] == {"name": "x"}
+        and info["counters"] == {"frames": 5}
+    )
+    policy = make_net(seed=3)
+    assert load_checkpoint(out, {"actor": policy}, {}, restore_rng=False)["command"] == info["command"]
+    assert torch.equal(policy[2].weight, net[2].weight)
+    with pytest.raises(ValueError, match=r"has no module\(s\) \['qnet'\]"):
+        export_policy(
+            save_checkpoint(tmp_path / "a.pt", modules={"actor": net}, optimizers={}, counters={}),
+            tmp_path / "q.pt",
+        )
+    assert not (tmp_path / "q.pt").exists()
+    # a file from before provenance was recorded
+    old = torch.load(path, weights_only=True)
+    del old["command"], old["git_commit"]
+    torch.save(old, tmp_path / "old.pt")
+    assert checkpoint_info(tmp_path / "old.pt")["command"] is None
+    assert (
+        load_checkpoint(tmp_path / "old.pt", {"actor": policy}, {}, restore_rng=False)["git_commit"] is None
+    )
+    with pytest.raises(TypeError, match="command must be a str"):
+        save_checkpoint(tmp_path / "b.pt", modules={}, optimizers={}, counters={}, command=["python"])
 
 
 @pytest.mark.parametrize("where", ["replace", "write"])

@@ -9,15 +9,19 @@ from __future__ import annotations
 
 import csv
 import os
+import re
+import shlex
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
-from helsa_torchrl.checkpoint import checkpoint_info
+import mapf_regions_env
+from helsa_torchrl.checkpoint import checkpoint_info, load_checkpoint, source_commit
 from helsa_torchrl.config import env_kwargs, load_config
 from helsa_torchrl.evaluate import evaluate_checkpoint, subgoal_success_rate
 from helsa_torchrl.models import HELSAPolicy, build_models, load_helsa_policy
@@ -172,7 +176,18 @@ def test_cli_train_and_evaluate(tmp_path, smoke_run):
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (tmp_path / "train" / "last.pt").is_file() and (tmp_path / "train" / "logs").is_dir()
-    checkpoint = smoke_run[0] / "last.pt"
+    # the checkpoint and the policy file record the command (Hydra's own overrides left out) and commit
+    command = shlex.join(
+        ["python", "-m", "helsa_torchrl.train", "+experiment=smoke", "total_frames=64", *QUIET]
+    )
+    for name in ("last.pt", "policy.pt"):
+        info = checkpoint_info(tmp_path / "train" / name)
+        assert info["command"] == command, name
+        assert info["git_commit"] == source_commit()
+    if (REPO / ".git").exists():
+        assert re.fullmatch(r"[0-9a-f]{40}", info["git_commit"] or ""), info["git_commit"]
+    # the evaluation CLI on the in-process run's policy file (checked against its last.pt below)
+    checkpoint = smoke_run[0] / "policy.pt"
     proc = run_module(
         "helsa_torchrl.evaluate",
         f"checkpoint={checkpoint}",
@@ -185,12 +200,51 @@ def test_cli_train_and_evaluate(tmp_path, smoke_run):
     rows = read_csv(tmp_path / "eval" / "results.csv")
     assert [r["scale"] for r in rows] == ["40x40/8"] * 2 and rows[0]["policy"] == "helsa:smoke"
     assert "| 40x40/8 | helsa:smoke (ours) | 2 |" in proc.stdout
-    # the same rows as the evaluation after training (same seeds, greedy policy)
+    # the same rows as the evaluation of last.pt after training (same seeds, greedy policy)
     after = read_csv(smoke_run[0] / "eval" / "results.csv")
     assert [r["success"] for r in rows] == [r["success"] for r in after]
     assert [r["collisions_agents"] for r in rows] == [r["collisions_agents"] for r in after]
     proc = run_module("helsa_torchrl.evaluate", f"hydra.run.dir={tmp_path / 'hydra3'}")
     assert proc.returncode == 2 and "checkpoint=PATH" in proc.stderr
+
+
+def test_policy_file_is_the_networks_of_the_last_checkpoint(smoke_run, tmp_path):
+    """policy.pt: the actor and the upper Q net, config, counters and command; no optimizers, replay
+    buffers or RNG states; much smaller than last.pt, and the same moves. The export CLI writes it too."""
+    out, result = smoke_run[0], smoke_run[1]
+    assert result["policy"] == out / "policy.pt"
+    full, policy = checkpoint_info(out / "last.pt"), checkpoint_info(out / "policy.pt")
+    assert policy["modules"] == ["actor", "qnet"] and policy["optimizers"] == []
+    assert full["replay_buffers"] == ["upper"] and policy["replay_buffers"] == []
+    for key in ("config", "counters", "command", "git_commit", "created"):
+        assert policy[key] == full[key], key
+    assert policy["size_bytes"] * 4 < full["size_bytes"], (policy["size_bytes"], full["size_bytes"])
+    with pytest.raises(ValueError, match="no RNG states"):
+        load_checkpoint(out / "policy.pt", {}, {}, restore_rng=True)
+    proc = run_module("helsa_torchrl.export", str(out / "last.pt"), str(tmp_path / "exported.pt"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert checkpoint_info(tmp_path / "exported.pt")["size_bytes"] == policy["size_bytes"]
+    proc = run_module("helsa_torchrl.export", str(tmp_path / "nope.pt"), str(tmp_path / "x.pt"))
+    assert (
+        proc.returncode == 2 and "nope.pt: no such file" in proc.stderr and not (tmp_path / "x.pt").exists()
+    )
+    # the same moves, greedy and sampled, over an episode's first steps
+    cfg = load_config(["+experiment=smoke"])
+    for greedy in (True, False):
+        a, b = (
+            load_helsa_policy(out / "last.pt", greedy=greedy),
+            load_helsa_policy(out / "policy.pt", greedy=greedy),
+        )
+        env = mapf_regions_env.parallel_env(level="primitive", **env_kwargs(cfg))
+        env.reset(seed=3)
+        obs = env.core.observe()
+        for step in range(8):
+            o = {**obs, "position": env.core.positions()}
+            torch.manual_seed(step)
+            moves = a.low_level(o)
+            torch.manual_seed(step)
+            np.testing.assert_array_equal(b.low_level(o), moves)
+            obs, _ = env.core.step(env.core.check_actions(moves))
 
 
 def test_sampled_evaluation_is_seeded_per_case(smoke_run, tmp_path):
