@@ -45,9 +45,11 @@ def step_checked(sim: Simulator, actions: np.ndarray) -> None:
     np.testing.assert_array_equal(sim.positions(), expected)
 
 
-def run_episode(instance, seed: int, steps: int = 60) -> tuple[MAPFCore, list[np.ndarray]]:
-    """A flat episode driven by PIBTController, each step checked; returns the core and positions."""
-    core = MAPFCore(EnvConfig(region_size=instance.shape, max_episode_steps=steps), instance)
+def run_episode(instance, seed: int, steps: int = 60, region_size=None) -> tuple[MAPFCore, list[np.ndarray]]:
+    """An episode driven by PIBTController (flat unless `region_size` is given: then the env's
+    region route), each step checked; returns the core and positions."""
+    regions = instance.shape if region_size is None else region_size
+    core = MAPFCore(EnvConfig(region_size=regions, max_episode_steps=steps), instance)
     obs = core.reset(seed)
     ctl = PIBTController(seed)
     seen = [core.positions()]
@@ -218,26 +220,65 @@ def test_controller_detects_a_new_episode():
     assert ctl._priorities.elapsed.max() == 0
 
 
-def test_priority_resets_on_a_new_subgoal():
-    """Under the hierarchy, an agent's elapsed time restarts exactly when its subgoal changes."""
+def test_priority_persists_across_new_subgoals():
+    """Under the hierarchy, an agent's elapsed time goes on through its subgoal changes (region
+    entries); it restarts on the goal vertex, or after the agent stood still for the stall limit."""
     inst = generate_instance((40, 40), 16, seed=2)
     core = MAPFCore(EnvConfig(region_size=10, max_episode_steps=60), inst)
     ctl = PIBTController(0)
     obs = core.reset(0)
-    resets = 0
+    crossings = 0
     keys = before = None
     for _ in range(40):
         actions = ctl({**obs, "position": core.positions()})
-        after = ctl._priorities.elapsed.copy()
+        prio = ctl._priorities
+        after = prio.elapsed.copy()
         if keys is not None:
-            changed = core.keys != keys
-            off_goal = ~core.sim.on_goal
-            assert (after[changed] == 0).all()
-            np.testing.assert_array_equal(after[~changed & off_goal], before[~changed & off_goal] + 1)
-            resets += changed.sum()
+            off = ~core.sim.on_goal
+            grew = after == before + 1
+            stall_restart = (after == 0) & (prio.stalled == 0)
+            assert (grew | stall_restart)[off].all() and (after[~off] == 0).all()
+            crossings += (off & grew & (core.keys != keys)).sum()
         keys, before = core.keys.copy(), after
         obs, _ = core.step(actions)
-    assert resets > 5
+    assert crossings > 5
+
+
+def test_crossing_onto_a_parked_goal_does_not_shuttle():
+    """A must cross from the right region into the middle one onto B's goal, the border's only
+    crossing; B, pushed off, can only step down. With priorities restarted at every new subgoal B
+    pushed A back across the border forever; now A keeps its priority, pushes B on and passes."""
+    text = """
+    .........@@....
+    ........@......
+    ..........@....
+    ..........@....
+    ..........@....
+    """
+    inst = make_instance(text, [(1, 13), (1, 9)], [(2, 1), (1, 9)])
+    for seed in range(3):
+        core, seen = run_episode(inst, seed, region_size=5)
+        assert core.terminated and core.sim.arrival[0] == core.sim.lower_bounds()[0] == 13
+        regions = [core.regions.cell_region[tuple(p[0])] for p in seen]
+        assert sum(a != b for a, b in zip(regions, regions[1:])) == 2  # right -> middle -> left
+
+
+def test_agents_stalled_in_a_dead_end_get_out():
+    """A heads for a dead end and pushes B, parked on the corridor, ahead of it into the dead end
+    for most seeds: PIBT alone holds them there for good (B has no cell left, A no other way). The
+    one of them stalled longer yields its priority: B leads out, and both reach their goals."""
+    text = """
+    @@@.@@@
+    .......
+    @@@.@@@
+    """
+    inst = make_instance(text, [(1, 6), (1, 3)], [(1, 0), (1, 3)])
+    trapped = 0
+    for seed in range(12):
+        core, seen = run_episode(inst, seed, steps=200)
+        assert core.terminated
+        trapped += any(p[1].tolist() == [1, 0] for p in seen)
+    assert trapped >= 6
 
 
 def test_shield_resolves_conflicting_argmax_and_keeps_uncontested_choices():

@@ -15,6 +15,7 @@ import numpy as np
 from ..regions import DELTAS, OPPOSITE
 
 _BLOCKED = -1  # the cell id of a masked candidate: permanently reserved, so never taken
+STALL_LIMIT = 10  # steps standing still off the goal after which an agent may yield its priority
 
 
 def _check_shape(name: str, value: np.ndarray, shape: tuple[int, ...]) -> None:
@@ -153,52 +154,55 @@ def _check_obs(obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.n
 
 
 class _Priorities:
-    """PIBT priorities kept across calls: 1 + steps since the agent's last new subgoal + a random
-    fraction fixed per episode; just the fraction on its goal vertex (distance 0: it yields to all).
+    """PIBT priorities kept across calls: 1 + steps since the agent last stood on its goal vertex (or
+    since the episode began) + a random fraction fixed per episode; just the fraction on the goal
+    vertex (distance 0: it yields to all).
 
-    A new subgoal shows as heuristic channels in the agent's view that differ from those the
-    previous observation showed for the same cells (a change that leaves every shared cell's
-    channels as they were is not seen, and changes nothing the agent could read); a new episode
-    shows as a change of M or of the view, or as a jump of any agent."""
+    The count goes on through subgoal changes: an agent that crosses region borders keeps the
+    priority it gained, so it wins contested cells in time (restarting it at every new subgoal let
+    agents on their goals push such an agent back across a border forever). An agent that stood
+    still off its goal for `stall_limit` steps plus a random 0..`stall_limit`-1 more restarts its count
+    (the random part keeps two agents blocking each other, e.g. in a dead end, from restarting
+    together): the one that restarts lets the other lead out. A new episode shows as a change of M
+    or of the view, or as a jump of any agent."""
 
-    def __init__(self, rng: np.random.Generator):
+    def __init__(self, rng: np.random.Generator, stall_limit: int = STALL_LIMIT):
         self.rng = rng
+        self.stall_limit = stall_limit
         self.reset()
 
     def reset(self) -> None:
         self._pos: np.ndarray | None = None
 
     def __call__(self, pos: np.ndarray, heuristic: np.ndarray) -> np.ndarray:
-        m, f = pos.shape[0], heuristic.shape[-1]
-        c = f // 2
+        m, c = pos.shape[0], heuristic.shape[-1] // 2
         pos = pos.astype(np.int64)
         at_goal = ~heuristic[:, :, c, c].any(axis=1)
-        h = heuristic.astype(np.uint8, copy=False)
-        packed = h[:, 0] | (h[:, 1] << 1) | (h[:, 2] << 2) | (h[:, 3] << 3)  # (M, l, l) nibbles
         prev = self._pos
-        delta = None
-        if prev is not None and prev.shape == pos.shape and self._packed.shape == packed.shape:
-            delta = pos - prev
-            if (np.abs(delta).sum(axis=1) > 1).any():
-                delta = None
-        if delta is None:  # a new episode
+        if (
+            prev is None
+            or prev.shape != pos.shape
+            or self._view != heuristic.shape
+            or (np.abs(pos - prev).sum(axis=1) > 1).any()
+        ):  # a new episode
             self.elapsed = np.zeros(m, dtype=np.int64)
+            self.stalled = np.zeros(m, dtype=np.int64)
+            self.patience = np.zeros(m, dtype=np.int64)
             self.fraction = self.rng.random(m)
         else:
-            changed = np.zeros(m, dtype=bool)
-            code = (delta[:, 0] + 1) * 3 + delta[:, 1] + 1
-            for dr, dc in DELTAS.tolist():  # the view's cell (i, j) was (i + dr, j + dc) before
-                g = np.flatnonzero(code == (dr + 1) * 3 + dc + 1)
-                if g.size:
-                    r0, r1, c0, c1 = max(0, -dr), f - max(0, dr), max(0, -dc), f - max(0, dc)
-                    now = packed[g, r0:r1, c0:c1]
-                    before = self._packed[g, r0 + dr : r1 + dr, c0 + dc : c1 + dc]
-                    changed[g] = (now != before).reshape(g.size, -1).any(axis=1)
             self.elapsed += 1
-            self.elapsed[changed] = 0
+            self.stalled = np.where((pos == prev).all(axis=1), self.stalled + 1, 0)
+            k = self.stall_limit
+            if np.count_nonzero(self.stalled >= k):
+                due = np.flatnonzero(self.stalled == k)
+                self.patience[due] = k + self.rng.integers(0, k, due.size)
+                stuck = (self.stalled >= k) & (self.stalled >= self.patience)
+                self.elapsed[stuck] = 0
+                self.stalled[stuck] = 0
         self.elapsed[at_goal] = 0
+        self.stalled[at_goal] = 0
         self._pos = pos
-        self._packed = packed
+        self._view = heuristic.shape
         return np.where(at_goal, 0.0, 1.0 + self.elapsed) + self.fraction
 
 
