@@ -9,6 +9,8 @@ optimizer parameter groups, replay-buffer kind and capacity) before it changes a
 is missing, corrupt or does not fit raises `ValueError` naming it, and the modules, optimizers and
 buffers are left as they were.
 
+Reading accepts a shipped checkpoint's name (``"pretrained"``) for a path (`checkpoints.resolve_checkpoint`).
+
 The file is read with `torch.load(weights_only=True)`, so loading a checkpoint (e.g. to evaluate one)
 runs no pickled code. Replay buffers are the exception: TorchRL 0.14's `ReplayBuffer.state_dict()`
 holds the prioritized sampler's C++ segment trees (`SumSegmentTreeFp32`, `MinSegmentTreeFp32`),
@@ -51,6 +53,8 @@ import numpy as np
 import torch
 from torch import nn
 from torch.optim import Optimizer
+
+from .checkpoints import resolve_checkpoint
 
 FORMAT = "helsa-checkpoint"
 VERSION = 1
@@ -126,7 +130,7 @@ def export_policy(
     """Write the policy file of checkpoint `src` to `dst` (atomically): its `modules`' state dicts, config,
     counters, extra and provenance, without optimizers, replay buffers or RNG states; returns `dst`.
     A `src` without one of `modules` raises `ValueError` naming it."""
-    src = Path(src)
+    src = resolve_checkpoint(src)
     data = _read(src, "cpu")
     missing = [name for name in modules if name not in data["modules"]]
     if missing:
@@ -202,7 +206,7 @@ def load_checkpoint(
     lists the problems and nothing has been modified. Returns `counters`, `config` (plain dict or None),
     `extra`, and `created` / `torch_version`.
     """
-    path = Path(path)
+    path = resolve_checkpoint(path)
     data = _read(path, map_location)
     problems: list[str] = []
     for name, module in modules.items():
@@ -275,7 +279,7 @@ def checkpoint_info(path: str | os.PathLike) -> dict[str, Any]:
     """What a checkpoint holds, without restoring anything: counters, config, extra, the names of its
     modules, optimizers and replay buffers (e.g. to rebuild the networks from its config first), the
     provenance (``command``, ``git_commit``) and the file's size in bytes."""
-    path = Path(path)
+    path = resolve_checkpoint(path)
     data = _read(path, "cpu")
     return {
         "counters": dict(data["counters"]),

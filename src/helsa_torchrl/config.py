@@ -38,6 +38,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from mapf_regions_env.config import INVALID_SUBGOAL, EnvConfig, OptionsConfig
 
+from .checkpoints import resolve_checkpoint
+
 CONFIG_NAME = "config"
 LOGGERS = ("csv", "tensorboard", "wandb")
 SHIELDS = ("pibt",)  # evaluation-time collision shields (`shield=null`: none)
@@ -367,9 +369,9 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
         bad("device", cfg.device, "must be auto, cpu, cuda, cuda:N or mps")
     if cfg.max_train_time_s is not None:
         positive("max_train_time_s", cfg.max_train_time_s)
-    for key in ("resume", "checkpoint"):
+    for key in ("resume", "checkpoint"):  # a path, or a shipped checkpoint's name
         value = cfg[key]
-        if value is not None and not Path(value).is_file():
+        if value is not None and not resolve_checkpoint(str(value), key).is_file():
             bad(key, value, "no such checkpoint file")
     if cfg.shield is not None:
         one_of("shield", cfg.shield, SHIELDS)

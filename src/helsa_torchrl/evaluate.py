@@ -5,10 +5,15 @@ environment the policy was trained in; the command line picks what to evaluate, 
 training config (`conf/config.yaml`)::
 
     python -m helsa_torchrl.evaluate checkpoint=runs/quickstart/.../last.pt
+    python -m helsa_torchrl.evaluate checkpoint=pretrained                       # the shipped checkpoint
     python -m helsa_torchrl.evaluate checkpoint=PATH eval_scales=[40,80] eval_cases=5 eval_workers=2
     python -m helsa_torchrl.evaluate -m checkpoint=PATH env.region_size=6,8,10,12,14   # Fig. 5's study
     python -m helsa_torchrl.evaluate checkpoint=PATH shield=pibt                 # conflict-free moves
     python -m helsa_torchrl.evaluate checkpoint=PATH instances=DIR instances_agents=16   # MovingAI
+
+`checkpoint=NAME` (no path separator or suffix) is a checkpoint shipped with the package
+(`helsa_torchrl.checkpoints`). Moves are greedy or sampled as the checkpoint's own ``eval_greedy`` says,
+unless ``eval_greedy=`` is given.
 
 `env.*` overrides given on the command line replace the checkpoint's env settings (e.g. the region size
 of the partition); all other env settings stay the checkpoint's. Cases are Table I's scales, case k of
@@ -42,6 +47,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from mapf_regions_env import evaluate as harness
 
+from .checkpoints import resolve_checkpoint
 from .config import SHIELDS, conf_dir, config_from_dict, env_kwargs, resolve_out_dir, validate
 
 __all__ = [
@@ -138,7 +144,7 @@ def checkpoint_policy(
     if flat:
         cfg.hierarchy = False
     factory = CheckpointPolicyFactory(
-        str(Path(checkpoint).resolve()),
+        str(resolve_checkpoint(checkpoint).resolve()),
         name=policy_label(cfg.name, greedy, shield),
         greedy=greedy,
         processes=workers,
@@ -222,6 +228,20 @@ def _env_overrides_from_command_line(cfg: DictConfig) -> dict[str, Any]:
     return out
 
 
+def _greedy(cfg: DictConfig) -> bool:
+    """``eval_greedy`` as given on the command line, else the checkpoint's own (the decision mode it was
+    evaluated in after training, e.g. sampled moves for the imitation policies)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    from .checkpoint import checkpoint_info
+
+    given = HydraConfig.initialized() and any(
+        o.split("=", 1)[0].lstrip("+~") == "eval_greedy" for o in HydraConfig.get().overrides.task
+    )
+    stored = None if given else (checkpoint_info(cfg.checkpoint)["config"] or {}).get("eval_greedy")
+    return bool(cfg.eval_greedy if stored is None else stored)
+
+
 @hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     """Hydra entry point: validate, evaluate `cfg.checkpoint`, print the summary table."""
@@ -248,7 +268,7 @@ def main(cfg: DictConfig) -> None:
         workers=int(cfg.eval_workers),
         env_overrides=_env_overrides_from_command_line(cfg),
         out_dir=out,
-        greedy=bool(cfg.eval_greedy),
+        greedy=_greedy(cfg),
         shield=cfg.shield,
         instances=cfg.instances,
         instances_agents=cfg.instances_agents,

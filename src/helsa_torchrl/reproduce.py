@@ -41,6 +41,7 @@ from tqdm import tqdm
 
 from mapf_regions_env import evaluate as harness
 
+from .checkpoints import resolve_checkpoint
 from .config import SHIELDS, conf_dir
 from .evaluate import checkpoint_policy, option_groups
 
@@ -124,7 +125,7 @@ def _check(cfg: DictConfig) -> None:
     for key, path in paths.items():
         if path is None:
             raise ValueError(f"{cfg.table} needs {key}=PATH (a training checkpoint)")
-        if not Path(str(path)).is_file():
+        if not resolve_checkpoint(str(path), key).is_file():  # a path, or a shipped checkpoint's name
             raise ValueError(f"{key} = {str(path)!r}: no such checkpoint file")
     if cfg.table == "fig5" and (not cfg.region_sizes or min(int(r) for r in cfg.region_sizes) < 1):
         raise ValueError(f"region_sizes must be a non-empty list of sizes >= 1, got {list(cfg.region_sizes)}")

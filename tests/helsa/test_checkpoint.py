@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import random
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,7 +19,10 @@ from torchrl.data import LazyTensorStorage, TensorDictPrioritizedReplayBuffer  #
 from torchrl.data import ReplayBuffer as PlainReplayBuffer  # noqa: E402
 
 from helsa_torchrl.checkpoint import checkpoint_info, export_policy, load_checkpoint, save_checkpoint  # noqa: E402
-from helsa_torchrl.config import config_from_dict, load_config  # noqa: E402
+from helsa_torchrl.checkpoints import DIR as CHECKPOINTS_DIR  # noqa: E402
+from helsa_torchrl.checkpoints import resolve_checkpoint, shipped_checkpoints  # noqa: E402
+from helsa_torchrl.config import config_from_dict, load_config, validate  # noqa: E402
+from helsa_torchrl.models import load_helsa_policy  # noqa: E402
 
 
 def make_net(hidden: int = 8, seed: int = 0) -> nn.Module:
@@ -198,6 +203,32 @@ def test_provenance_and_policy_export(tmp_path, trained):
     )
     with pytest.raises(TypeError, match="command must be a str"):
         save_checkpoint(tmp_path / "b.pt", modules={}, optimizers={}, counters={}, command=["python"])
+
+
+def test_a_name_is_a_shipped_checkpoint_and_an_unknown_one_fails_first(tmp_path):
+    """A value without a path separator or suffix names a file in helsa_torchrl/checkpoints/; every
+    reader, the config check and the policy loader refuse an unknown one, naming it and the shipped."""
+    assert resolve_checkpoint("runs/x/last.pt") == Path("runs/x/last.pt")
+    assert resolve_checkpoint(tmp_path / "plain") == tmp_path / "plain"
+    assert resolve_checkpoint("policy.pt") == Path("policy.pt")
+    for name in shipped_checkpoints():
+        assert (
+            resolve_checkpoint(name) == CHECKPOINTS_DIR / f"{name}.pt" and resolve_checkpoint(name).is_file()
+        )
+    listed = re.escape(str(shipped_checkpoints()))
+    for call in (
+        checkpoint_info,
+        lambda name: load_helsa_policy(name),
+        lambda name: export_policy(name, tmp_path / "p.pt"),
+    ):
+        with pytest.raises(
+            ValueError, match=rf"checkpoint = 'nope' is not a shipped checkpoint \(shipped: {listed}\)"
+        ):
+            call("nope")
+    for key in ("checkpoint", "resume"):
+        with pytest.raises(ValueError, match=rf"^{key} = 'nope' is not a shipped checkpoint"):
+            validate(load_config([f"{key}=nope"]))
+    assert not list(tmp_path.iterdir())
 
 
 @pytest.mark.parametrize("where", ["replace", "write"])

@@ -208,6 +208,19 @@ def test_cli_train_and_evaluate(tmp_path, smoke_run):
     assert proc.returncode == 2 and "checkpoint=PATH" in proc.stderr
 
 
+def test_cli_unknown_checkpoint_name_fails_before_any_work(tmp_path):
+    proc = run_module(
+        "helsa_torchrl.evaluate",
+        "checkpoint=nope",
+        f"out_dir={tmp_path / 'eval'}",
+        f"hydra.run.dir={tmp_path}",
+    )
+    assert (
+        proc.returncode == 2 and "checkpoint = 'nope' is not a shipped checkpoint (shipped: [" in proc.stderr
+    )
+    assert not (tmp_path / "eval").exists()
+
+
 def test_policy_file_is_the_networks_of_the_last_checkpoint(smoke_run, tmp_path):
     """policy.pt: the actor and the upper Q net, config, counters and command; no optimizers, replay
     buffers or RNG states; much smaller than last.pt, and the same moves. The export CLI writes it too."""
