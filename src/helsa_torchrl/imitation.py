@@ -75,7 +75,7 @@ def collect_rollouts(
         expert = expert_factory(int(seed))
         obs = [core.reset(seed=int(seed))]
         pos = [core.positions()]
-        labels, actions, rewards = [], [], []
+        labels, actions, rewards, collided = [], [], [], []
         while True:
             label = np.asarray(expert({**obs[-1], "position": pos[-1]}), dtype=np.int64)
             action = label if learner is None else np.asarray(learner({**obs[-1], "position": pos[-1]}))
@@ -85,6 +85,7 @@ def collect_rollouts(
             obs.append(o)
             pos.append(core.positions())
             rewards.append(np.asarray(r, dtype=np.float32))
+            collided.append(core.last_events.collided.copy())  # the move was undone (a conflict)
             if core.terminated or core.truncated:
                 break
         terminated = bool(core.terminated)
@@ -103,6 +104,7 @@ def collect_rollouts(
             done=done,
             terminated=term,
             action=torch.cat([action[1:], torch.from_numpy(final)[None]]),
+            info={"collided": torch.from_numpy(np.stack(collided))},
         )
         root = _group(obs[:-1], pos[:-1])
         root.update(action=action, expert_action=torch.from_numpy(np.stack(labels)))
@@ -157,8 +159,8 @@ def fit(
 ) -> dict[str, float]:
     """`updates` minibatches: BC on the actor, and (with `critic_loss`, a `COMALoss`) the critic's TD
     loss on the same slices of every `critic_every`-th one; returns the means of the BC loss, the
-    accuracy and the critic loss."""
-    sums = {"loss_bc": 0.0, "accuracy": 0.0, "loss_critic": 0.0}
+    accuracy, the actor's entropy (over the allowed moves) and the critic loss."""
+    sums = {"loss_bc": 0.0, "accuracy": 0.0, "entropy": 0.0, "loss_critic": 0.0}
     critic_updates = 0
     for k in range(updates):
         sample = rb.sample()
@@ -169,6 +171,7 @@ def fit(
         bc_optimizer.step()
         sums["loss_bc"] += float(out["loss_bc"].detach())
         sums["accuracy"] += float(out["accuracy"])
+        sums["entropy"] += float(out["entropy"])
         if critic_loss is not None and k % critic_every == 0:
             slices = sample.reshape(-1, slice_len)
             loss = critic_loss(slices)["loss_critic"]

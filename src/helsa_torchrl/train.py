@@ -480,9 +480,12 @@ def imitation_phase(run: Run, progress: bool = True, deadline: float | None = No
         run.counters["imitation_updates"] += updates
         run.timing["imitation_update_s"] += time.perf_counter() - tick
         name = "expert" if driver is None else f"dagger{k}"
+        driven = behaviour_scalars(rows)  # the driver's moves: stay share off the subgoal, conflicts
         run.imitation = {
             "imitation/round": float(k),
             "imitation/driver_success": stats["success"],  # the expert's (round 0) or the actor's SR
+            "imitation/driver_stay_share": driven["lower/stay_share"],
+            "imitation/driver_conflict_rate": driven["lower/conflict_rate"],
             "imitation/buffer": float(len(rb)),
             **{f"imitation/{key}": value for key, value in fitted.items()},
         }

@@ -103,6 +103,8 @@ def test_expert_rollouts_have_the_collectors_layout():
     pos = rows.get(("agents", "position"))[first]
     assert torch.equal(rows.get(("next", "agents", "position"))[first][:-1], pos[1:])
     assert stats["success"] == 1.0  # PIBT solves these small cases
+    collided = rows.get(("next", "agents", "info", "collided"))  # as the collector's rows
+    assert collided.shape == (rows.shape[0], m) and not collided.any()  # PIBT's moves are conflict-free
     rb = make_buffer(1000, 16, 8)
     rb.extend(rows)
     sample = rb.sample().reshape(-1, 8)
