@@ -24,6 +24,7 @@ import mapf_regions_env
 from helsa_torchrl.checkpoint import checkpoint_info, load_checkpoint, source_commit
 from helsa_torchrl.config import env_kwargs, load_config
 from helsa_torchrl.evaluate import evaluate_checkpoint, subgoal_success_rate
+from helsa_torchrl.export import main as export_main
 from helsa_torchrl.models import HELSAPolicy, build_models, load_helsa_policy
 from helsa_torchrl.train import train
 
@@ -221,7 +222,7 @@ def test_cli_unknown_checkpoint_name_fails_before_any_work(tmp_path):
     assert not (tmp_path / "eval").exists()
 
 
-def test_policy_file_is_the_networks_of_the_last_checkpoint(smoke_run, tmp_path):
+def test_policy_file_is_the_networks_of_the_last_checkpoint(smoke_run, tmp_path, capsys):
     """policy.pt: the actor and the upper Q net, config, counters and command; no optimizers, replay
     buffers or RNG states; much smaller than last.pt, and the same moves. The export CLI writes it too."""
     out, result = smoke_run[0], smoke_run[1]
@@ -237,10 +238,10 @@ def test_policy_file_is_the_networks_of_the_last_checkpoint(smoke_run, tmp_path)
     proc = run_module("helsa_torchrl.export", str(out / "last.pt"), str(tmp_path / "exported.pt"))
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert checkpoint_info(tmp_path / "exported.pt")["size_bytes"] == policy["size_bytes"]
-    proc = run_module("helsa_torchrl.export", str(tmp_path / "nope.pt"), str(tmp_path / "x.pt"))
-    assert (
-        proc.returncode == 2 and "nope.pt: no such file" in proc.stderr and not (tmp_path / "x.pt").exists()
-    )
+    with pytest.raises(SystemExit) as exit_info:
+        export_main([str(tmp_path / "nope.pt"), str(tmp_path / "x.pt")])
+    assert exit_info.value.code == 2 and "nope.pt: no such file" in capsys.readouterr().err
+    assert not (tmp_path / "x.pt").exists()
     # the same moves, greedy and sampled, over an episode's first steps
     cfg = load_config(["+experiment=smoke"])
     for greedy in (True, False):
