@@ -15,7 +15,12 @@ seed: 0
 total_frames: 1000000
 hierarchy: true
 meta_controller: learned
-num_workers: 0
+num_workers: 0          # collection processes (local backend) or collector workers (multiprocess, ray)
+num_envs: 1             # instances per collector env; > 1: one BatchedMAPFEnv (the env's own subgoal route)
+collector:
+  backend: local        # local | multiprocess | ray (docs/helsa.md: running on a cluster)
+  ray_address: null     # ray: null starts a local Ray instance; auto or host:port joins a running one
+  ray_num_cpus: null    # the local Ray instance's CPUs (null: all of them)
 device: auto
 logger: csv
 log_interval: 1000

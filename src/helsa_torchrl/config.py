@@ -48,6 +48,7 @@ ACTOR_LOSSES = ("sampled", "expected")
 EXPERTS = ("pibt", "greedy")
 COMM_MERGES = ("concat", "sum")
 META_CONTROLLERS = ("learned", "shortest_route")
+COLLECTOR_BACKENDS = ("local", "multiprocess", "ray")  # where the lower level's collector runs
 OPTIONS_ONLY_FIELDS = tuple(f.name for f in fields(OptionsConfig))
 _DEVICE = re.compile(r"^(auto|cpu|mps|cuda(:\d+)?)$")
 
@@ -213,6 +214,15 @@ class ModelSchema:
 
 
 @dataclass
+class CollectorSchema:
+    """Where the lower level's TorchRL collector runs (`helsa_torchrl.collection`)."""
+
+    backend: str = "local"  # local (this process) | multiprocess (MultiSyncCollector) | ray (RayCollector)
+    ray_address: str | None = None  # backend=ray: null starts a local Ray instance; "auto" or host:port
+    ray_num_cpus: int | None = None  # the local Ray instance's CPUs (null: all); ignored with an address
+
+
+@dataclass
 class TrainConfig:
     """The root. `experiment/*.yaml` files only set these fields (they are `# @package _global_`)."""
 
@@ -222,6 +232,7 @@ class TrainConfig:
     hierarchy: bool = True  # False: Table III "w/o hierarchy" (see the module docstring)
     meta_controller: str = "learned"  # with hierarchy: "learned" (IQL) or "shortest_route"
     num_workers: int = 0  # collection processes; 0 collects in the training process
+    num_envs: int = 1  # instances per collector env: > 1 steps them as one BatchedMAPFEnv
     device: str = "auto"  # auto | cpu | cuda | cuda:N | mps
     logger: str = "csv"  # csv | tensorboard | wandb
     log_interval: int = 1_000  # frames
@@ -239,6 +250,7 @@ class TrainConfig:
     instances: str | None = None  # helsa_torchrl.evaluate: a MovingAI .map/.scen folder, not Table I
     instances_agents: int | None = None  # the first k agents of each .scen (None: all of them)
     out_dir: str | None = None  # None = Hydra's run folder (see `resolve_out_dir`)
+    collector: CollectorSchema = field(default_factory=CollectorSchema)
     env: EnvSchema = field(default_factory=EnvSchema)
     algorithm: AlgorithmSchema = field(default_factory=AlgorithmSchema)
     model: ModelSchema = field(default_factory=ModelSchema)
@@ -357,6 +369,13 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
     imitation_only = _is_int(cfg.algorithm.imitation.episodes) and cfg.algorithm.imitation.episodes > 0
     at_least("total_frames", cfg.total_frames, 0 if imitation_only else 1)  # 0: imitation, no COMA
     at_least("num_workers", cfg.num_workers, 0)
+    at_least("num_envs", cfg.num_envs, 1)
+    one_of("collector.backend", cfg.collector.backend, COLLECTOR_BACKENDS)
+    if cfg.collector.ray_num_cpus is not None:
+        at_least("collector.ray_num_cpus", cfg.collector.ray_num_cpus, 1)
+    batched = _is_int(cfg.num_envs) and cfg.num_envs > 1
+    if cfg.collector.backend == "local" and batched and _is_int(cfg.num_workers) and cfg.num_workers > 1:
+        bad("num_workers", cfg.num_workers, "with num_envs > 1 use collector.backend=multiprocess or ray")
     at_least("log_interval", cfg.log_interval, 1)
     at_least("checkpoint_interval", cfg.checkpoint_interval, 0)
     at_least("eval_cases", cfg.eval_cases, 1)

@@ -10,8 +10,10 @@ one iteration at a time, then the checkpoint and the evaluation.
     COMA critic learns TD(lambda) targets on the same slices; DAgger rounds let the actor drive while
     the expert labels. The phase ends with ``imitation.pt`` (the imitation-only policy) and a frozen
     copy of the actor for the fine-tuning's KL term; a resumed run after it does not repeat it.
-(a) **Lower level, COMA** (III-B.3). A TorchRL `Collector` plays ``frames_per_batch`` steps of the
-    primitive env with the current actor (sampling). With the hierarchy, the env's meta controller is
+(a) **Lower level, COMA** (III-B.3). A TorchRL collector plays ``frames_per_batch`` steps of the
+    primitive env with the current actor (sampling), ``num_envs`` instances at once, in this process or
+    on worker processes / Ray actors (``collector.backend``, `helsa_torchrl.collection`). With the
+    hierarchy, the env's meta controller is (``num_envs=1``, local backend; otherwise the env's route)
     the learned one (`LearnedMetaController`: epsilon-greedy over the masked upper Q values, the same
     epsilon as (b)), so the controller learns on the subgoals the upper level actually sets; with
     ``hierarchy=false`` the whole map is one region and every subgoal is the goal vertex; with
@@ -72,7 +74,6 @@ from omegaconf import DictConfig
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torch import nn
-from torchrl.collectors import Collector
 from torchrl.data import Categorical, Composite
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import HardUpdate, SoftUpdate, ValueEstimators
@@ -80,8 +81,9 @@ from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
 from .checkpoint import load_checkpoint, save_checkpoint
+from .collection import learned_subgoals, make_collector
 from .config import conf_dir, config_to_dict, env_kwargs, resolve_device, resolve_out_dir, validate
-from .envs import GROUP, make_batched_env, make_options_env, make_primitive_env
+from .envs import GROUP, make_options_env
 from .imitation import collect_rollouts, fit, make_buffer, make_expert
 from .models import HELSAPolicy, LearnedMetaController, build_models, set_torch_threads
 from .modules import retain_freed_memory
@@ -219,8 +221,8 @@ class Run:
     upper_opt: torch.optim.Optimizer
     rb: Any
     meta: LearnedMetaController | None
-    env: Any
-    collector: Collector
+    env: Any  # the env the collector steps in this process (None for the remote backends)
+    collector: Any  # a TorchRL collector (helsa_torchrl.collection)
     batches: Iterator[TensorDictBase]
     options_env: Any
     upper_policy: Any
@@ -303,32 +305,14 @@ def build_run(cfg: DictConfig, out_dir: str | Path | None) -> Run:
     rb = make_replay_buffer(up.buffer_size, up.batch_size, up.per_alpha, up.per_beta, up.n_steps, up.gamma)
     epsilon = epsilon_at(0, up.eps_start, up.eps_end, up.eps_anneal_steps)
 
-    # the primitive env (with the learned meta controller when the upper level learns) and its collector
+    # the primitive env (with the learned meta controller when it sets the collected episodes' subgoals)
+    # and its collector (helsa_torchrl.collection: num_envs, collector.backend)
     meta = (
         LearnedMetaController(models.qnet, epsilon, rng=None, view=cfg.env.region_view)
-        if learn_upper
+        if learned_subgoals(cfg)
         else None
     )
-    primitive_options = env_kwargs(cfg)
-    if meta is not None:
-        primitive_options["meta_controller"] = meta
-    factory = functools.partial(make_primitive_env, primitive_options)
-    frames_per_batch = int(low.frames_per_batch)
-    if workers > 1:
-        env = make_batched_env(factory, workers, serial=False, seed=int(cfg.seed))
-        frames_per_batch = math.ceil(frames_per_batch / workers) * workers
-    else:
-        env = factory(seed=int(cfg.seed))
-    collector = Collector(
-        env,
-        models.actor,
-        frames_per_batch=frames_per_batch,
-        total_frames=-1,
-        reset_at_each_iter=True,
-        device=device,
-        exploration_type=ExplorationType.RANDOM,
-        auto_register_policy_transforms=False,  # a feed-forward policy: no InitTracker needed
-    )
+    env, collector = make_collector(cfg, models.actor, device, meta)
     options_env = upper_policy = egreedy = None
     if learn_upper:
         low_level = HELSAPolicy(models.actor, meta_mode="goal", greedy=False, device=device).low_level

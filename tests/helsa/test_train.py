@@ -89,20 +89,21 @@ def read_csv_rows(path: Path) -> list[list[str]]:
 
 
 # ------------------------------------------------------------------------------------------ resume
-def test_resumed_run_equals_an_unbroken_run(tmp_path):
+@pytest.mark.parametrize("num_envs, total", [(1, 320), (2, 192)])  # 2: the BatchedMAPFEnv collector
+def test_resumed_run_equals_an_unbroken_run(tmp_path, num_envs, total):
     # no wall-clock cap: the frame counts alone decide where each run stops, however loaded the machine
-    base = ["+experiment=smoke", *QUIET, "max_train_time_s=null"]
-    whole = train(load_config([*base, "total_frames=320"]), out_dir=tmp_path / "whole", progress=False)
+    base = ["+experiment=smoke", *QUIET, "max_train_time_s=null", f"num_envs={num_envs}"]
+    whole = train(load_config([*base, f"total_frames={total}"]), out_dir=tmp_path / "whole", progress=False)
     part = train(load_config([*base, "total_frames=128"]), out_dir=tmp_path / "part", progress=False)
     assert part["counters"]["iterations"] == 2
     resumed = train(
-        load_config([*base, "total_frames=320", f"resume={tmp_path / 'part' / 'last.pt'}"]),
+        load_config([*base, f"total_frames={total}", f"resume={tmp_path / 'part' / 'last.pt'}"]),
         out_dir=tmp_path / "resumed",
         progress=False,
     )
     a, b = dict(whole["counters"]), dict(resumed["counters"])
     a.pop("train_ms"), b.pop("train_ms")
-    assert a == b and a["iterations"] == 5 and a["upper_updates"] > 0
+    assert a == b and a["iterations"] == total // 64 and a["upper_updates"] > 0
     # in-process runs are deterministic: the same parameters, targets and optimiser states
     full = torch.load(tmp_path / "whole" / "last.pt", weights_only=True)
     cont = torch.load(tmp_path / "resumed" / "last.pt", weights_only=True)

@@ -1,0 +1,112 @@
+"""The lower level's TorchRL collector: which env it steps (``num_envs``) and where (``collector.backend``).
+
+* ``num_envs = 1``, ``collector.backend = local``: the PettingZoo-based primitive env
+  (`envs.make_primitive_env`; with ``num_workers > 1`` a `ParallelEnv` of them), which carries the
+  learned meta controller when the upper level learns, so the collected episodes follow its subgoals.
+* ``num_envs = B > 1``: one `BatchedMAPFEnv` of B instances (batch [B]), stepped by one vectorised call,
+  so the actor and the critic see B x M agents per step. `BatchedCore` takes no meta controller: its
+  episodes follow the env's own region route (with ``meta_controller=learned`` the upper level still
+  learns on the options env, whose low level is the current actor, see `helsa_torchrl.train`).
+* ``collector.backend = multiprocess`` / ``ray``: ``num_workers`` (at least 1) `MultiSyncCollector`
+  processes or `RayCollector` actors, each stepping a `BatchedMAPFEnv` of ``num_envs`` instances (the
+  env's own route too); the actor's weights go to the workers before every batch. Ray starts a local
+  instance (``collector.ray_address = null``, ``collector.ray_num_cpus``, no dashboard) or joins the
+  cluster at the address (``auto`` or ``host:port``); every worker needs one free Ray CPU.
+
+A batch is [W, B, T] for the remote backends, [B, T] locally (B = 1 keeps [T] with the PettingZoo env,
+[workers, T] with its `ParallelEnv`), time last; ``frames_per_batch`` is rounded up to a multiple of
+the envs stepped together (`collector_frames`).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any
+
+import torch
+from omegaconf import DictConfig
+from torchrl.collectors import BaseCollector, Collector, MultiSyncCollector
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType
+
+from .batched_env import BatchedMAPFEnv
+from .config import COLLECTOR_BACKENDS, env_kwargs
+from .envs import make_batched_env, make_primitive_env
+
+__all__ = ["collector_frames", "collector_workers", "learned_subgoals", "make_collector"]
+
+ENDLESS = 2**62  # RayCollector stops at total_frames (it reads -1 literally); the trainer stops itself
+
+
+def collector_workers(cfg: DictConfig) -> int:
+    """Worker processes / Ray actors of the remote backends (at least 1); 0 for the local one."""
+    return max(1, int(cfg.num_workers)) if cfg.collector.backend != "local" else 0
+
+
+def learned_subgoals(cfg: DictConfig) -> bool:
+    """Whether the collected episodes follow the learned upper level's subgoals (see the module doc)."""
+    learned = bool(cfg.hierarchy) and cfg.meta_controller == "learned"
+    return learned and int(cfg.num_envs) == 1 and cfg.collector.backend == "local"
+
+
+def collector_frames(cfg: DictConfig) -> int:
+    """``frames_per_batch`` rounded up to a multiple of the envs stepped together."""
+    envs = int(cfg.num_envs) * max(1, collector_workers(cfg) or int(cfg.num_workers))
+    return math.ceil(int(cfg.algorithm.lower.frames_per_batch) / envs) * envs
+
+
+def make_collector(
+    cfg: DictConfig, policy: Any, device: torch.device, meta_controller: Any = None
+) -> tuple[EnvBase | None, BaseCollector]:
+    """The env stepped in this process (None for the remote backends) and the collector over it;
+    `meta_controller` goes into the PettingZoo-based env (only where `learned_subgoals` holds)."""
+    backend = cfg.collector.backend
+    if backend not in COLLECTOR_BACKENDS:
+        raise ValueError(f"collector.backend must be one of {list(COLLECTOR_BACKENDS)}, got {backend!r}")
+    seed, frames = int(cfg.seed), collector_frames(cfg)
+    options = env_kwargs(cfg)
+    common = dict(
+        frames_per_batch=frames,
+        reset_at_each_iter=True,
+        device=device,
+        exploration_type=ExplorationType.RANDOM,
+    )
+    local = dict(auto_register_policy_transforms=False)  # a feed-forward policy: no InitTracker needed
+    if backend == "local":
+        if int(cfg.num_envs) > 1:
+            env: EnvBase = BatchedMAPFEnv(int(cfg.num_envs), options, seed=seed)
+        else:
+            if meta_controller is not None:
+                options["meta_controller"] = meta_controller
+            factory = functools.partial(make_primitive_env, options)
+            workers = int(cfg.num_workers)
+            env = make_batched_env(factory, workers, seed=seed) if workers > 1 else factory(seed=seed)
+        return env, Collector(env, policy, total_frames=-1, **common, **local)
+    workers = collector_workers(cfg)
+    factories = [
+        functools.partial(BatchedMAPFEnv, int(cfg.num_envs), options, seed=seed + i) for i in range(workers)
+    ]
+    if backend == "multiprocess":
+        collector: BaseCollector = MultiSyncCollector(
+            factories, policy, total_frames=-1, update_at_each_batch=True, cat_results="stack", **common
+        )
+        return None, collector
+    from torchrl.collectors.distributed import RayCollector
+
+    init: dict[str, Any] = {"address": cfg.collector.ray_address, "include_dashboard": False}
+    if cfg.collector.ray_address is None and cfg.collector.ray_num_cpus is not None:
+        init["num_cpus"] = int(cfg.collector.ray_num_cpus)
+    collector = RayCollector(
+        factories,
+        policy,
+        total_frames=ENDLESS,
+        collector_class=Collector,
+        collector_kwargs=local,
+        sync=True,
+        update_after_each_batch=True,
+        ray_init_config=init,
+        remote_configs={"num_cpus": 1},
+        **common,
+    )
+    return None, collector
