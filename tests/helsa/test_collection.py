@@ -1,0 +1,82 @@
+"""`helsa_torchrl.collection`: the batched collector's batch layout, config errors, and the Ray backend
+(a local Ray instance: frames collected, finite losses, the actor's new weights reach the worker)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from helsa_torchrl.collection import collector_frames, learned_subgoals
+from helsa_torchrl.config import load_config, validate
+from helsa_torchrl.envs import GROUP
+from helsa_torchrl.train import build_run, lower_phase
+
+QUIET = ["eval_after_train=false", "checkpoint_interval=0", "max_train_time_s=null"]
+
+
+@pytest.mark.parametrize(
+    "override, words",
+    [
+        ("collector.backend=slurm", ["collector.backend", "'slurm'", "local", "ray"]),
+        ("num_envs=0", ["num_envs", "0", ">= 1"]),
+        ("collector.ray_num_cpus=0", ["collector.ray_num_cpus", "0"]),
+    ],
+)
+def test_bad_collector_settings_name_the_field_and_value(override, words):
+    with pytest.raises(ValueError) as err:
+        validate(load_config(["+experiment=smoke", override]))
+    assert all(w in str(err.value) for w in words), str(err.value)
+
+
+def test_batched_local_collection_needs_one_process():
+    with pytest.raises(ValueError, match="num_workers = 2 .*multiprocess or ray"):
+        validate(load_config(["+experiment=smoke", "num_envs=4", "num_workers=2"]))
+
+
+def test_frames_per_batch_rounds_to_the_envs_stepped_together():
+    cfg = load_config(["+experiment=smoke", "algorithm.lower.frames_per_batch=100", "num_envs=3"])
+    assert collector_frames(cfg) == 102 and not learned_subgoals(cfg)  # BatchedMAPFEnv: the env's route
+    cfg = load_config(["+experiment=smoke", "algorithm.lower.frames_per_batch=100", "num_envs=3",
+                       "collector.backend=ray", "num_workers=2"])  # fmt: skip
+    assert collector_frames(cfg) == 102
+    assert learned_subgoals(load_config(["+experiment=smoke"]))
+
+
+def test_batched_collector_batch_is_envs_by_time(tmp_path):
+    cfg = load_config(["+experiment=smoke", *QUIET, "num_envs=4", "algorithm.lower.frames_per_batch=64"])
+    run = build_run(cfg, tmp_path)
+    try:
+        assert run.meta is None  # BatchedMAPFEnv steps its own subgoal route
+        batch = lower_phase(run, 0)
+    finally:
+        run.close()
+    assert batch.batch_size == torch.Size([4, 16])
+    assert batch.get((GROUP, "action")).shape == (4, 16, 4)  # B x T x M agents
+    assert run.counters["frames"] == 64 and run.counters["lower_updates"] == 1
+    assert math.isfinite(run.scalars["lower/loss_critic"]) and math.isfinite(run.scalars["lower/loss_actor"])
+
+
+def test_ray_backend_collects_and_syncs_weights(tmp_path):
+    pytest.importorskip("ray")
+    cfg = load_config(
+        ["+experiment=smoke", *QUIET, "collector.backend=ray", "collector.ray_num_cpus=1", "num_envs=2"]
+    )
+    run = build_run(cfg, tmp_path)
+    try:
+        batch = lower_phase(run, 0)
+        assert batch.batch_size == torch.Size([1, 2, 32])  # 1 Ray actor x 2 instances x 32 steps
+        assert run.counters["frames"] == 64 and math.isfinite(run.scalars["lower/loss_critic"])
+        head = [m for m in run.models.actor.modules() if isinstance(m, nn.Linear) and m.out_features == 5]
+        with torch.no_grad():  # logits 0: once updated, the worker samples uniformly among allowed moves
+            head[-1].weight.zero_()
+            head[-1].bias.zero_()
+        batch = lower_phase(run, 1)
+    finally:
+        run.close()
+    allowed = batch.get((GROUP, "action_mask")).sum(-1).double()
+    log_prob = batch.get((GROUP, "action_log_prob")).double()
+    torch.testing.assert_close(log_prob, -allowed.log(), atol=1e-5, rtol=0)
+    assert run.counters["frames"] == 128
