@@ -16,8 +16,8 @@ the local collector), for every preset and every ``--num-envs`` B:
 
 B = 1 is the PettingZoo-based env (today's default); B > 1 steps B instances as one `BatchedMAPFEnv`
 (``num_envs=B``, the env's own subgoal route). Every batch is ``--steps`` steps of each of the B
-instances (``frames_per_batch = steps x B``; 256 = one whole episode at 40x40), so a row's
-learning per frame is that of its preset whatever B.
+instances (``frames_per_batch = steps x B``; 256 = one whole episode at 40x40; a minibatch larger than
+that is cut to it), so a row's learning per frame is that of its preset whatever B.
 
 Reported per row: frames (primitive steps, summed over the B instances) collected, the seconds spent
 in each phase (``collect_s``: the TorchRL collector, env and actor; ``lower_update_s``: COMA losses,
@@ -62,6 +62,8 @@ def run_variant(preset: str, num_envs: int, steps: int, seconds: float, override
         f"algorithm.lower.frames_per_batch={steps * num_envs}",
         *overrides,
     ]
+    if load_config(settings).algorithm.lower.minibatch_size > steps * num_envs:  # paper at B = 1
+        settings.append(f"algorithm.lower.minibatch_size={steps * num_envs}")
     cfg = load_config(
         [
             *settings,
