@@ -12,7 +12,7 @@ from torch import nn
 from helsa_torchrl.collection import collector_frames, learned_subgoals
 from helsa_torchrl.config import load_config, validate
 from helsa_torchrl.envs import GROUP
-from helsa_torchrl.train import build_run, lower_phase
+from helsa_torchrl.train import build_run, lower_phase, train
 
 QUIET = ["eval_after_train=false", "checkpoint_interval=0", "max_train_time_s=null"]
 
@@ -80,3 +80,14 @@ def test_ray_backend_collects_and_syncs_weights(tmp_path):
     log_prob = batch.get((GROUP, "action_log_prob")).double()
     torch.testing.assert_close(log_prob, -allowed.log(), atol=1e-5, rtol=0)
     assert run.counters["frames"] == 128
+
+
+@pytest.mark.slow
+def test_multiprocess_backend_trains(tmp_path):
+    cfg = load_config(
+        ["+experiment=smoke", *QUIET, "collector.backend=multiprocess", "num_workers=2", "num_envs=2"]
+        + ["total_frames=128"]
+    )
+    result = train(cfg, out_dir=tmp_path, progress=False)
+    assert result["counters"]["frames"] == 128 and result["counters"]["lower_updates"] == 2
+    assert math.isfinite(result["scalars"]["lower/loss_critic"]) and result["counters"]["upper_updates"] > 0
