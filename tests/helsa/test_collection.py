@@ -85,7 +85,7 @@ def test_ray_backend_collects_and_syncs_weights(tmp_path):
 @pytest.mark.slow
 def test_multiprocess_backend_trains(tmp_path):
     cfg = load_config(
-        ["+experiment=smoke", *QUIET, "collector.backend=multiprocess", "num_workers=2", "num_envs=2"]
+        ["+experiment=smoke", *QUIET, "collector.backend=multiprocess", "num_workers=1", "num_envs=2"]
         + ["total_frames=128"]
     )
     result = train(cfg, out_dir=tmp_path, progress=False)

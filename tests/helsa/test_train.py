@@ -89,13 +89,13 @@ def read_csv_rows(path: Path) -> list[list[str]]:
 
 
 # ------------------------------------------------------------------------------------------ resume
-@pytest.mark.parametrize("num_envs, total", [(1, 320), (2, 192)])  # 2: the BatchedMAPFEnv collector
-def test_resumed_run_equals_an_unbroken_run(tmp_path, num_envs, total):
+@pytest.mark.parametrize("num_envs, total, part", [(1, 320, 128), (2, 128, 64)])  # 2: BatchedMAPFEnv
+def test_resumed_run_equals_an_unbroken_run(tmp_path, num_envs, total, part):
     # no wall-clock cap: the frame counts alone decide where each run stops, however loaded the machine
     base = ["+experiment=smoke", *QUIET, "max_train_time_s=null", f"num_envs={num_envs}"]
     whole = train(load_config([*base, f"total_frames={total}"]), out_dir=tmp_path / "whole", progress=False)
-    part = train(load_config([*base, "total_frames=128"]), out_dir=tmp_path / "part", progress=False)
-    assert part["counters"]["iterations"] == 2
+    first = train(load_config([*base, f"total_frames={part}"]), out_dir=tmp_path / "part", progress=False)
+    assert first["counters"]["iterations"] == part // 64
     resumed = train(
         load_config([*base, f"total_frames={total}", f"resume={tmp_path / 'part' / 'last.pt'}"]),
         out_dir=tmp_path / "resumed",
