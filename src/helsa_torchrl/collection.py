@@ -94,9 +94,11 @@ def make_collector(
         return None, collector
     from torchrl.collectors.distributed import RayCollector
 
-    init: dict[str, Any] = {"address": cfg.collector.ray_address, "include_dashboard": False}
-    if cfg.collector.ray_address is None and cfg.collector.ray_num_cpus is not None:
-        init["num_cpus"] = int(cfg.collector.ray_num_cpus)
+    init: dict[str, Any] = {"address": cfg.collector.ray_address}
+    if cfg.collector.ray_address is None:  # a local instance (joining a cluster takes none of these)
+        init["include_dashboard"] = False
+        if cfg.collector.ray_num_cpus is not None:
+            init["num_cpus"] = int(cfg.collector.ray_num_cpus)
     collector = RayCollector(
         factories,
         policy,
