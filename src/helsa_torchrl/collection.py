@@ -95,8 +95,8 @@ def make_collector(
     from torchrl.collectors.distributed import RayCollector
 
     init: dict[str, Any] = {"address": cfg.collector.ray_address}
-    if cfg.collector.ray_address is None:  # a local instance (joining a cluster takes none of these)
-        init["include_dashboard"] = False
+    if cfg.collector.ray_address is None:  # a new local instance, even if a `ray start` cluster is up
+        init.update(address="local", include_dashboard=False)
         if cfg.collector.ray_num_cpus is not None:
             init["num_cpus"] = int(cfg.collector.ray_num_cpus)
     collector = RayCollector(
