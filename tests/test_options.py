@@ -216,6 +216,31 @@ def test_region_observation_against_brute_force():
         assert obs["came_from"][i].tolist() == [int(not any(came)), *map(int, came)]
 
 
+def test_region_observer_keeps_unchanged_rows_exactly():
+    """The options env's observer rebuilds only the rows of agents that changed region or part; every
+    step (and after a reset onto another instance) it must equal a fresh observer's full build."""
+    from mapf_regions_env.envs.options import options_observation
+    from mapf_regions_env.observations import RegionObserver
+
+    env = OptionsJointEnv(map_size=60, num_agents=40, region_size=6)
+    policy = ShortestRoutePolicy(0)
+    rebuilt = 0
+    for seed in (3, 4):
+        obs, _ = env.reset(seed=seed)
+        for _ in range(25):
+            core = env.core
+            fresh = options_observation(core, RegionObserver(core.regions, 5))
+            assert obs.keys() == fresh.keys()
+            for key in fresh:
+                np.testing.assert_array_equal(obs[key], fresh[key], err_msg=key)
+            before = env.options._observer._kept["region"].copy()
+            obs, _, term, trunc, _ = env.step(policy(obs))
+            rebuilt += int((before != env.core.region).sum())
+            if term or trunc:
+                break
+    assert rebuilt > 0  # some rows were rebuilt incrementally
+
+
 def test_options_determinism_and_builtin_policies_finish_small_cases():
     def episode(seed, policy_cls):
         env = OptionsJointEnv(map_size=40, num_agents=8)

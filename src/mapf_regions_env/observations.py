@@ -62,7 +62,11 @@ class FovObserver:
 
 
 class RegionObserver:
-    """The upper level's triad <N, T, H~> over the k x k regions centred on each agent's region (II-A.1)."""
+    """The upper level's triad <N, T, H~> over the k x k regions centred on each agent's region (II-A.1).
+
+    The heuristic and off-map channels of an agent depend only on its goal (the `routes`), its region
+    and its part, so they are kept between calls and rebuilt only for the agents whose region or part
+    changed (an options step moves few agents across a border); the counts are rebuilt every call."""
 
     def __init__(self, regions: Regions, view: int = 5):
         self.regions = regions
@@ -71,6 +75,7 @@ class RegionObserver:
         nr, nc = regions.grid_shape
         ids = np.pad(np.arange(regions.num_regions).reshape(nr, nc), self.half, constant_values=-1)
         self._ids_view = sliding_window_view(ids, (view, view))  # [gr, gc] -> region ids around
+        self._kept: dict | None = None  # the last call's routes, region, part and per-agent channels
 
     def observe(
         self,
@@ -86,27 +91,56 @@ class RegionObserver:
         nearest the goal (`RegionRoutes.next_edges`; from the agent's own `part` at the centre, from the
         region's part closest to the goal elsewhere); off_map (M, k, k): 1 outside the region grid."""
         n = self.regions.num_regions
-        m = region.size
         counts = np.bincount(region, minlength=n)
         incoming = np.bincount(target[heading_out], minlength=n)
+        kept = self._kept
+        if (
+            kept is None
+            or kept["routes"] is not routes
+            or kept["region"].shape != region.shape
+            or (kept["part"] is None) != (part is None)
+        ):
+            rows = None  # everyone
+        else:
+            changed = kept["region"] != region
+            if part is not None:
+                changed |= kept["part"] != part
+            rows = np.flatnonzero(changed)
+        if rows is None:
+            safe, off, heuristic = self._static(np.arange(region.size), region, routes, part)
+            kept = self._kept = {"routes": routes, "safe": safe, "off": off, "heuristic": heuristic}
+        elif rows.size:
+            sub = None if part is None else part[rows]
+            safe, off, heuristic = self._static(rows, region[rows], routes, sub)
+            kept["safe"][rows], kept["off"][rows], kept["heuristic"][rows] = safe, off, heuristic
+        kept["region"] = np.array(region, copy=True)
+        kept["part"] = None if part is None else np.array(part, copy=True)
+        safe, off = kept["safe"], kept["off"]
+        return {
+            "agents": np.where(off, 0, counts[safe]).astype(np.int32),
+            "targets": np.where(off, 0, incoming[safe]).astype(np.int32),
+            "heuristic": kept["heuristic"].copy(),
+            "off_map": off.astype(np.uint8),
+        }
+
+    def _static(
+        self, agents: np.ndarray, region: np.ndarray, routes: RegionRoutes, part: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(region ids with 0 off the map (k, v, v), off-map (k, v, v), heuristic (k, 4, v, v)) of
+        `agents` in `region` (and `part`)."""
         gr, gc = np.divmod(region, self.regions.grid_shape[1])
-        ids = self._ids_view[gr, gc]  # (M, k, k)
+        ids = self._ids_view[gr, gc]  # (k, v, v)
         off = ids < 0
         safe = np.where(off, 0, ids)
-        agents_ = np.arange(m)[:, None, None]
+        agents_ = agents[:, None, None]
         parts = routes.representative(agents_, safe)
         valid = ~off & (routes.region_distance(agents_, safe) < UNREACHABLE)
         if part is not None:
             parts[:, self.half, self.half] = part
             valid[:, self.half, self.half] = True
-        dist = routes.distance(agents_, parts)  # (M, k, k)
-        _, nbr_hops, cost = routes.next_edges(agents_, parts)  # (M, k, k, 4)
+        dist = routes.distance(agents_, parts)  # (k, v, v)
+        _, nbr_hops, cost = routes.next_edges(agents_, parts)  # (k, v, v, 4)
         # the directions the env's own rule draws from there: a hop closer, crossings nearest the goal
         best = cost.min(axis=-1, keepdims=True)
         lower = (cost == best) & (nbr_hops < dist[..., None]) & valid[..., None]
-        return {
-            "agents": np.where(off, 0, counts[safe]).astype(np.int32),
-            "targets": np.where(off, 0, incoming[safe]).astype(np.int32),
-            "heuristic": np.moveaxis(lower, -1, 1).astype(np.uint8),
-            "off_map": off.astype(np.uint8),
-        }
+        return safe, off, np.moveaxis(lower, -1, 1).astype(np.uint8)
