@@ -293,6 +293,8 @@ class HELSAPolicy:
     ``meta(obs)``: options-level observations (M, ...) -> (M,) directions: the masked argmax of the
     upper Q network (``meta_mode="learned"``), the env's shortest region route (``"shortest_route"``)
     or 0 = the goal vertex (``"goal"``, the flat ablation, where every agent is in its goal region).
+    With ``needs_subgoal`` (M,) in `obs` (the harness adds it) the Q network runs only on those agents
+    and the other entries are 0 (the env ignores them).
     ``low_level(obs)``: primitive observations plus ``position`` (M, 2) -> (M,) moves from the COMA
     actor: the masked argmax (``greedy=True``, with the communication's hard gates deterministic) or a
     sample (``greedy=False``, as during training; draws from torch's global generator).
@@ -334,8 +336,16 @@ class HELSAPolicy:
             return np.asarray(self._route(obs), dtype=np.int64)
         if self.meta_mode == "goal":
             return masked_argmax(torch.zeros(mask.shape), torch.from_numpy(mask)).numpy()
-        q = q_values(self.qnet, obs).cpu()
-        return masked_argmax(q, torch.from_numpy(mask)).numpy()
+        if "needs_subgoal" not in obs:
+            q = q_values(self.qnet, obs).cpu()
+            return masked_argmax(q, torch.from_numpy(mask)).numpy()
+        # the harness says who decides: the Q network runs on those rows only (the env ignores the rest)
+        rows = np.flatnonzero(obs["needs_subgoal"])
+        out = np.zeros(mask.shape[0], dtype=np.int64)
+        if rows.size:
+            q = q_values(self.qnet, obs, rows).cpu()
+            out[rows] = masked_argmax(q, torch.from_numpy(mask[rows])).numpy()
+        return out
 
     @torch.no_grad()
     def low_level(self, obs: dict[str, np.ndarray]) -> np.ndarray:

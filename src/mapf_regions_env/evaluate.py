@@ -46,7 +46,9 @@ METRICS = METRIC_NAMES  # the CSV columns of every case's metrics
 
 @dataclass
 class Policy:
-    """The two controllers a hierarchical policy needs, on stacked observations."""
+    """The two controllers a hierarchical policy needs, on stacked observations. The harness hands
+    `meta` the options observation plus ``needs_subgoal`` (M,) bool: the env reads only those
+    agents' directions, so a meta controller may leave the other entries at any valid value."""
 
     meta: Callable[[dict[str, np.ndarray]], np.ndarray]
     low_level: Callable[[dict[str, np.ndarray]], np.ndarray]
@@ -185,7 +187,7 @@ def run_case(
         options.setdefault("max_episode_steps", case.max_episode_steps)
     policy = load_policy(policy_spec)(seed=case.seed)
     env = OptionsJointEnv(instance=instance, low_level=policy.low_level, **options)
-    obs, _ = env.reset(seed=case.seed)
+    obs, info = env.reset(seed=case.seed)
     recorder = None
     if record is not None:
         limit = env.core.config.max_episode_steps
@@ -194,7 +196,10 @@ def run_case(
         recorder(env.core)
     done = False
     while not done:
-        obs, _, terminated, truncated, info = env.step(np.asarray(policy.meta(obs)))
+        # only the deciding agents' directions are used: a meta controller may skip the others
+        obs, _, terminated, truncated, info = env.step(
+            np.asarray(policy.meta({**obs, "needs_subgoal": info["needs_subgoal"]}))
+        )
         done = terminated or truncated
     metrics = env.metrics()
     if recorder is not None:

@@ -182,6 +182,32 @@ def test_helsa_policy_greedy_is_the_masked_argmax_and_runs_an_episode(smoke, mod
         HELSAPolicy(models.actor, None, meta_mode="learned")
 
 
+def test_helsa_policy_meta_runs_the_q_network_on_the_deciding_agents_only(models):
+    """With ``needs_subgoal`` (what the harness adds) the deciding rows equal the full pass's and
+    the others are 0; with nobody deciding the network is not run at all."""
+    policy = HELSAPolicy(models.actor, models.qnet)
+    env = OptionsJointEnv(map_size=40, num_agents=24, region_size=8)
+    obs, _ = env.reset(seed=2)
+    full = policy.meta(obs)
+    deciding = np.zeros(24, dtype=bool)
+    deciding[[1, 5, 6, 17]] = True
+    part = policy.meta({**obs, "needs_subgoal": deciding})
+    assert part.dtype == np.int64 and part.shape == (24,)
+    assert np.array_equal(part[deciding], full[deciding]) and not part[~deciding].any()
+    q_rows = q_values(models.qnet, obs, np.flatnonzero(deciding))
+    # the same values up to float rounding (a GEMM's blocking depends on its row count)
+    torch.testing.assert_close(
+        q_rows, q_values(models.qnet, obs)[torch.from_numpy(deciding)], atol=1e-6, rtol=0
+    )
+    calls = []
+    handle = models.qnet.register_forward_hook(lambda *args: calls.append(1))
+    try:
+        assert not policy.meta({**obs, "needs_subgoal": np.zeros(24, dtype=bool)}).any()
+    finally:
+        handle.remove()
+    assert not calls
+
+
 def test_the_shield_keeps_uncontested_moves_and_checks_its_name(smoke, models):
     """Agents far apart: PIBT has nothing to resolve, the shielded moves are the actor's (greedy, or
     the same sample with the same torch seed)."""
