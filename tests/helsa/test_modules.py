@@ -150,6 +150,28 @@ def test_neighbors_within_matches_brute_force(floating):
                 assert torch.equal(got[b], want), (trial, radius, k)
 
 
+def test_neighbors_within_grid_search_equals_the_dense_search():
+    """From 256 agents on integer cells the K nearest come from an occupancy grid; it must give the
+    dense pairwise search's answer exactly (order, ties, masks), and fall back to it on shared cells."""
+    from helsa_torchrl.modules.comm import _neighbors_chunk, _neighbors_grid
+
+    gen = torch.Generator().manual_seed(0)
+    for trial in range(4):
+        n = 260 + 40 * trial
+        side = 40 if trial % 2 else 90  # crowded (many ties) or sparse
+        cells = torch.randperm(side * side, generator=gen)[: 2 * n].reshape(2, n)
+        pos = torch.stack([cells // side - 7, cells % side + 3], -1)  # any offset
+        mask = torch.rand(2, n, generator=gen) < 0.8 if trial % 3 else None
+        for radius, k in [(5, 8), (1.5, 12)]:
+            got = neighbors_within(pos, radius, k, mask)
+            dense = _neighbors_chunk(pos, radius, k, mask)
+            assert torch.equal(got, dense), (trial, radius, k)
+            assert _neighbors_grid(pos[0], radius, k, None if mask is None else mask[0]) is not None
+    pos[0, 1] = pos[0, 0]  # two agents on one cell: the grid declines, the dense search answers
+    assert _neighbors_grid(pos[0], 5, 8, None) is None
+    assert torch.equal(neighbors_within(pos, 5, 8), _neighbors_chunk(pos, 5, 8, None))
+
+
 def test_pair_bilstm_matches_torch_lstm():
     pair = PairBiLSTM(16, 8)
     h = torch.randn(10, 16)

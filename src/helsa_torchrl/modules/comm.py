@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 _PAIR_BUDGET = 1 << 24  # pairwise-distance entries per chunk in `neighbors_within` (~64 MB of int32)
+_GRID_MIN_AGENTS = 256  # from this many agents, integer cells are searched on an occupancy grid
 
 
 def neighbors_within(
@@ -30,6 +31,13 @@ def neighbors_within(
     k = max_neighbors
     pos = positions.reshape(-1, n, positions.shape[-1])
     mask = None if agent_mask is None else agent_mask.reshape(-1, n)
+    small = 0 <= radius and (2 * radius + 1) ** 2 < n  # the window reads fewer cells than n agents
+    if n >= _GRID_MIN_AGENTS and small and not pos.is_floating_point() and pos.shape[-1] == 2:
+        grid = [
+            _neighbors_grid(pos[i], radius, k, None if mask is None else mask[i]) for i in range(len(pos))
+        ]
+        if grid and all(g is not None for g in grid):
+            return torch.stack(grid).reshape(*lead, n, k)
     step = max(1, _PAIR_BUDGET // max(1, n * n))  # bound the (chunk, n, n) distance tensor
     out = [
         _neighbors_chunk(pos[s : s + step], radius, k, None if mask is None else mask[s : s + step])
@@ -38,6 +46,43 @@ def neighbors_within(
     if not out:
         return positions.new_full((*lead, n, k), -1, dtype=torch.long)
     return torch.cat(out).reshape(*lead, n, k)
+
+
+def _neighbors_grid(
+    pos: torch.Tensor, radius: float, k: int, mask: torch.Tensor | None
+) -> torch.Tensor | None:
+    """`neighbors_within` of one (n, 2) set of integer cells through an occupancy grid: each agent
+    reads the (2r + 1)^2 cells around it instead of all n agents (the same keys, so the same result).
+    None where two active agents share a cell or the grid would be large (the dense search then)."""
+    n = pos.shape[0]
+    r = int(math.floor(radius))
+    pos = pos.to(torch.int64)
+    low = pos.min(0).values
+    p = pos - low + r
+    h, w = (int(x) + r + 1 for x in p.max(0).values)
+    if h * w > _PAIR_BUDGET:
+        return None
+    cell = p[:, 0] * w + p[:, 1]
+    active = cell if mask is None else cell[mask]
+    if torch.bincount(active, minlength=1).max() > 1:
+        return None
+    ids = torch.arange(n, device=pos.device)
+    grid = torch.full((h * w,), -1, dtype=torch.int64, device=pos.device)
+    grid[active] = ids if mask is None else ids[mask]
+    dr, dc = torch.meshgrid(*(torch.arange(-r, r + 1, device=pos.device),) * 2, indexing="ij")
+    offset = (dr * w + dc).reshape(-1)
+    dist = torch.maximum(dr.abs(), dc.abs()).reshape(-1)  # Chebyshev, <= r <= radius
+    cand = grid[cell[:, None] + offset[None, :]]  # (n, (2r + 1)^2) agent ids, -1 on empty cells
+    ok = (cand >= 0) & (dist > 0)
+    if mask is not None:
+        ok &= mask[:, None]
+    key = (dist * n + cand).masked_fill(~ok, torch.iinfo(torch.int64).max)
+    width = min(k, key.shape[1])
+    best, order = torch.topk(key, width, dim=-1, largest=False, sorted=True)
+    idx = torch.where(best < torch.iinfo(torch.int64).max, torch.gather(cand, 1, order), -1)
+    if width < k:
+        idx = F.pad(idx, (0, k - width), value=-1)
+    return idx
 
 
 def _neighbors_chunk(pos: torch.Tensor, radius: float, k: int, mask: torch.Tensor | None) -> torch.Tensor:
