@@ -329,6 +329,7 @@ class HELSAPolicy:
         self._route = ShortestRoutePolicy(seed)
         self.shield = shield
         self._shield = PIBTShield(seed) if shield == "pibt" else None
+        self._kept: dict[str, Any] | None = None  # the last step's observations and embeddings
 
     def meta(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         mask = np.asarray(obs["action_mask"]).astype(bool)
@@ -349,24 +350,14 @@ class HELSAPolicy:
 
     @torch.no_grad()
     def low_level(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        tensors = {key: torch.as_tensor(np.ascontiguousarray(obs[key])) for key in PRIMITIVE_OBS}
-        m = tensors["agents"].shape[0]
-        group = TensorDict(
-            {
-                "observation": TensorDict(tensors, [m]),
-                "action_mask": torch.as_tensor(np.asarray(obs["action_mask"])).to(torch.bool),
-                "position": torch.as_tensor(np.asarray(obs["position"])).to(torch.int64),
-            },
-            [m],
-        )
-        td = TensorDict({GROUP: group}, []).to(self.device)
+        td, tensors = self._primitive_td(obs)
         mode = ExplorationType.DETERMINISTIC if self.greedy else ExplorationType.RANDOM
         was_training = self.actor.training
         if self.greedy and was_training:
             self.actor.eval()
         try:
             with set_exploration_type(mode):
-                out = self.actor(td)
+                out = self._run_actor(td, tensors)
         finally:
             if self.greedy and was_training:
                 self.actor.train()
@@ -377,6 +368,57 @@ class HELSAPolicy:
         if not self.greedy:  # the sampled move first, the others by probability
             probs = probs + torch.nn.functional.one_hot(action, N_ACTIONS)
         return self._shield(probs.numpy(), obs)
+
+    def _primitive_td(self, obs: dict[str, np.ndarray]) -> tuple[TensorDict, dict[str, torch.Tensor]]:
+        """(the actor's input tensordict on `device`, the observation tensors on the CPU)."""
+        tensors = {key: torch.as_tensor(np.ascontiguousarray(obs[key])) for key in PRIMITIVE_OBS}
+        m = tensors["agents"].shape[0]
+        group = TensorDict(
+            {
+                "observation": TensorDict(tensors, [m]),
+                "action_mask": torch.as_tensor(np.asarray(obs["action_mask"])).to(torch.bool),
+                "position": torch.as_tensor(np.asarray(obs["position"])).to(torch.int64),
+            },
+            [m],
+        )
+        return TensorDict({GROUP: group}, []).to(self.device), tensors
+
+    def _run_actor(self, td: TensorDict, tensors: dict[str, torch.Tensor]) -> TensorDict:
+        """The actor on `td`, with the encoder run only on the agents whose observation changed since
+        the previous call (the others keep their embedding: the encoder reads nothing else, and most
+        agents stand still once on their goal). Falls back to the plain actor call where the actor is
+        not encoder -> rest -> distribution, or its encoder's weights or mode changed."""
+        logits = self.actor.module[0]
+        stage = logits.module[0] if isinstance(logits, TensorDictSequential) else None
+        if stage is None or list(stage.out_keys) != [(GROUP, "embedding")] or torch.is_grad_enabled():
+            return self.actor(td)
+        version = (id(stage), stage.training, *(p._version for p in stage.parameters()))
+        m = tensors["agents"].shape[0]
+        kept = self._kept
+        if kept is None or kept["version"] != version or kept["embedding"].shape[0] != m:
+            changed = None  # everyone
+        else:
+            changed = torch.zeros(m, dtype=torch.bool, device=tensors["agents"].device)
+            for key in PRIMITIVE_OBS:
+                changed |= (tensors[key] != kept[key]).reshape(m, -1).any(-1)
+            changed = changed.to(self.device)
+        if changed is None:
+            embedding = stage(td.select(*stage.in_keys)).get((GROUP, "embedding"))
+        else:
+            embedding = kept["embedding"].clone()
+            rows = changed.nonzero().squeeze(-1)
+            if rows.numel():
+                sub = td.select(*stage.in_keys).get(GROUP)[rows]
+                embedding[rows] = stage(TensorDict({GROUP: sub}, [])).get((GROUP, "embedding"))
+        self._kept = {
+            "version": version,
+            "embedding": embedding,
+            **{k: tensors[k].clone() for k in PRIMITIVE_OBS},
+        }
+        td.set((GROUP, "embedding"), embedding.clone())
+        for module in logits.module[1:]:
+            td = module(td)
+        return self.actor.module[-1](td)
 
 
 def load_helsa_policy(

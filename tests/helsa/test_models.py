@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 from omegaconf import OmegaConf
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import mapf_regions_env
 from helsa_torchrl.checkpoint import save_checkpoint
@@ -23,6 +24,7 @@ from helsa_torchrl.models import (
     q_values,
 )
 from helsa_torchrl.modules import MeanComm, TwoStageAttention, upper_qvalue_actor
+from helsa_torchrl.modules.policy import PRIMITIVE_OBS
 from helsa_torchrl.objectives import IQLLoss, make_replay_buffer
 from helsa_torchrl.train import decision_spec, decision_transitions, epsilon_at
 from mapf_regions_env.envs.options import OptionsJointEnv
@@ -206,6 +208,37 @@ def test_helsa_policy_meta_runs_the_q_network_on_the_deciding_agents_only(models
     finally:
         handle.remove()
     assert not calls
+
+
+def test_helsa_policy_low_level_reencodes_only_changed_observations(models):
+    """The kept embeddings of agents whose observation did not change give the plain actor's logits
+    (up to float rounding) and, with the same torch seed, the same sampled moves; new weights (an
+    in-place update, as training does) are picked up at once."""
+    policy = HELSAPolicy(models.actor, models.qnet, greedy=False)
+    env = mapf_regions_env.PrimitiveJointEnv(map_size=30, num_agents=20, region_size=10)
+    obs, _ = env.reset(seed=3)
+    kept = 0
+    weight = next(models.actor.parameters())
+    saved = weight.detach().clone()
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        for t in range(24):
+            if t == 16:  # an in-place weight change must not reuse the old embeddings
+                weight.add_(0.01)
+            td, tensors = policy._primitive_td({**obs, "position": env.positions()})
+            before = policy._kept
+            if before is not None and t != 16:
+                same = [(tensors[k] == before[k]).flatten(1).all(1) for k in PRIMITIVE_OBS]
+                kept += int(torch.stack(same).all(0).sum())
+            torch.manual_seed(t)
+            got = policy._run_actor(td.clone(), tensors)
+            torch.manual_seed(t)
+            want = models.actor(td.clone())
+            for key in ("logits", "embedding"):
+                torch.testing.assert_close(got.get((GROUP, key)), want.get((GROUP, key)), atol=1e-6, rtol=0)
+            assert torch.equal(got.get((GROUP, "action")), want.get((GROUP, "action")))
+            obs, *_ = env.step(got.get((GROUP, "action")).numpy())
+        weight.copy_(saved)  # (the module fixture is shared)
+    assert kept > 0  # some agents' embeddings were reused
 
 
 def test_the_shield_keeps_uncontested_moves_and_checks_its_name(smoke, models):
