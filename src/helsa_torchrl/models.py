@@ -68,6 +68,9 @@ __all__ = [
 ]
 
 N_ACTIONS = 5
+_KEEP_MIN_AGENTS = (
+    64  # from this many agents `HELSAPolicy` keeps embeddings (below, the bookkeeping costs more)
+)
 
 
 def set_torch_threads(processes: int = 1) -> int:
@@ -387,13 +390,14 @@ class HELSAPolicy:
         """The actor on `td`, with the encoder run only on the agents whose observation changed since
         the previous call (the others keep their embedding: the encoder reads nothing else, and most
         agents stand still once on their goal). Falls back to the plain actor call where the actor is
-        not encoder -> rest -> distribution, or its encoder's weights or mode changed."""
+        not encoder -> rest -> distribution, or its encoder's weights or mode changed, or for few agents."""
         logits = self.actor.module[0]
         stage = logits.module[0] if isinstance(logits, TensorDictSequential) else None
-        if stage is None or list(stage.out_keys) != [(GROUP, "embedding")] or torch.is_grad_enabled():
+        m = tensors["agents"].shape[0]
+        plain = stage is None or list(stage.out_keys) != [(GROUP, "embedding")] or torch.is_grad_enabled()
+        if plain or m < _KEEP_MIN_AGENTS:
             return self.actor(td)
         version = (id(stage), stage.training, *(p._version for p in stage.parameters()))
-        m = tensors["agents"].shape[0]
         kept = self._kept
         if kept is None or kept["version"] != version or kept["embedding"].shape[0] != m:
             changed = None  # everyone

@@ -210,23 +210,23 @@ def test_helsa_policy_meta_runs_the_q_network_on_the_deciding_agents_only(models
     assert not calls
 
 
-def test_helsa_policy_low_level_reencodes_only_changed_observations(models):
+def test_helsa_policy_low_level_reencodes_only_changed_observations(models, one_torch_thread):
     """The kept embeddings of agents whose observation did not change give the plain actor's logits
     (up to float rounding) and, with the same torch seed, the same sampled moves; new weights (an
     in-place update, as training does) are picked up at once."""
     policy = HELSAPolicy(models.actor, models.qnet, greedy=False)
-    env = mapf_regions_env.PrimitiveJointEnv(map_size=30, num_agents=20, region_size=10)
+    env = mapf_regions_env.PrimitiveJointEnv(map_size=40, num_agents=64, region_size=10)
     obs, _ = env.reset(seed=3)
     kept = 0
     weight = next(models.actor.parameters())
     saved = weight.detach().clone()
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
-        for t in range(24):
-            if t == 16:  # an in-place weight change must not reuse the old embeddings
+        for t in range(10):
+            if t == 6:  # an in-place weight change must not reuse the old embeddings
                 weight.add_(0.01)
             td, tensors = policy._primitive_td({**obs, "position": env.positions()})
             before = policy._kept
-            if before is not None and t != 16:
+            if before is not None and t != 6:
                 same = [(tensors[k] == before[k]).flatten(1).all(1) for k in PRIMITIVE_OBS]
                 kept += int(torch.stack(same).all(0).sum())
             torch.manual_seed(t)
