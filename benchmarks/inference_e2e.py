@@ -1,8 +1,10 @@
 """Per-primitive-step time of a HELSA checkpoint on the evaluation path, end to end, before and after.
 
-Run from the repository root with the project's venv::
+Run from the repository root with the project's venv, on a checkpoint trained with ``hierarchy=false``
+(e.g. ``python -m helsa_torchrl.train +experiment=quickstart``'s)::
 
-    .venv/bin/python benchmarks/inference_e2e.py --json benchmarks/results/inference_e2e.json
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/inference_e2e.py --checkpoint PATH \
+        --json benchmarks/results/inference_e2e.json
 
 What runs: `helsa_torchrl.evaluate.checkpoint_policy` (the checkpoint's `CheckpointPolicyFactory`, which
 loads its `HELSAPolicy`) driven by `mapf_regions_env.evaluate.run_case` on Table I case 0 of each scale
@@ -50,7 +52,6 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 DEFAULT_JSON = os.path.join("benchmarks", "results", "inference_e2e.json")
-DEFAULT_CHECKPOINT = os.path.join("runs", "quickstart", "imitation.pt")
 BASELINE = "8e40e52"  # the branch point before the inference speed-ups
 TARGET_MS = 25.0  # per primitive step at 400x400 / 800 agents, end to end
 
@@ -205,7 +206,9 @@ def markdown(rows: list[dict]) -> str:
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT, help="a flat (hierarchy=false) checkpoint")
+    p.add_argument(
+        "--checkpoint", required=True, help="a flat (hierarchy=false) checkpoint, e.g. the quickstart's"
+    )
     p.add_argument("--scales", default="40,160,400", help="comma-separated Table I map sides")
     p.add_argument("--policies", default="flat,hier", help="subset of flat,hier")
     p.add_argument("--steps", type=int, default=100, help="timed primitive steps")
