@@ -68,9 +68,8 @@ __all__ = [
 ]
 
 N_ACTIONS = 5
-_KEEP_MIN_AGENTS = (
-    64  # from this many agents `HELSAPolicy` keeps embeddings (below, the bookkeeping costs more)
-)
+# from this many agents `HELSAPolicy` keeps embeddings between steps (below, the bookkeeping costs more)
+_KEEP_MIN_AGENTS = 64
 
 
 def set_torch_threads(processes: int = 1) -> int:
