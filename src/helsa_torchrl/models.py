@@ -68,6 +68,8 @@ __all__ = [
 ]
 
 N_ACTIONS = 5
+# from this many agents `HELSAPolicy` keeps embeddings between steps (below, the bookkeeping costs more)
+_KEEP_MIN_AGENTS = 64
 
 
 def set_torch_threads(processes: int = 1) -> int:
@@ -293,6 +295,8 @@ class HELSAPolicy:
     ``meta(obs)``: options-level observations (M, ...) -> (M,) directions: the masked argmax of the
     upper Q network (``meta_mode="learned"``), the env's shortest region route (``"shortest_route"``)
     or 0 = the goal vertex (``"goal"``, the flat ablation, where every agent is in its goal region).
+    With ``needs_subgoal`` (M,) in `obs` (the harness adds it) the Q network runs only on those agents
+    and the other entries are 0 (the env ignores them).
     ``low_level(obs)``: primitive observations plus ``position`` (M, 2) -> (M,) moves from the COMA
     actor: the masked argmax (``greedy=True``, with the communication's hard gates deterministic) or a
     sample (``greedy=False``, as during training; draws from torch's global generator).
@@ -327,6 +331,7 @@ class HELSAPolicy:
         self._route = ShortestRoutePolicy(seed)
         self.shield = shield
         self._shield = PIBTShield(seed) if shield == "pibt" else None
+        self._kept: dict[str, Any] | None = None  # the last step's observations and embeddings
 
     def meta(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         mask = np.asarray(obs["action_mask"]).astype(bool)
@@ -334,29 +339,27 @@ class HELSAPolicy:
             return np.asarray(self._route(obs), dtype=np.int64)
         if self.meta_mode == "goal":
             return masked_argmax(torch.zeros(mask.shape), torch.from_numpy(mask)).numpy()
-        q = q_values(self.qnet, obs).cpu()
-        return masked_argmax(q, torch.from_numpy(mask)).numpy()
+        if "needs_subgoal" not in obs:
+            q = q_values(self.qnet, obs).cpu()
+            return masked_argmax(q, torch.from_numpy(mask)).numpy()
+        # the harness says who decides: the Q network runs on those rows only (the env ignores the rest)
+        rows = np.flatnonzero(obs["needs_subgoal"])
+        out = np.zeros(mask.shape[0], dtype=np.int64)
+        if rows.size:
+            q = q_values(self.qnet, obs, rows).cpu()
+            out[rows] = masked_argmax(q, torch.from_numpy(mask[rows])).numpy()
+        return out
 
     @torch.no_grad()
     def low_level(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        tensors = {key: torch.as_tensor(np.ascontiguousarray(obs[key])) for key in PRIMITIVE_OBS}
-        m = tensors["agents"].shape[0]
-        group = TensorDict(
-            {
-                "observation": TensorDict(tensors, [m]),
-                "action_mask": torch.as_tensor(np.asarray(obs["action_mask"])).to(torch.bool),
-                "position": torch.as_tensor(np.asarray(obs["position"])).to(torch.int64),
-            },
-            [m],
-        )
-        td = TensorDict({GROUP: group}, []).to(self.device)
+        td, tensors = self._primitive_td(obs)
         mode = ExplorationType.DETERMINISTIC if self.greedy else ExplorationType.RANDOM
         was_training = self.actor.training
         if self.greedy and was_training:
             self.actor.eval()
         try:
             with set_exploration_type(mode):
-                out = self.actor(td)
+                out = self._run_actor(td, tensors)
         finally:
             if self.greedy and was_training:
                 self.actor.train()
@@ -367,6 +370,58 @@ class HELSAPolicy:
         if not self.greedy:  # the sampled move first, the others by probability
             probs = probs + torch.nn.functional.one_hot(action, N_ACTIONS)
         return self._shield(probs.numpy(), obs)
+
+    def _primitive_td(self, obs: dict[str, np.ndarray]) -> tuple[TensorDict, dict[str, torch.Tensor]]:
+        """(the actor's input tensordict on `device`, the observation tensors on the CPU)."""
+        tensors = {key: torch.as_tensor(np.ascontiguousarray(obs[key])) for key in PRIMITIVE_OBS}
+        m = tensors["agents"].shape[0]
+        group = TensorDict(
+            {
+                "observation": TensorDict(tensors, [m]),
+                "action_mask": torch.as_tensor(np.asarray(obs["action_mask"])).to(torch.bool),
+                "position": torch.as_tensor(np.asarray(obs["position"])).to(torch.int64),
+            },
+            [m],
+        )
+        return TensorDict({GROUP: group}, []).to(self.device), tensors
+
+    def _run_actor(self, td: TensorDict, tensors: dict[str, torch.Tensor]) -> TensorDict:
+        """The actor on `td`, with the encoder run only on the agents whose observation changed since
+        the previous call (the others keep their embedding: the encoder reads nothing else, and most
+        agents stand still once on their goal). Falls back to the plain actor call where the actor is
+        not encoder -> rest -> distribution, or its encoder's weights or mode changed, or for few agents."""
+        logits = self.actor.module[0]
+        stage = logits.module[0] if isinstance(logits, TensorDictSequential) else None
+        m = tensors["agents"].shape[0]
+        plain = stage is None or list(stage.out_keys) != [(GROUP, "embedding")] or torch.is_grad_enabled()
+        if plain or m < _KEEP_MIN_AGENTS:
+            return self.actor(td)
+        version = (id(stage), stage.training, *(p._version for p in stage.parameters()))
+        kept = self._kept
+        if kept is None or kept["version"] != version or kept["embedding"].shape[0] != m:
+            changed = None  # everyone
+        else:
+            changed = torch.zeros(m, dtype=torch.bool, device=tensors["agents"].device)
+            for key in PRIMITIVE_OBS:
+                changed |= (tensors[key] != kept[key]).reshape(m, -1).any(-1)
+            changed = changed.to(self.device)
+        if changed is None:
+            embedding = stage(td.select(*stage.in_keys)).get((GROUP, "embedding"))
+        else:
+            embedding = kept["embedding"].clone()
+            rows = changed.nonzero().squeeze(-1)
+            if rows.numel():
+                sub = td.select(*stage.in_keys).get(GROUP)[rows]
+                embedding[rows] = stage(TensorDict({GROUP: sub}, [])).get((GROUP, "embedding"))
+        self._kept = {
+            "version": version,
+            "embedding": embedding,
+            **{k: tensors[k].clone() for k in PRIMITIVE_OBS},
+        }
+        td.set((GROUP, "embedding"), embedding.clone())
+        for module in logits.module[1:]:
+            td = module(td)
+        return self.actor.module[-1](td)
 
 
 def load_helsa_policy(
