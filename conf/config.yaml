@@ -22,6 +22,7 @@ log_interval: 1000
 checkpoint_interval: 50000
 max_train_time_s: null
 resume: null
+lower_checkpoint: null  # a trained controller (its actor), frozen: only the upper level trains
 checkpoint: null
 eval_after_train: false
 eval_cases: 100

@@ -42,3 +42,4 @@ upper:                      # IQL meta controller over region subgoals, prioriti
   double_dqn: true
   max_grad_norm: 10.0
   episodes_per_iteration: 1  # options-env episodes per iteration (not in the paper)
+  total_episodes: 0          # upper-only runs (lower_checkpoint): options-env episodes; 0 = until max_train_time_s

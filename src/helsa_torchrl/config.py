@@ -142,6 +142,7 @@ class UpperLevelSchema:
     double_dqn: bool = True
     max_grad_norm: float = 10.0
     episodes_per_iteration: int = 1  # options-env episodes per training iteration (not in the paper)
+    total_episodes: int = 0  # options-env episodes of an upper-only run (`lower_checkpoint`); 0: time cap
 
 
 @dataclass
@@ -228,6 +229,7 @@ class TrainConfig:
     checkpoint_interval: int = 50_000  # frames; 0 = only at the end
     max_train_time_s: float | None = None  # wall-clock cap on training (then checkpoint, evaluate)
     resume: str | None = None  # a checkpoint file to continue training from
+    lower_checkpoint: str | None = None  # a trained controller, frozen: only the upper level trains
     checkpoint: str | None = None  # the checkpoint file `helsa_torchrl.evaluate` loads
     eval_after_train: bool = False
     eval_cases: int = 100  # cases per scale (the paper: 100)
@@ -355,7 +357,12 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
 
     # root
     imitation_only = _is_int(cfg.algorithm.imitation.episodes) and cfg.algorithm.imitation.episodes > 0
-    at_least("total_frames", cfg.total_frames, 0 if imitation_only else 1)  # 0: imitation, no COMA
+    upper_only = cfg.lower_checkpoint is not None
+    if cfg.total_frames == 0 and not (imitation_only or upper_only):
+        rule = "nothing would train: needs algorithm.imitation.episodes > 0 or lower_checkpoint=PATH"
+        bad("total_frames", 0, rule)
+    else:
+        at_least("total_frames", cfg.total_frames, 0)
     at_least("num_workers", cfg.num_workers, 0)
     at_least("log_interval", cfg.log_interval, 1)
     at_least("checkpoint_interval", cfg.checkpoint_interval, 0)
@@ -367,10 +374,21 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
         bad("device", cfg.device, "must be auto, cpu, cuda, cuda:N or mps")
     if cfg.max_train_time_s is not None:
         positive("max_train_time_s", cfg.max_train_time_s)
-    for key in ("resume", "checkpoint"):
+    for key in ("resume", "checkpoint", "lower_checkpoint"):
         value = cfg[key]
         if value is not None and not Path(value).is_file():
             bad(key, value, "no such checkpoint file")
+    if upper_only:  # a frozen trained controller under the learned upper level
+        rule = "needs hierarchy=true and meta_controller=learned (only the upper level trains)"
+        if not cfg.hierarchy or cfg.meta_controller != "learned":
+            bad("lower_checkpoint", cfg.lower_checkpoint, rule)
+        if cfg.total_frames != 0:
+            bad("total_frames", cfg.total_frames, "must be 0 with lower_checkpoint (a frozen controller)")
+        episodes = cfg.algorithm.imitation.episodes
+        if episodes != 0:
+            bad("algorithm.imitation.episodes", episodes, "must be 0 with lower_checkpoint")
+        if cfg.algorithm.upper.total_episodes == 0 and cfg.max_train_time_s is None:
+            bad("algorithm.upper.total_episodes", 0, "0 needs max_train_time_s with lower_checkpoint")
     if cfg.shield is not None:
         one_of("shield", cfg.shield, SHIELDS)
     if cfg.instances is not None:
@@ -485,6 +503,7 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
     at_least("algorithm.upper.target_update_interval", up.target_update_interval, 1)
     positive("algorithm.upper.max_grad_norm", up.max_grad_norm)
     at_least("algorithm.upper.episodes_per_iteration", up.episodes_per_iteration, 1)
+    at_least("algorithm.upper.total_episodes", up.total_episodes, 0)
 
     # model
     m = cfg.model

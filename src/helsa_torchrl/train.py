@@ -27,6 +27,11 @@ one iteration at a time, then the checkpoint and the evaluation.
     Huber) per stored decision, priorities updated after every step, the target network copied every
     ``target_update_interval`` steps, epsilon annealed linearly over ``eps_anneal_steps`` decisions.
 
+(c) **Upper level alone on a trained controller** (``lower_checkpoint=PATH``, `upper_only_phase`).
+    The checkpoint's actor loads into the run and is frozen (`load_controller`); there is no COMA and
+    no primitive collection (``total_frames`` 0), only (b) with that actor below, until
+    ``algorithm.upper.total_episodes`` or ``max_train_time_s``.
+
 Why the options env for (b), rather than the decisions `LearnedMetaController` can record in (a): the
 options env gives every option's exact extrinsic reward F (arrivals on the goal vertex, summed over
 the option) and its duration N, and it asks for a decision in the goal region too (where the
@@ -104,9 +109,11 @@ __all__ = [
     "decision_transitions",
     "epsilon_at",
     "imitation_phase",
+    "load_controller",
     "lower_phase",
     "main",
     "train",
+    "upper_only_phase",
     "upper_phase",
 ]
 
@@ -201,6 +208,16 @@ def _grad_step(
         opt.step()
 
 
+def load_controller(models: Any, path: str | Path, device: torch.device) -> None:
+    """Load a trained controller's actor (``lower_checkpoint``) into `models` and freeze it (no
+    gradients; nothing updates it in an upper-only run). ValueError naming the field if it does not fit."""
+    try:
+        load_checkpoint(path, {"actor": models.actor}, {}, restore_rng=False, map_location=device)
+    except ValueError as err:
+        raise ValueError(f"lower_checkpoint = {str(path)!r}: {err}") from None
+    models.actor.requires_grad_(False)
+
+
 # ------------------------------------------------------------------------------------------ the run
 @dataclass
 class Run:
@@ -269,11 +286,13 @@ def build_run(cfg: DictConfig, out_dir: str | Path | None) -> Run:
     set_torch_threads(max(1, workers))
     device = torch.device(resolve_device(cfg.device))
     out = Path(out_dir) if out_dir is not None else resolve_out_dir(cfg)
-    out.mkdir(parents=True, exist_ok=True)
     seed_everything(int(cfg.seed))
     low, up, imi = cfg.algorithm.lower, cfg.algorithm.upper, cfg.algorithm.imitation
     learn_upper = bool(cfg.hierarchy) and cfg.meta_controller == "learned"
     models = build_models(cfg).to(device)
+    if cfg.lower_checkpoint:  # before anything is written: a checkpoint that does not fit fails first
+        load_controller(models, cfg.lower_checkpoint, device)
+    out.mkdir(parents=True, exist_ok=True)
 
     # lower level: COMA with RMSProp on actor and critic, target critic
     coma = COMALoss(
@@ -590,6 +609,7 @@ def upper_phase(run: Run, iteration: int, epsilon: float) -> None:
                 auto_reset=True,
             )
         rows = decision_transitions(traj)
+        run.scalars["upper/episode_return"] = float(traj.get(("next", GROUP, "reward")).sum(0).mean())
         counters["upper_episodes"] += 1
         counters["upper_frames"] += int(traj.get(("next", GROUP, "info", "metrics_steps"))[-1, 0])
         counters["decisions"] += rows.numel()
@@ -614,6 +634,46 @@ def upper_phase(run: Run, iteration: int, epsilon: float) -> None:
         run.scalars["upper/loss"] = float(np.mean(upper_losses))
     run.scalars["upper/epsilon"] = epsilon
     run.scalars["upper/buffer"] = float(len(run.rb))
+
+
+def upper_only_phase(run: Run, started: float, progress: bool = True) -> None:
+    """`upper_phase` iterations over the frozen controller of ``lower_checkpoint`` (no COMA, no
+    primitive collection) until ``algorithm.upper.total_episodes`` or ``max_train_time_s``; logs and
+    checkpoints count the options env's primitive steps (``upper_frames``) as frames."""
+    cfg, up, counters = run.cfg, run.cfg.algorithm.upper, run.counters
+    total, interval = int(up.total_episodes), int(cfg.checkpoint_interval)
+    next_log = (counters["upper_frames"] // cfg.log_interval + 1) * cfg.log_interval
+    next_checkpoint = (counters["upper_frames"] // interval + 1) * interval if interval else None
+    bar = tqdm(total=total or None, initial=counters["upper_episodes"], disable=not progress, unit="episode")
+    bar.set_description(f"{cfg.name} (upper level)")
+    while not total or counters["upper_episodes"] < total:
+        epsilon = epsilon_at(counters["decisions"], up.eps_start, up.eps_end, up.eps_anneal_steps)
+        before = counters["upper_episodes"]
+        upper_phase(run, counters["iterations"], epsilon)
+        counters["iterations"] += 1
+        elapsed = time.perf_counter() - started
+        counters["train_ms"] = int(elapsed * 1000)
+        run.scalars["upper_frames"] = float(counters["upper_frames"])
+        if counters["upper_frames"] >= next_log:
+            run.log(counters["upper_frames"])
+            next_log = (counters["upper_frames"] // cfg.log_interval + 1) * cfg.log_interval
+        bar.update(counters["upper_episodes"] - before)
+        s = run.scalars
+        bar.set_postfix(
+            SR=f"{s.get('upper/episode_success', float('nan')):.2f}",
+            ret=f"{s.get('upper/episode_return', float('nan')):.2f}",
+            loss=f"{s.get('upper/loss', float('nan')):.4f}",
+            eps=f"{epsilon:.2f}",
+        )
+        if next_checkpoint is not None and counters["upper_frames"] >= next_checkpoint:
+            run.save(run.out / CHECKPOINT_NAME)
+            next_checkpoint = (counters["upper_frames"] // interval + 1) * interval
+        if cfg.max_train_time_s is not None and elapsed >= cfg.max_train_time_s:
+            print(
+                f"\nstopping at the wall-clock cap max_train_time_s={cfg.max_train_time_s}", file=sys.stderr
+            )
+            break
+    bar.close()
 
 
 def _set_meta_epsilon(run: Run, epsilon: float) -> None:
@@ -680,6 +740,8 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
             break
 
     bar.close()
+    if cfg.lower_checkpoint:  # a frozen trained controller: the upper level alone
+        upper_only_phase(run, started, progress)
     run.close()
     checkpoint_path = run.save(run.out / CHECKPOINT_NAME)
     result: dict[str, Any] = {

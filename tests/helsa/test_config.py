@@ -57,12 +57,14 @@ def test_conf_dir_is_the_repo_tree():
     assert (conf_dir() / "config.yaml").is_file()
 
 
-def test_every_experiment_is_global_composes_and_validates():
+def test_every_experiment_is_global_composes_and_validates(checkpoint):
     assert REQUIRED <= set(EXPERIMENTS)
+    needs_controller = {"upper"}  # lower_checkpoint=PATH is required on the command line
     for name in EXPERIMENTS:
         first = (conf_dir() / "experiment" / f"{name}.yaml").read_text().splitlines()[0]
         assert first == "# @package _global_", name
-        cfg = load_config([f"+experiment={name}"])
+        extra = [f"lower_checkpoint={checkpoint}"] if name in needs_controller else []
+        cfg = load_config([f"+experiment={name}", *extra])
         validate(cfg)
         assert cfg.name == name  # each experiment names its run folder
 
