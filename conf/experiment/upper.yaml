@@ -19,7 +19,7 @@ hierarchy: true
 meta_controller: learned
 num_workers: 0
 device: auto
-log_interval: 2048              # options-env primitive steps
+log_interval: 512               # options-env primitive steps (one 80x80 episode)
 checkpoint_interval: 16384
 max_train_time_s: 1500
 eval_after_train: false         # benchmarks/upper_level_eval.py compares the meta controllers
