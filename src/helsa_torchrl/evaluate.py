@@ -25,7 +25,11 @@ Hydra run folder), and prints the table.
 stand apart.
 
 A checkpoint trained with `hierarchy=false` is evaluated flat as well: the whole map is one region at
-every scale, so its cases run scale by scale with `region_size` = the map side.
+every scale, so its cases run scale by scale with `region_size` = the map side. `meta_controller=...`
+on the command line runs any checkpoint under the hierarchy with that upper level (a flat one with
+`meta_controller=shortest_route`: its controller follows the region route's subgoals, regions of the
+checkpoint's `env.region_size`). `eval_greedy=false eval_occupied_penalty=2` samples moves with the
+logits of moves into cells the agent sees occupied lowered by 2 (its own observation, not a shield).
 """
 
 from __future__ import annotations
@@ -42,7 +46,15 @@ from omegaconf import DictConfig, OmegaConf
 
 from mapf_regions_env import evaluate as harness
 
-from .config import SHIELDS, conf_dir, config_from_dict, env_kwargs, resolve_out_dir, validate
+from .config import (
+    META_CONTROLLERS,
+    SHIELDS,
+    conf_dir,
+    config_from_dict,
+    env_kwargs,
+    resolve_out_dir,
+    validate,
+)
 
 __all__ = [
     "checkpoint_policy",
@@ -79,12 +91,17 @@ def evaluate_checkpoint(
     shield: str | None = None,
     instances: str | os.PathLike | None = None,
     instances_agents: int | None = None,
+    occupied_penalty: float = 0.0,
+    meta_controller: str | None = None,
 ) -> tuple[list[dict[str, Any]], str]:
     """Evaluate a checkpoint's `HELSAPolicy` on `cases` Table I cases per scale; returns (rows, table).
 
     `greedy` False samples the controller's moves (torch seeded with each case's seed, so the rows
     do not depend on `workers`) instead of taking the argmax. `shield="pibt"` resolves them into
-    conflict-free moves. `instances` (a MovingAI folder) replaces `scales` / `cases` by one case per
+    conflict-free moves. `occupied_penalty` > 0 lowers the logits of moves into cells the agent sees
+    occupied (`HELSAPolicy`). `meta_controller` (``"shortest_route"`` / ``"learned"``) runs the
+    checkpoint under the hierarchy with that upper level, also a flat one (its controller then follows
+    the region route's subgoals). `instances` (a MovingAI folder) replaces `scales` / `cases` by one case per
     ``.scen`` with its first `instances_agents` agents (all with None); case k is seeded `seed` + k.
 
     `env_overrides` replace entries of the checkpoint's env config (e.g. ``{"region_size": 8}``). With
@@ -94,7 +111,13 @@ def evaluate_checkpoint(
     if instances is not None:  # the folder is read (and checked) before any work
         case_list = harness.movingai_cases(instances, instances_agents, seed)
     cfg, factory = checkpoint_policy(
-        checkpoint, env_overrides=env_overrides, greedy=greedy, shield=shield, workers=workers
+        checkpoint,
+        env_overrides=env_overrides,
+        greedy=greedy,
+        shield=shield,
+        workers=workers,
+        occupied_penalty=occupied_penalty,
+        meta_controller=meta_controller,
     )
     if case_list is None:
         case_list = harness.table_i_cases([int(s) for s in scales], cases, seed)
@@ -116,10 +139,13 @@ def checkpoint_policy(
     shield: str | None = None,
     workers: int = 1,
     flat: bool = False,
+    occupied_penalty: float = 0.0,
+    meta_controller: str | None = None,
 ) -> tuple[DictConfig, Any]:
     """(the checkpoint's config with `env_overrides` applied, its picklable policy factory); `flat`
-    evaluates a hierarchical checkpoint with the whole map as one region (Table III, w/o hierarchy).
-    Reads only the checkpoint's config; the networks load in the factory."""
+    evaluates a hierarchical checkpoint with the whole map as one region (Table III, w/o hierarchy),
+    `meta_controller` any checkpoint under the hierarchy with that upper level. Reads only the
+    checkpoint's config; the networks load in the factory."""
     from .checkpoint import checkpoint_info
     from .models import CheckpointPolicyFactory
 
@@ -135,22 +161,33 @@ def checkpoint_policy(
             raise ValueError(f"unknown env option(s) {unknown}")
         for key, value in env_overrides.items():
             cfg.env[key] = value
+    if meta_controller is not None:
+        if meta_controller not in META_CONTROLLERS:
+            choices = list(META_CONTROLLERS)
+            raise ValueError(f"meta_controller must be one of {choices}, got {meta_controller!r}")
+        cfg.hierarchy, cfg.meta_controller = True, meta_controller
     if flat:
         cfg.hierarchy = False
     factory = CheckpointPolicyFactory(
         str(Path(checkpoint).resolve()),
-        name=policy_label(cfg.name, greedy, shield),
+        name=policy_label(cfg.name, greedy, shield, occupied_penalty),
         greedy=greedy,
         processes=workers,
         shield=shield,
+        occupied_penalty=occupied_penalty,
+        meta_controller=meta_controller,
     )
     return cfg, factory
 
 
-def policy_label(name: str, greedy: bool = True, shield: str | None = None) -> str:
-    """The CSV's ``policy`` value of a checkpoint: ``helsa:<run name>``, then ``:sampled`` and
-    ``:<shield>-shielded`` where those apply."""
-    return f"helsa:{name}" + ("" if greedy else ":sampled") + (f":{shield}-shielded" if shield else "")
+def policy_label(
+    name: str, greedy: bool = True, shield: str | None = None, occupied_penalty: float = 0.0
+) -> str:
+    """The CSV's ``policy`` value of a checkpoint: ``helsa:<run name>``, then ``:sampled``,
+    ``:occupied-<penalty>`` and ``:<shield>-shielded`` where those apply."""
+    label = f"helsa:{name}" + ("" if greedy else ":sampled")
+    label += f":occupied-{occupied_penalty:g}" if occupied_penalty else ""
+    return label + (f":{shield}-shielded" if shield else "")
 
 
 def option_groups(cfg: DictConfig, cases: Sequence[harness.Case]) -> list[tuple[list, dict[str, Any]]]:
@@ -222,6 +259,20 @@ def _env_overrides_from_command_line(cfg: DictConfig) -> dict[str, Any]:
     return out
 
 
+def _meta_controller_from_command_line() -> str | None:
+    """`meta_controller=...` given on this command line (it then replaces the checkpoint's upper level,
+    also of a flat checkpoint), else None."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return None
+    for override in HydraConfig.get().overrides.task:
+        key, _, value = override.lstrip("+~").partition("=")
+        if key == "meta_controller":
+            return value
+    return None
+
+
 @hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     """Hydra entry point: validate, evaluate `cfg.checkpoint`, print the summary table."""
@@ -252,6 +303,8 @@ def main(cfg: DictConfig) -> None:
         shield=cfg.shield,
         instances=cfg.instances,
         instances_agents=cfg.instances_agents,
+        occupied_penalty=float(cfg.eval_occupied_penalty),
+        meta_controller=_meta_controller_from_command_line(),
     )
     print(table)
     print(f"rows: {out / 'results.csv'} ({len(rows)} cases)", file=sys.stderr)

@@ -48,6 +48,7 @@ from .modules.policy import (
     lower_actor,
     lower_actor_module,
     lower_critic_module,
+    occupied_move_logits,
     upper_qnet_module,
 )
 from .schedules import check_epsilon
@@ -287,6 +288,14 @@ class LearnedMetaController:
         return records
 
 
+def check_occupied_penalty(value: Any) -> float:
+    """`value` as a float >= 0 (finite), or a ValueError naming ``occupied_penalty``."""
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not (number and np.isfinite(value) and value >= 0):
+        raise ValueError(f"occupied_penalty must be a finite number >= 0, got {value!r}")
+    return float(value)
+
+
 class HELSAPolicy:
     """A trained HELSA policy on stacked numpy observations (`mapf_regions_env.evaluate.Policy`).
 
@@ -299,6 +308,9 @@ class HELSAPolicy:
     ``shield="pibt"`` (off by default) hands the actor's move probabilities to
     `mapf_regions_env.planners.PIBTShield` (seeded with `seed`), which turns them into moves without
     vertex or swap conflicts; a sampled move is ranked first, then the others by probability.
+    ``occupied_penalty`` > 0 (0 by default) lowers the logit of every move into a cell the agent sees
+    occupied by that much before the move is taken (`occupied_move_logits`: the agent's own
+    observation only, not a shield).
 
     The networks are used in place (no copy): a policy over the training modules follows training.
     """
@@ -312,6 +324,7 @@ class HELSAPolicy:
         seed: int | None = 0,
         device: str | torch.device = "cpu",
         shield: str | None = None,
+        occupied_penalty: float = 0.0,
     ):
         if shield not in (None, *SHIELDS):
             raise ValueError(f"shield must be None or one of {list(SHIELDS)}, got {shield!r}")
@@ -319,6 +332,7 @@ class HELSAPolicy:
             raise ValueError(f"meta_mode must be 'learned', 'shortest_route' or 'goal', got {meta_mode!r}")
         if meta_mode == "learned" and qnet is None:
             raise ValueError("meta_mode='learned' needs the upper-level qnet")
+        self.occupied_penalty = check_occupied_penalty(occupied_penalty)
         self.actor = actor
         self.qnet = qnet
         self.meta_mode = meta_mode
@@ -361,9 +375,14 @@ class HELSAPolicy:
             if self.greedy and was_training:
                 self.actor.train()
         action = out.get((GROUP, "action")).cpu()
+        logits = out.get((GROUP, "logits")).cpu()
+        if self.occupied_penalty > 0:
+            logits = occupied_move_logits(logits, tensors["agents"], self.occupied_penalty)
+            sampled = not self.greedy
+            action = torch.distributions.Categorical(logits=logits).sample() if sampled else logits.argmax(-1)
         if self._shield is None:
             return action.numpy().astype(np.int64)
-        probs = torch.softmax(out.get((GROUP, "logits")).cpu().double(), dim=-1)  # masked moves: 0
+        probs = torch.softmax(logits.double(), dim=-1)  # masked moves: 0
         if not self.greedy:  # the sampled move first, the others by probability
             probs = probs + torch.nn.functional.one_hot(action, N_ACTIONS)
         return self._shield(probs.numpy(), obs)
@@ -375,8 +394,12 @@ def load_helsa_policy(
     greedy: bool = True,
     device: str = "cpu",
     shield: str | None = None,
+    occupied_penalty: float = 0.0,
+    meta_controller: str | None = None,
 ) -> HELSAPolicy:
-    """Rebuild the networks from the config stored in a training checkpoint and load their weights."""
+    """Rebuild the networks from the config stored in a training checkpoint and load their weights;
+    `meta_controller` (``learned`` / ``shortest_route``) replaces the checkpoint's upper level (a flat
+    checkpoint then runs under the hierarchy)."""
     info = checkpoint_info(checkpoint_path)
     if info["config"] is None:
         raise ValueError(f"checkpoint {checkpoint_path} stores no config: cannot rebuild its networks")
@@ -392,6 +415,8 @@ def load_helsa_policy(
     models.to(device)
     for module in models.modules().values():
         module.eval()
+    if meta_controller is not None:
+        cfg.hierarchy, cfg.meta_controller = True, meta_controller
     return HELSAPolicy(
         models.actor,
         models.qnet,
@@ -400,6 +425,7 @@ def load_helsa_policy(
         seed=seed,
         device=device,
         shield=shield,
+        occupied_penalty=occupied_penalty,
     )
 
 
@@ -408,17 +434,26 @@ class CheckpointPolicyFactory:
     """Picklable policy factory for `mapf_regions_env.evaluate.evaluate`: ``factory(seed=s)`` loads the
     checkpoint's `HELSAPolicy` (in the worker process that runs the case). `name` fills the CSV's
     ``policy`` column; with `processes` > 1 (evaluation workers sharing the cores) each process gets
-    its share of torch threads; `shield` as in `HELSAPolicy`."""
+    its share of torch threads; `shield` and `occupied_penalty` as in `HELSAPolicy`."""
 
     path: str
     name: str = "helsa"
     greedy: bool = True
     processes: int = 1
     shield: str | None = None
+    occupied_penalty: float = 0.0
+    meta_controller: str | None = None  # None: the checkpoint's own upper level
 
     def __call__(self, seed: int = 0) -> HELSAPolicy:
         if self.processes > 1:
             set_torch_threads(self.processes)
         if not self.greedy:  # sampled moves draw from torch's global generator: one stream per case
             torch.manual_seed(seed)
-        return load_helsa_policy(Path(self.path), seed=seed, greedy=self.greedy, shield=self.shield)
+        return load_helsa_policy(
+            Path(self.path),
+            seed=seed,
+            greedy=self.greedy,
+            shield=self.shield,
+            occupied_penalty=self.occupied_penalty,
+            meta_controller=self.meta_controller,
+        )

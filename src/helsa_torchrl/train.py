@@ -701,6 +701,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
             out_dir=run.out / "eval",
             progress=progress,
             greedy=bool(cfg.eval_greedy),
+            occupied_penalty=float(cfg.eval_occupied_penalty),
         )
         print(table)
         result.update(rows=rows, table=table)

@@ -114,3 +114,28 @@ def test_cli_takes_instances_and_shield(tmp_path, checkpoint):
     assert "| 8x8/2 | helsa:smoke:pibt-shielded (ours) | 1 |" in proc.stdout
     rows = (tmp_path / "eval" / "results.csv").read_text().splitlines()
     assert len(rows) == 2 and rows[1].startswith("helsa:smoke:pibt-shielded,8x8/2,tiny,")
+
+
+def test_meta_controller_runs_a_flat_checkpoint_under_the_hierarchy(tmp_path):
+    """A flat checkpoint is evaluated flat (the map is one region), or with `meta_controller` under
+    the region route, its regions of the checkpoint's region size; a bad name fails with it."""
+    import torch
+
+    from helsa_torchrl.checkpoint import save_checkpoint
+    from helsa_torchrl.evaluate import checkpoint_policy, option_groups
+    from helsa_torchrl.models import build_models
+    from mapf_regions_env.evaluate import table_i_cases
+
+    flat = load_config(["+experiment=smoke", "hierarchy=false"])
+    torch.manual_seed(0)
+    path = save_checkpoint(
+        tmp_path / "flat.pt", modules=build_models(flat).modules(), optimizers={}, counters={}, config=flat
+    )
+    cases = table_i_cases([40], 1, 1_000_000)
+    cfg, factory = checkpoint_policy(path)
+    assert factory(seed=0).meta_mode == "goal" and option_groups(cfg, cases)[0][1]["region_size"] == 40
+    cfg, factory = checkpoint_policy(path, meta_controller="shortest_route")
+    assert factory(seed=0).meta_mode == "shortest_route"
+    assert option_groups(cfg, cases)[0][1]["region_size"] == flat.env.region_size < 40
+    with pytest.raises(ValueError, match="meta_controller must be one of .*got 'oracle'"):
+        checkpoint_policy(path, meta_controller="oracle")

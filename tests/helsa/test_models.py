@@ -205,6 +205,36 @@ def test_the_shield_keeps_uncontested_moves_and_checks_its_name(smoke, models):
         HELSAPolicy(models.actor, models.qnet, shield="cbs")
 
 
+def test_occupied_penalty_lowers_exactly_the_moves_into_seen_agents(models):
+    """Agent 0 sees agents above and to its right: those two logits drop by the penalty, so the move
+    probabilities are the softmax of the lowered logits; agent 1 sees nobody and keeps its own."""
+    from helsa_torchrl.modules.policy import occupied_move_logits
+
+    agents = torch.zeros(2, 11, 11, dtype=torch.uint8)
+    agents[0, 4, 5] = agents[0, 5, 6] = 1  # up and right of the centre (5, 5)
+    agents[1, 0, 0] = 1  # in view but not a neighbour
+    logits = torch.tensor([[0.5, 2.0, 1.0, -1.0, float("-inf")], [0.0, 1.0, 1.0, 1.0, 1.0]])
+    out = occupied_move_logits(logits, agents, 2.0)
+    assert torch.equal(out[0], torch.tensor([0.5, 0.0, 1.0, -1.0, float("-inf")]))
+    assert torch.equal(out[1], logits[1])
+    probs = torch.softmax(out[0], -1)
+    assert probs[4] == 0 and torch.isclose(probs[1] / probs[0], torch.exp(torch.tensor(-0.5)))
+    obs = {
+        "agents": agents.numpy(),
+        "obstacles": np.zeros((2, 11, 11), np.uint8),
+        "heuristic": np.ones((2, 4, 11, 11), np.uint8),
+        "action_mask": np.ones((2, 5), np.int8),
+        "position": np.array([[5, 5], [20, 20]]),
+    }
+    blocked = HELSAPolicy(models.actor, models.qnet, greedy=False, occupied_penalty=1e6)
+    torch.manual_seed(0)
+    moves = np.stack([blocked.low_level(obs) for _ in range(30)])
+    assert not np.isin(moves[:, 0], [1, 4]).any()  # never up or right into the seen agents
+    for bad in (-1.0, float("nan"), True):
+        with pytest.raises(ValueError, match="occupied_penalty must be a finite number >= 0"):
+            HELSAPolicy(models.actor, models.qnet, occupied_penalty=bad)
+
+
 def test_load_helsa_policy_rebuilds_from_the_checkpoint_config(tmp_path, smoke):
     torch.manual_seed(3)
     trained = build_models(smoke)

@@ -107,13 +107,28 @@ class MaskedLogitsHead(nn.Module):
 OWN_CELL_FEATURES = 12  # the 4 heuristic bits of the agent's cell, agents and obstacles on its 4 neighbours
 
 
+def neighbour_cells(grid: torch.Tensor) -> torch.Tensor:
+    """(..., 4): a FoV map (..., l, l) at the centre's up / down / left / right neighbours (moves 1-4)."""
+    c = grid.shape[-1] // 2
+    return torch.stack([grid[..., r, q] for r, q in ((c - 1, c), (c + 1, c), (c, c - 1), (c, c + 1))], -1)
+
+
 def own_cell_features(agents: torch.Tensor, obstacles: torch.Tensor, heuristic: torch.Tensor) -> torch.Tensor:
     """(..., 12) float: heuristic channels 0-3 at the FoV centre (the agent's cell), then the agent and
     obstacle maps at its up / down / left / right neighbours."""
     c = agents.shape[-1] // 2
-    cells = ((c - 1, c), (c + 1, c), (c, c - 1), (c, c + 1))
-    near = [grid[..., r, q] for grid in (agents, obstacles) for r, q in cells]
-    return torch.cat([heuristic[..., :, c, c], torch.stack(near, -1)], -1).float()
+    near = [neighbour_cells(agents), neighbour_cells(obstacles)]
+    return torch.cat([heuristic[..., :, c, c], *near], -1).float()
+
+
+def occupied_move_logits(logits: torch.Tensor, agents: torch.Tensor, penalty: float) -> torch.Tensor:
+    """`logits` (..., 5) with `penalty` subtracted from each move into a neighbour cell the agent sees
+    occupied in its own FoV agents map (..., l, l); "stay" and masked (-inf) moves are unchanged.
+
+    A decoding rule on the agent's own observation (not a shield: other agents' choices are unknown);
+    it makes bumping into an agent that does not move away less likely."""
+    occupied = neighbour_cells(agents) > 0
+    return torch.cat([logits[..., :1], logits[..., 1:] - penalty * occupied.to(logits.dtype)], -1)
 
 
 class OwnCellSkip(nn.Module):
