@@ -29,6 +29,7 @@ eval_scales: [40, 80, 160, 240, 320, 400]
 eval_seed: 1000000
 eval_workers: 1
 eval_greedy: true
+eval_temperature: 1.0        # eval_greedy=false: sampled moves from logits / temperature
 eval_occupied_penalty: 0.0   # >0: lowers the logits of moves into cells the agent sees occupied
 shield: null            # evaluate/reproduce: pibt resolves the learned moves into conflict-free ones
 instances: null         # evaluate/reproduce: a folder of MovingAI .map/.scen files instead of Table I

@@ -235,6 +235,7 @@ class TrainConfig:
     eval_seed: int = 1_000_000  # case k of a scale uses eval_seed + k, away from training seeds
     eval_workers: int = 1  # evaluation processes (mapf_regions_env.evaluate workers)
     eval_greedy: bool = True  # argmax moves at evaluation; false samples them (seeded per case)
+    eval_temperature: float = 1.0  # sampled moves: logits / temperature (> 1: flatter)
     eval_occupied_penalty: float = 0.0  # >0: moves into cells the agent sees occupied lose this much logit
     shield: str | None = None  # helsa_torchrl.evaluate: "pibt" resolves the actor's moves conflict-free
     instances: str | None = None  # helsa_torchrl.evaluate: a MovingAI .map/.scen folder, not Table I
@@ -364,6 +365,7 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
     at_least("eval_workers", cfg.eval_workers, 1)
     if not (_is_number(cfg.eval_occupied_penalty) and 0 <= cfg.eval_occupied_penalty < math.inf):
         bad("eval_occupied_penalty", cfg.eval_occupied_penalty, "must be a finite number >= 0")
+    positive("eval_temperature", cfg.eval_temperature)
     one_of("logger", cfg.logger, LOGGERS)
     one_of("meta_controller", cfg.meta_controller, META_CONTROLLERS)
     if not (isinstance(cfg.device, str) and _DEVICE.match(cfg.device)):

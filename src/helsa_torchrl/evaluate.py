@@ -28,7 +28,8 @@ A checkpoint trained with `hierarchy=false` is evaluated flat as well: the whole
 every scale, so its cases run scale by scale with `region_size` = the map side. `meta_controller=...`
 on the command line runs any checkpoint under the hierarchy with that upper level (a flat one with
 `meta_controller=shortest_route`: its controller follows the region route's subgoals, regions of the
-checkpoint's `env.region_size`). `eval_greedy=false eval_occupied_penalty=2` samples moves with the
+checkpoint's `env.region_size`). `eval_greedy=false eval_temperature=1.5` samples from the logits
+divided by 1.5; `eval_greedy=false eval_occupied_penalty=2` samples moves with the
 logits of moves into cells the agent sees occupied lowered by 2 (its own observation, not a shield).
 """
 
@@ -93,16 +94,18 @@ def evaluate_checkpoint(
     instances_agents: int | None = None,
     occupied_penalty: float = 0.0,
     meta_controller: str | None = None,
+    temperature: float = 1.0,
 ) -> tuple[list[dict[str, Any]], str]:
     """Evaluate a checkpoint's `HELSAPolicy` on `cases` Table I cases per scale; returns (rows, table).
 
     `greedy` False samples the controller's moves (torch seeded with each case's seed, so the rows
     do not depend on `workers`) instead of taking the argmax. `shield="pibt"` resolves them into
-    conflict-free moves. `occupied_penalty` > 0 lowers the logits of moves into cells the agent sees
-    occupied (`HELSAPolicy`). `meta_controller` (``"shortest_route"`` / ``"learned"``) runs the
-    checkpoint under the hierarchy with that upper level, also a flat one (its controller then follows
-    the region route's subgoals). `instances` (a MovingAI folder) replaces `scales` / `cases` by one case per
-    ``.scen`` with its first `instances_agents` agents (all with None); case k is seeded `seed` + k.
+    conflict-free moves. `temperature` divides the sampled moves' logits; `occupied_penalty` > 0
+    lowers the logits of moves into cells the agent sees occupied (`HELSAPolicy`). `meta_controller`
+    (``"shortest_route"`` / ``"learned"``) runs the checkpoint under the hierarchy with that upper
+    level, also a flat one (its controller then follows the region route's subgoals). `instances` (a
+    MovingAI folder) replaces `scales` / `cases` by one case per ``.scen`` with its first
+    `instances_agents` agents (all with None); case k is seeded `seed` + k.
 
     `env_overrides` replace entries of the checkpoint's env config (e.g. ``{"region_size": 8}``). With
     `out_dir`, writes ``results.csv`` and ``summary.md`` there.
@@ -118,6 +121,7 @@ def evaluate_checkpoint(
         workers=workers,
         occupied_penalty=occupied_penalty,
         meta_controller=meta_controller,
+        temperature=temperature,
     )
     if case_list is None:
         case_list = harness.table_i_cases([int(s) for s in scales], cases, seed)
@@ -141,6 +145,7 @@ def checkpoint_policy(
     flat: bool = False,
     occupied_penalty: float = 0.0,
     meta_controller: str | None = None,
+    temperature: float = 1.0,
 ) -> tuple[DictConfig, Any]:
     """(the checkpoint's config with `env_overrides` applied, its picklable policy factory); `flat`
     evaluates a hierarchical checkpoint with the whole map as one region (Table III, w/o hierarchy),
@@ -170,22 +175,30 @@ def checkpoint_policy(
         cfg.hierarchy = False
     factory = CheckpointPolicyFactory(
         str(Path(checkpoint).resolve()),
-        name=policy_label(cfg.name, greedy, shield, occupied_penalty),
+        name=policy_label(cfg.name, greedy, shield, occupied_penalty, temperature),
         greedy=greedy,
         processes=workers,
         shield=shield,
         occupied_penalty=occupied_penalty,
         meta_controller=meta_controller,
+        temperature=temperature,
     )
     return cfg, factory
 
 
 def policy_label(
-    name: str, greedy: bool = True, shield: str | None = None, occupied_penalty: float = 0.0
+    name: str,
+    greedy: bool = True,
+    shield: str | None = None,
+    occupied_penalty: float = 0.0,
+    temperature: float = 1.0,
 ) -> str:
-    """The CSV's ``policy`` value of a checkpoint: ``helsa:<run name>``, then ``:sampled``,
-    ``:occupied-<penalty>`` and ``:<shield>-shielded`` where those apply."""
-    label = f"helsa:{name}" + ("" if greedy else ":sampled")
+    """The CSV's ``policy`` value of a checkpoint: ``helsa:<run name>``, then ``:sampled``
+    (``:sampled-T<t>`` at a temperature other than 1), ``:occupied-<penalty>`` and
+    ``:<shield>-shielded`` where those apply."""
+    label = f"helsa:{name}"
+    if not greedy:
+        label += ":sampled" + (f"-T{temperature:g}" if temperature != 1 else "")
     label += f":occupied-{occupied_penalty:g}" if occupied_penalty else ""
     return label + (f":{shield}-shielded" if shield else "")
 
@@ -305,6 +318,7 @@ def main(cfg: DictConfig) -> None:
         instances_agents=cfg.instances_agents,
         occupied_penalty=float(cfg.eval_occupied_penalty),
         meta_controller=_meta_controller_from_command_line(),
+        temperature=float(cfg.eval_temperature),
     )
     print(table)
     print(f"rows: {out / 'results.csv'} ({len(rows)} cases)", file=sys.stderr)

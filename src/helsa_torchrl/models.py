@@ -61,6 +61,7 @@ __all__ = [
     "Models",
     "build_models",
     "comm_mode",
+    "decoding_logits",
     "load_helsa_policy",
     "masked_argmax",
     "meta_mode",
@@ -288,12 +289,22 @@ class LearnedMetaController:
         return records
 
 
-def check_occupied_penalty(value: Any) -> float:
-    """`value` as a float >= 0 (finite), or a ValueError naming ``occupied_penalty``."""
+def check_decoding(name: str, value: Any, positive: bool = False) -> float:
+    """`value` as a finite float >= 0 (> 0 with `positive`), or a ValueError naming `name`."""
     number = isinstance(value, (int, float)) and not isinstance(value, bool)
-    if not (number and np.isfinite(value) and value >= 0):
-        raise ValueError(f"occupied_penalty must be a finite number >= 0, got {value!r}")
+    if not (number and np.isfinite(value) and (value > 0 if positive else value >= 0)):
+        raise ValueError(f"{name} must be a finite number {'>' if positive else '>='} 0, got {value!r}")
     return float(value)
+
+
+def decoding_logits(
+    logits: torch.Tensor, agents: torch.Tensor, temperature: float = 1.0, occupied_penalty: float = 0.0
+) -> torch.Tensor:
+    """The logits (..., 5) the moves are drawn from: `occupied_move_logits` (when `occupied_penalty` >
+    0), then divided by `temperature`. Masked moves stay -inf."""
+    if occupied_penalty > 0:
+        logits = occupied_move_logits(logits, agents, occupied_penalty)
+    return logits / temperature
 
 
 class HELSAPolicy:
@@ -308,9 +319,9 @@ class HELSAPolicy:
     ``shield="pibt"`` (off by default) hands the actor's move probabilities to
     `mapf_regions_env.planners.PIBTShield` (seeded with `seed`), which turns them into moves without
     vertex or swap conflicts; a sampled move is ranked first, then the others by probability.
-    ``occupied_penalty`` > 0 (0 by default) lowers the logit of every move into a cell the agent sees
-    occupied by that much before the move is taken (`occupied_move_logits`: the agent's own
-    observation only, not a shield).
+    ``temperature`` (1 by default) divides the logits of sampled moves (> 1: flatter). ``occupied_penalty``
+    > 0 (0 by default) first lowers the logit of every move into a cell the agent sees occupied by that
+    much (`occupied_move_logits`: the agent's own observation only, not a shield).
 
     The networks are used in place (no copy): a policy over the training modules follows training.
     """
@@ -325,6 +336,7 @@ class HELSAPolicy:
         device: str | torch.device = "cpu",
         shield: str | None = None,
         occupied_penalty: float = 0.0,
+        temperature: float = 1.0,
     ):
         if shield not in (None, *SHIELDS):
             raise ValueError(f"shield must be None or one of {list(SHIELDS)}, got {shield!r}")
@@ -332,7 +344,8 @@ class HELSAPolicy:
             raise ValueError(f"meta_mode must be 'learned', 'shortest_route' or 'goal', got {meta_mode!r}")
         if meta_mode == "learned" and qnet is None:
             raise ValueError("meta_mode='learned' needs the upper-level qnet")
-        self.occupied_penalty = check_occupied_penalty(occupied_penalty)
+        self.occupied_penalty = check_decoding("occupied_penalty", occupied_penalty)
+        self.temperature = check_decoding("temperature", temperature, positive=True)
         self.actor = actor
         self.qnet = qnet
         self.meta_mode = meta_mode
@@ -376,8 +389,9 @@ class HELSAPolicy:
                 self.actor.train()
         action = out.get((GROUP, "action")).cpu()
         logits = out.get((GROUP, "logits")).cpu()
-        if self.occupied_penalty > 0:
-            logits = occupied_move_logits(logits, tensors["agents"], self.occupied_penalty)
+        temperature = 1.0 if self.greedy else self.temperature
+        if self.occupied_penalty > 0 or temperature != 1:
+            logits = decoding_logits(logits, tensors["agents"], temperature, self.occupied_penalty)
             sampled = not self.greedy
             action = torch.distributions.Categorical(logits=logits).sample() if sampled else logits.argmax(-1)
         if self._shield is None:
@@ -396,6 +410,7 @@ def load_helsa_policy(
     shield: str | None = None,
     occupied_penalty: float = 0.0,
     meta_controller: str | None = None,
+    temperature: float = 1.0,
 ) -> HELSAPolicy:
     """Rebuild the networks from the config stored in a training checkpoint and load their weights;
     `meta_controller` (``learned`` / ``shortest_route``) replaces the checkpoint's upper level (a flat
@@ -426,6 +441,7 @@ def load_helsa_policy(
         device=device,
         shield=shield,
         occupied_penalty=occupied_penalty,
+        temperature=temperature,
     )
 
 
@@ -434,7 +450,7 @@ class CheckpointPolicyFactory:
     """Picklable policy factory for `mapf_regions_env.evaluate.evaluate`: ``factory(seed=s)`` loads the
     checkpoint's `HELSAPolicy` (in the worker process that runs the case). `name` fills the CSV's
     ``policy`` column; with `processes` > 1 (evaluation workers sharing the cores) each process gets
-    its share of torch threads; `shield` and `occupied_penalty` as in `HELSAPolicy`."""
+    its share of torch threads; `shield`, `occupied_penalty` and `temperature` as in `HELSAPolicy`."""
 
     path: str
     name: str = "helsa"
@@ -443,6 +459,7 @@ class CheckpointPolicyFactory:
     shield: str | None = None
     occupied_penalty: float = 0.0
     meta_controller: str | None = None  # None: the checkpoint's own upper level
+    temperature: float = 1.0
 
     def __call__(self, seed: int = 0) -> HELSAPolicy:
         if self.processes > 1:
@@ -456,4 +473,5 @@ class CheckpointPolicyFactory:
             shield=self.shield,
             occupied_penalty=self.occupied_penalty,
             meta_controller=self.meta_controller,
+            temperature=self.temperature,
         )

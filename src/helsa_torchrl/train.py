@@ -702,6 +702,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
             progress=progress,
             greedy=bool(cfg.eval_greedy),
             occupied_penalty=float(cfg.eval_occupied_penalty),
+            temperature=float(cfg.eval_temperature),
         )
         print(table)
         result.update(rows=rows, table=table)

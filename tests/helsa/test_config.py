@@ -186,6 +186,7 @@ def test_appended_unknown_key_is_caught_by_validate():
         ("env.reward_mode", "selfish"),
         ("resume", "/nonexistent/last.pt"),
         ("eval_occupied_penalty", -1.0),
+        ("eval_temperature", 0.0),
     ],
 )
 def test_validate_rejects_naming_field_and_value(base, key, value):

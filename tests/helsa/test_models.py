@@ -17,6 +17,7 @@ from helsa_torchrl.models import (
     LearnedMetaController,
     build_models,
     comm_mode,
+    decoding_logits,
     load_helsa_policy,
     masked_argmax,
     meta_mode,
@@ -219,6 +220,9 @@ def test_occupied_penalty_lowers_exactly_the_moves_into_seen_agents(models):
     assert torch.equal(out[1], logits[1])
     probs = torch.softmax(out[0], -1)
     assert probs[4] == 0 and torch.isclose(probs[1] / probs[0], torch.exp(torch.tensor(-0.5)))
+    hot = torch.softmax(decoding_logits(logits, agents, temperature=2.0, occupied_penalty=2.0), -1)
+    assert torch.allclose(hot, torch.softmax(out / 2, -1)) and hot[0, 4] == 0
+    assert torch.isclose(hot[1, 1] / hot[1, 0], torch.exp(torch.tensor(0.5)))  # exp((1 - 0) / 2)
     obs = {
         "agents": agents.numpy(),
         "obstacles": np.zeros((2, 11, 11), np.uint8),
@@ -233,6 +237,8 @@ def test_occupied_penalty_lowers_exactly_the_moves_into_seen_agents(models):
     for bad in (-1.0, float("nan"), True):
         with pytest.raises(ValueError, match="occupied_penalty must be a finite number >= 0"):
             HELSAPolicy(models.actor, models.qnet, occupied_penalty=bad)
+    with pytest.raises(ValueError, match="temperature must be a finite number > 0, got 0"):
+        HELSAPolicy(models.actor, models.qnet, temperature=0)
 
 
 def test_load_helsa_policy_rebuilds_from_the_checkpoint_config(tmp_path, smoke):
