@@ -1,7 +1,8 @@
 # @package _global_
 # The recipe of the pretrained controller checkpoint: the quickstart's imitation of PIBT (flat,
-# behaviour cloning then DAgger rounds, COMA fine-tuning off) with twice the DAgger rounds, then the
-# quickstart's 20 evaluation cases at 40x40/8 and 80x80/32 (fresh seeds, sampled moves).
+# behaviour cloning then DAgger rounds, COMA fine-tuning off) with 8 DAgger rounds instead of 6
+# (what fits ~40 minutes on 2 cores shared with other jobs), then the quickstart's 20 evaluation
+# cases at 40x40/8 and 80x80/32 (fresh seeds, sampled moves).
 #   OMP_NUM_THREADS=1 python -m helsa_torchrl.train +experiment=pretrained
 # The budget is set by episodes and rounds (reproducible for a fixed seed and thread count);
 # max_train_time_s is only a safety cap (no DAgger round starts after it).
@@ -18,7 +19,7 @@ num_workers: 0
 device: auto
 log_interval: 256
 checkpoint_interval: 0
-max_train_time_s: 2700          # safety cap only
+max_train_time_s: 3000          # safety cap only
 eval_after_train: true
 eval_cases: 20
 eval_scales: [40, 80]
@@ -39,7 +40,7 @@ algorithm:
     slice_len: 16
     lr: 0.001
     critic: false
-    dagger_rounds: 12
+    dagger_rounds: 8
     dagger_episodes: 60
     dagger_epochs: 1
 
