@@ -28,9 +28,10 @@ A checkpoint trained with `hierarchy=false` is evaluated flat as well: the whole
 every scale, so its cases run scale by scale with `region_size` = the map side. `meta_controller=...`
 on the command line runs any checkpoint under the hierarchy with that upper level (a flat one with
 `meta_controller=shortest_route`: its controller follows the region route's subgoals, regions of the
-checkpoint's `env.region_size`). `eval_greedy=false eval_temperature=1.5` samples from the logits
-divided by 1.5; `eval_greedy=false eval_occupied_penalty=2` samples moves with the
-logits of moves into cells the agent sees occupied lowered by 2 (its own observation, not a shield).
+checkpoint's `env.region_size`; the policy column then ends in `:shortest_route`).
+`eval_greedy=false eval_temperature=1.5` samples from the logits divided by 1.5;
+`eval_greedy=false eval_occupied_penalty=2` samples moves with the logits of moves into cells the
+agent sees occupied lowered by 2 (its own observation, not a shield).
 """
 
 from __future__ import annotations
@@ -175,7 +176,8 @@ def checkpoint_policy(
         cfg.hierarchy = False
     factory = CheckpointPolicyFactory(
         str(Path(checkpoint).resolve()),
-        name=policy_label(cfg.name, greedy, shield, occupied_penalty, temperature),
+        name=policy_label(cfg.name, greedy, shield, occupied_penalty, temperature)
+        + (f":{meta_controller}" if meta_controller else ""),
         greedy=greedy,
         processes=workers,
         shield=shield,

@@ -135,7 +135,7 @@ def test_meta_controller_runs_a_flat_checkpoint_under_the_hierarchy(tmp_path):
     cfg, factory = checkpoint_policy(path)
     assert factory(seed=0).meta_mode == "goal" and option_groups(cfg, cases)[0][1]["region_size"] == 40
     cfg, factory = checkpoint_policy(path, meta_controller="shortest_route")
-    assert factory(seed=0).meta_mode == "shortest_route"
+    assert factory(seed=0).meta_mode == "shortest_route" and factory.name.endswith(":shortest_route")
     assert option_groups(cfg, cases)[0][1]["region_size"] == flat.env.region_size < 40
     with pytest.raises(ValueError, match="meta_controller must be one of .*got 'oracle'"):
         checkpoint_policy(path, meta_controller="oracle")
