@@ -20,7 +20,9 @@
 # - fine-tuning (when on): Adam, the actor's lr ramped from 0 after a critic-only warm-up, a KL term
 #   toward the warm-start policy that decays to 0;
 # - moves are sampled from the policy at evaluation (temperature 1): argmax, or temperatures 0.5 and
-#   0.25, deadlock (SR 0.40-0.50 at 40x40/8, 0.00 at 80x80/32).
+#   0.25, deadlock (SR 0.40-0.50 at 40x40/8, 0.00 at 80x80/32); a flatter draw with moves into
+#   seen-occupied cells lowered (`eval_temperature=1.5 eval_occupied_penalty=1`) collides less (CA
+#   1.90 / 18.50 at SR 1.00 / 1.00) on longer paths (AS/LB 1.23 / 1.45; docs/helsa.md, section 7).
 # `+experiment=paper` keeps the paper's settings.
 name: quickstart
 seed: 0
