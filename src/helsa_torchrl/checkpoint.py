@@ -41,16 +41,18 @@ import io
 import numbers
 import os
 import random
+import shlex
 import subprocess
 import tempfile
 import time
 from collections import OrderedDict
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 from torch import nn
 from torch.optim import Optimizer
 
@@ -132,6 +134,7 @@ def export_policy(
     A `src` without one of `modules` raises `ValueError` naming it."""
     src = resolve_checkpoint(src)
     data = _read(src, "cpu")
+    command = data.get("command") or _hydra_run_command(src.parent)
     missing = [name for name in modules if name not in data["modules"]]
     if missing:
         raise ValueError(f"checkpoint {src} has no module(s) {missing} (has {sorted(data['modules'])})")
@@ -147,10 +150,25 @@ def export_policy(
         "extra": data["extra"],
         "rng": None,  # a policy file restores no RNG state
         "replay_buffers": {},
-        "command": data.get("command"),
+        "command": command,
         "git_commit": data.get("git_commit"),
     }
     return _write(Path(dst), payload)
+
+
+def command_line(overrides: Sequence[str], module: str = "helsa_torchrl.train") -> str:
+    """``python -m MODULE override ...``, shell-quoted: the recorded command of a run with these Hydra
+    task overrides."""
+    return shlex.join(["python", "-m", module, *overrides])
+
+
+def _hydra_run_command(run_dir: Path) -> str | None:
+    """The command of the Hydra run in `run_dir`, from the task overrides Hydra wrote there
+    (`.hydra/overrides.yaml`), for checkpoints written before checkpoints recorded their command."""
+    path = run_dir / ".hydra" / "overrides.yaml"
+    if not path.is_file():
+        return None
+    return command_line([str(o) for o in OmegaConf.load(path)])
 
 
 def source_commit() -> str | None:

@@ -67,7 +67,6 @@ import copy
 import functools
 import math
 import random
-import shlex
 import sys
 import time
 from collections.abc import Iterator
@@ -88,7 +87,7 @@ from torchrl.objectives import HardUpdate, SoftUpdate, ValueEstimators
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
-from .checkpoint import export_policy, load_checkpoint, save_checkpoint, source_commit
+from .checkpoint import command_line, export_policy, load_checkpoint, save_checkpoint, source_commit
 from .collection import learned_subgoals, make_collector
 from .config import conf_dir, config_to_dict, env_kwargs, resolve_device, resolve_out_dir, validate
 from .envs import GROUP, make_options_env
@@ -199,7 +198,7 @@ def run_command(module: str = "helsa_torchrl.train") -> str | None:
 
     if not HydraConfig.initialized():
         return None
-    return shlex.join(["python", "-m", module, *HydraConfig.get().overrides.task])
+    return command_line(HydraConfig.get().overrides.task, module)
 
 
 def seed_everything(seed: int) -> None:

@@ -205,6 +205,21 @@ def test_provenance_and_policy_export(tmp_path, trained):
         save_checkpoint(tmp_path / "b.pt", modules={}, optimizers={}, counters={}, command=["python"])
 
 
+def test_export_reads_an_older_run_s_command_from_its_hydra_overrides(tmp_path, trained):
+    """A checkpoint that records no command (written before commands were recorded) exports with the
+    command Hydra wrote for its run (`.hydra/overrides.yaml` beside it), shell-quoted; none without it."""
+    net, _ = trained
+    run = tmp_path / "run"
+    (run / ".hydra").mkdir(parents=True)
+    path = save_checkpoint(
+        run / "imitation.pt", modules={"actor": net, "qnet": net}, optimizers={}, counters={}
+    )
+    assert checkpoint_info(export_policy(path, tmp_path / "none.pt"))["command"] is None
+    (run / ".hydra" / "overrides.yaml").write_text("- +experiment=pretrained\n- eval_scales=[40]\n")
+    command = checkpoint_info(export_policy(path, tmp_path / "p.pt"))["command"]
+    assert command == "python -m helsa_torchrl.train +experiment=pretrained 'eval_scales=[40]'"
+
+
 def test_a_name_is_a_shipped_checkpoint_and_an_unknown_one_fails_first(tmp_path):
     """A value without a path separator or suffix names a file in helsa_torchrl/checkpoints/; every
     reader, the config check and the policy loader refuse an unknown one, naming it and the shipped."""
