@@ -120,13 +120,12 @@ def hierarchical_checkpoint(checkpoint: str, folder: str) -> str:
     from helsa_torchrl.config import config_from_dict
     from helsa_torchrl.models import build_models
 
-    cfg = config_from_dict(checkpoint_info(checkpoint)["config"])
-    cfg.hierarchy = True
-    cfg.meta_controller = "learned"
-    models = build_models(cfg)
+    stored = dict(checkpoint_info(checkpoint)["config"], hierarchy=True, meta_controller="learned")
+    models = build_models(config_from_dict(stored))
     load_checkpoint(checkpoint, models.modules(), {}, restore_rng=False)
     path = os.path.join(folder, "hierarchical.pt")
-    save_checkpoint(path, modules=models.modules(), optimizers={}, counters={}, config=cfg)
+    # the stored keys only, so that the baseline revision's config schema reads the file too
+    save_checkpoint(path, modules=models.modules(), optimizers={}, counters={}, config=stored)
     return path
 
 
