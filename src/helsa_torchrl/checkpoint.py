@@ -52,7 +52,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 from torch import nn
 from torch.optim import Optimizer
 
@@ -473,8 +473,6 @@ def _config_container(config: Any) -> Any:
     if config is None or isinstance(config, dict):
         return config
     from dataclasses import is_dataclass
-
-    from omegaconf import DictConfig, OmegaConf
 
     if isinstance(config, DictConfig):
         return OmegaConf.to_container(config, resolve=True)
