@@ -265,31 +265,33 @@ def subgoal_success_rate(
     return hits / max(trials, 1)
 
 
-def _env_overrides_from_command_line(cfg: DictConfig) -> dict[str, Any]:
-    """The `env.*` keys set on this command line (Hydra's task overrides), with their composed values."""
+def _command_line_keys() -> dict[str, str]:
+    """The keys set on this command line (Hydra's task overrides, ``+``/``~`` stripped) and their raw
+    values; empty outside a Hydra run."""
     from hydra.core.hydra_config import HydraConfig
 
     if not HydraConfig.initialized():
         return {}
-    out: dict[str, Any] = {}
-    for override in HydraConfig.get().overrides.task:
-        key = override.split("=", 1)[0].lstrip("+~")
-        if key.startswith("env.") and key.count(".") == 1:
-            name = key.split(".", 1)[1]
-            out[name] = OmegaConf.to_container(cfg.env, resolve=True)[name]
-    return out
+    pairs = (override.lstrip("+~").partition("=") for override in HydraConfig.get().overrides.task)
+    return {key: value for key, _, value in pairs}
+
+
+def _env_overrides_from_command_line(cfg: DictConfig) -> dict[str, Any]:
+    """The `env.*` keys set on this command line, with their composed values."""
+    env = OmegaConf.to_container(cfg.env, resolve=True)
+    return {
+        key.split(".", 1)[1]: env[key.split(".", 1)[1]]
+        for key in _command_line_keys()
+        if key.startswith("env.") and key.count(".") == 1
+    }
 
 
 def _greedy(cfg: DictConfig) -> bool:
     """``eval_greedy`` as given on the command line, else the checkpoint's own (the decision mode it was
     evaluated in after training, e.g. sampled moves for the imitation policies)."""
-    from hydra.core.hydra_config import HydraConfig
-
     from .checkpoint import checkpoint_info
 
-    given = HydraConfig.initialized() and any(
-        o.split("=", 1)[0].lstrip("+~") == "eval_greedy" for o in HydraConfig.get().overrides.task
-    )
+    given = "eval_greedy" in _command_line_keys()
     stored = None if given else (checkpoint_info(cfg.checkpoint)["config"] or {}).get("eval_greedy")
     return bool(cfg.eval_greedy if stored is None else stored)
 
@@ -297,15 +299,7 @@ def _greedy(cfg: DictConfig) -> bool:
 def _meta_controller_from_command_line() -> str | None:
     """`meta_controller=...` given on this command line (it then replaces the checkpoint's upper level,
     also of a flat checkpoint), else None."""
-    from hydra.core.hydra_config import HydraConfig
-
-    if not HydraConfig.initialized():
-        return None
-    for override in HydraConfig.get().overrides.task:
-        key, _, value = override.lstrip("+~").partition("=")
-        if key == "meta_controller":
-            return value
-    return None
+    return _command_line_keys().get("meta_controller")
 
 
 @hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")

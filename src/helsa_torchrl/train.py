@@ -648,22 +648,16 @@ def upper_only_phase(run: Run, started: float, progress: bool = True) -> None:
     primitive collection) until ``algorithm.upper.total_episodes`` or ``max_train_time_s``; logs and
     checkpoints count the options env's primitive steps (``upper_frames``) as frames."""
     cfg, up, counters = run.cfg, run.cfg.algorithm.upper, run.counters
-    total, interval = int(up.total_episodes), int(cfg.checkpoint_interval)
-    next_log = (counters["upper_frames"] // cfg.log_interval + 1) * cfg.log_interval
-    next_checkpoint = (counters["upper_frames"] // interval + 1) * interval if interval else None
+    total = int(up.total_episodes)
     bar = tqdm(total=total or None, initial=counters["upper_episodes"], disable=not progress, unit="episode")
     bar.set_description(f"{cfg.name} (upper level)")
     while not total or counters["upper_episodes"] < total:
         epsilon = epsilon_at(counters["decisions"], up.eps_start, up.eps_end, up.eps_anneal_steps)
-        before = counters["upper_episodes"]
+        before, frames_before = counters["upper_episodes"], counters["upper_frames"]
         upper_phase(run, counters["iterations"], epsilon)
         counters["iterations"] += 1
         elapsed = time.perf_counter() - started
-        counters["train_ms"] = int(elapsed * 1000)
         run.scalars["upper_frames"] = float(counters["upper_frames"])
-        if counters["upper_frames"] >= next_log:
-            run.log(counters["upper_frames"])
-            next_log = (counters["upper_frames"] // cfg.log_interval + 1) * cfg.log_interval
         bar.update(counters["upper_episodes"] - before)
         s = run.scalars
         bar.set_postfix(
@@ -672,15 +666,25 @@ def upper_only_phase(run: Run, started: float, progress: bool = True) -> None:
             loss=f"{s.get('upper/loss', float('nan')):.4f}",
             eps=f"{epsilon:.2f}",
         )
-        if next_checkpoint is not None and counters["upper_frames"] >= next_checkpoint:
-            run.save(run.out / CHECKPOINT_NAME)
-            next_checkpoint = (counters["upper_frames"] // interval + 1) * interval
-        if cfg.max_train_time_s is not None and elapsed >= cfg.max_train_time_s:
-            print(
-                f"\nstopping at the wall-clock cap max_train_time_s={cfg.max_train_time_s}", file=sys.stderr
-            )
+        if end_of_iteration(run, frames_before, counters["upper_frames"], elapsed):
             break
     bar.close()
+
+
+def end_of_iteration(run: Run, before: int, now: int, elapsed: float) -> bool:
+    """Record the training time; log and checkpoint when the step count went from `before` to `now`
+    across a multiple of ``log_interval`` / ``checkpoint_interval``; True at ``max_train_time_s``."""
+    cfg = run.cfg
+    run.counters["train_ms"] = int(elapsed * 1000)
+    if now // cfg.log_interval > before // cfg.log_interval:
+        run.log(now)
+    interval = int(cfg.checkpoint_interval)
+    if interval and now // interval > before // interval:
+        run.save(run.out / CHECKPOINT_NAME)
+    if cfg.max_train_time_s is not None and elapsed >= cfg.max_train_time_s:
+        print(f"\nstopping at the wall-clock cap max_train_time_s={cfg.max_train_time_s}", file=sys.stderr)
+        return True
+    return False
 
 
 def _set_meta_epsilon(run: Run, epsilon: float) -> None:
@@ -707,14 +711,11 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
         cap = cfg.max_train_time_s
         imitation_phase(run, progress, None if cap is None else started + float(cap))
         counters["train_ms"] = int((time.perf_counter() - started) * 1000)
-    interval = int(cfg.checkpoint_interval)
-    next_log = (counters["frames"] // cfg.log_interval + 1) * cfg.log_interval
-    next_checkpoint = (counters["frames"] // interval + 1) * interval if interval else None
     bar = tqdm(total=int(cfg.total_frames), initial=counters["frames"], disable=not progress, unit="frame")
     bar.set_description(str(cfg.name))
 
     while counters["frames"] < cfg.total_frames:
-        iteration = counters["iterations"]
+        iteration, frames_before = counters["iterations"], counters["frames"]
         epsilon = epsilon_at(counters["decisions"], up.eps_start, up.eps_end, up.eps_anneal_steps)
         _set_meta_epsilon(run, epsilon)  # before reseeding: the collector's reset already draws subgoals
         batch = lower_phase(run, iteration)  # (a) COMA on the primitive env
@@ -723,13 +724,9 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
 
         counters["iterations"] += 1
         elapsed = time.perf_counter() - started
-        counters["train_ms"] = int(elapsed * 1000)
         m = batch.get((GROUP, "action")).shape[-1]
         run.scalars["frames"] = float(counters["frames"])
         run.scalars["agent_steps_per_s"] = counters["frames"] * m / max(elapsed, 1e-9)
-        if counters["frames"] >= next_log:
-            run.log(counters["frames"])
-            next_log = (counters["frames"] // cfg.log_interval + 1) * cfg.log_interval
         bar.update(batch.numel())
         bar.set_postfix(
             SR=f"{run.success_ema:.2f}" if run.success_ema is not None else "-",
@@ -737,13 +734,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
             conflicts=f"{run.scalars['lower/conflict_rate']:.3f}",
             eps=f"{epsilon:.2f}",
         )
-        if next_checkpoint is not None and counters["frames"] >= next_checkpoint:
-            run.save(run.out / CHECKPOINT_NAME)
-            next_checkpoint = (counters["frames"] // interval + 1) * interval
-        if cfg.max_train_time_s is not None and elapsed >= cfg.max_train_time_s:
-            print(
-                f"\nstopping at the wall-clock cap max_train_time_s={cfg.max_train_time_s}", file=sys.stderr
-            )
+        if end_of_iteration(run, frames_before, counters["frames"], elapsed):
             break
 
     bar.close()
