@@ -1,16 +1,17 @@
 # @package _global_
 # The recipe of the pretrained controller checkpoint: the quickstart's imitation of PIBT (flat,
-# behaviour cloning then DAgger rounds, COMA fine-tuning off) with 8 DAgger rounds instead of 6
-# (what fits ~40 minutes on 2 cores shared with other jobs), then the quickstart's 20 evaluation
-# cases at 40x40/8 and 80x80/32 (fresh seeds, sampled moves).
+# behaviour cloning then DAgger rounds, priority and intent marks, COMA fine-tuning off) with 10
+# DAgger rounds instead of 6, then the quickstart's 20 evaluation cases at 40x40/8 and 80x80/32
+# (fresh seeds) with the quickstart's decoding (sampled, temperature 1.5, occupied penalty 6).
 #   OMP_NUM_THREADS=1 python -m helsa_torchrl.train +experiment=pretrained
 # The budget is set by episodes and rounds (reproducible for a fixed seed and thread count);
 # max_train_time_s is only a safety cap (no DAgger round starts after it).
 # Departures from the quickstart, from its measurements (docs/helsa.md, section 7): more DAgger
-# rounds helped most there (1 -> 3 -> 5 rounds: CA 497 -> 481 -> 83 per case at 80x80/32); the COMA
-# critic is not pretrained (critic: false; it costs ~2x a BC update and only COMA fine-tuning, off
-# here, reads it). Flat: a controller trained on 40x40/8 keeps the agent density of every Table I
-# scale; `helsa_torchrl.evaluate ... meta_controller=shortest_route` runs it under the hierarchy.
+# rounds helped most there (1 -> 3 -> 5 rounds: CA 497 -> 481 -> 83 per case at 80x80/32, before the
+# marks); the COMA critic is not pretrained (critic: false; it costs ~2x a BC update and only COMA
+# fine-tuning, off here, reads it). Flat: a controller trained on 40x40/8 keeps the agent density of
+# every Table I scale; `helsa_torchrl.evaluate ... meta_controller=shortest_route` runs it under the
+# hierarchy.
 name: pretrained
 seed: 0
 total_frames: 0                 # no COMA fine-tuning (docs/helsa.md, section 7)
@@ -25,6 +26,8 @@ eval_cases: 20
 eval_scales: [40, 80]
 eval_seed: 1000000              # case k uses eval_seed + k; training episodes use other seeds
 eval_greedy: false              # sampled moves
+eval_temperature: 1.5           # the quickstart's decoding (conf/experiment/quickstart.yaml)
+eval_occupied_penalty: 6
 
 env:
   reward_mode: individual       # paper: team
@@ -40,9 +43,11 @@ algorithm:
     slice_len: 16
     lr: 0.001
     critic: false
-    dagger_rounds: 8
+    dagger_rounds: 10
     dagger_episodes: 60
     dagger_epochs: 1
 
 model:
   own_cell_skip: true
+  priority_marks: true          # paper: the agents channel shows presence only
+  intent_marks: true

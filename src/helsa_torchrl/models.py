@@ -331,7 +331,8 @@ class HELSAPolicy:
     vertex or swap conflicts; a sampled move is ranked first, then the others by probability.
     ``temperature`` (1 by default) divides the logits of sampled moves (> 1: flatter). ``occupied_penalty``
     > 0 (0 by default) first lowers the logit of every move into a cell the agent sees occupied by that
-    much (`occupied_move_logits`: the agent's own observation only, not a shield).
+    much (`occupied_move_logits`: the agent's own observation only, not a shield); with the marks, also
+    into a cell a higher-priority neighbour claims (occupied now or claimed next: either can collide).
     ``priority_marks`` (a checkpoint's ``model.priority_marks``) marks the agents channel with PIBT's
     priorities (`mapf_regions_env.planners.priority_marks`): ``obs["priority"]`` (M,) where given
     (imitation passes the expert's), else the policy's own `PriorityTracker` (seeded with `seed`).
@@ -412,7 +413,10 @@ class HELSAPolicy:
         logits = out.get((GROUP, "logits")).cpu()
         temperature = 1.0 if self.greedy else self.temperature
         if self.occupied_penalty > 0 or temperature != 1:
-            logits = decoding_logits(logits, tensors["agents"], temperature, self.occupied_penalty)
+            seen = tensors["agents"] > 0
+            if self.priority_marks:  # the marks draw higher-priority neighbours where they intend to go
+                seen |= torch.as_tensor(np.asarray(obs["agents"])) > 0  # so add where they stand now
+            logits = decoding_logits(logits, seen, temperature, self.occupied_penalty)
             sampled = not self.greedy
             action = torch.distributions.Categorical(logits=logits).sample() if sampled else logits.argmax(-1)
         if self._shield is None:
