@@ -2,7 +2,7 @@
 # The recipe of the pretrained controller checkpoint: the quickstart's imitation of PIBT (flat,
 # behaviour cloning then DAgger rounds, priority and intent marks, COMA fine-tuning off) with 10
 # DAgger rounds instead of 6, then the quickstart's 20 evaluation cases at 40x40/8 and 80x80/32
-# (fresh seeds) with the quickstart's decoding (sampled, temperature 1.5, occupied penalty 6).
+# (fresh seeds) with the quickstart's decoding (sampled, occupied penalty 6).
 #   OMP_NUM_THREADS=1 python -m helsa_torchrl.train +experiment=pretrained
 # The budget is set by episodes and rounds (reproducible for a fixed seed and thread count);
 # max_train_time_s is only a safety cap (no DAgger round starts after it).
@@ -26,8 +26,7 @@ eval_cases: 20
 eval_scales: [40, 80]
 eval_seed: 1000000              # case k uses eval_seed + k; training episodes use other seeds
 eval_greedy: false              # sampled moves
-eval_temperature: 1.5           # the quickstart's decoding (conf/experiment/quickstart.yaml)
-eval_occupied_penalty: 6
+eval_occupied_penalty: 6        # the quickstart's decoding (conf/experiment/quickstart.yaml)
 
 env:
   reward_mode: individual       # paper: team

@@ -2,8 +2,8 @@
 # The README's main job on a 2-core CPU, in 6-11 minutes end to end: imitation of PIBT (the
 # lower level's behaviour cloning, then DAgger rounds, as many of the 6 as start within
 # max_train_time_s), then 20 evaluation cases at 40x40/8 and 80x80/32 (fresh seeds), printed beside
-# Table II. Measured (README, docs/helsa.md section 7): SR 1.00 at both scales, CA 1.25 / 7.50 per
-# case (a fresh clone, 3 DAgger rounds on a shared CPU); 0.95 / 7.45 with 5 rounds, one torch thread.
+# Table II. Measured (README, docs/helsa.md section 7): see the README for the fresh-clone run; one
+# 6-round checkpoint of this recipe gave SR 1.00 / 1.00 and CA 0.00 / 1.75 per case on these cases.
 #   python -m helsa_torchrl.train +experiment=quickstart
 #   python -m helsa_torchrl.train +experiment=quickstart total_frames=8192 \
 #       model.priority_marks=false model.intent_marks=false   # + COMA fine-tuning (no marks there)
@@ -26,10 +26,10 @@
 #   neighbours its priority and its first-choice move; docs/helsa.md section 7, "Priority and intent
 #   marks": CA 30.1 -> 19.2 per case at 80x80/32 over 40 cases, paths shorter);
 # - moves are sampled from the policy at evaluation: argmax, or temperatures 0.5 and 0.25, deadlock
-#   (SR 0.40-0.50 at 40x40/8, 0.00 at 80x80/32); with the marks, a flatter draw (temperature 1.5)
-#   with the logits of moves into cells the agent sees occupied or claimed lowered by 6 collides
-#   least (fresh seeds, 30 cases: CA 14.30 -> 6.63 at 80x80/32) on longer paths (AS/LB 1.06 -> 1.18;
-#   docs/helsa.md, section 7, "Priority and intent marks").
+#   (SR 0.40-0.50 at 40x40/8, 0.00 at 80x80/32); the logits of moves into cells the agent sees
+#   occupied now or a higher-priority neighbour claims are lowered by 6 (the agent's own observation
+#   and its neighbours' messages, not a shield; fresh seeds, 30 cases: CA 14.30 -> 1.10 at 80x80/32,
+#   AS/LB 1.06 -> 1.06; docs/helsa.md, section 7, "Priority and intent marks").
 # `+experiment=paper` keeps the paper's settings.
 name: quickstart
 seed: 0
@@ -45,8 +45,8 @@ eval_cases: 20
 eval_scales: [40, 80]
 eval_seed: 1000000              # case k uses eval_seed + k; training episodes use other seeds
 eval_greedy: false              # sampled moves (documented above)
-eval_temperature: 1.5           # flatter draws, and moves into cells the agent sees occupied or a
-eval_occupied_penalty: 6        # higher-priority neighbour claims lowered (docs/helsa.md section 7)
+eval_occupied_penalty: 6        # moves into cells the agent sees occupied or a higher-priority
+                                # neighbour claims lowered (docs/helsa.md section 7)
 
 env:
   reward_mode: individual       # paper: team

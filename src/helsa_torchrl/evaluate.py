@@ -12,8 +12,9 @@ training config (`conf/config.yaml`)::
     python -m helsa_torchrl.evaluate checkpoint=PATH instances=DIR instances_agents=16   # MovingAI
 
 `checkpoint=NAME` (no path separator or suffix) is a checkpoint shipped with the package
-(`helsa_torchrl.checkpoints`). Moves are greedy or sampled as the checkpoint's own ``eval_greedy`` says,
-unless ``eval_greedy=`` is given.
+(`helsa_torchrl.checkpoints`). Moves are decided by the checkpoint's own rule (its ``eval_greedy``,
+``eval_temperature`` and ``eval_occupied_penalty``: what it was evaluated with after training), each
+unless given on the command line.
 
 `env.*` overrides given on the command line replace the checkpoint's env settings (e.g. the region size
 of the partition); all other env settings stay the checkpoint's. Cases are Table I's scales, case k of
@@ -36,7 +37,8 @@ on the command line runs any checkpoint under the hierarchy with that upper leve
 checkpoint's `env.region_size`; the policy column then ends in `:shortest_route`).
 `eval_greedy=false eval_temperature=1.5` samples from the logits divided by 1.5;
 `eval_greedy=false eval_occupied_penalty=2` samples moves with the logits of moves into cells the
-agent sees occupied lowered by 2 (its own observation, not a shield).
+agent sees occupied (or, with the priority marks, a higher-priority neighbour claims) lowered by 2
+(its own observation, not a shield).
 """
 
 from __future__ import annotations
@@ -66,14 +68,22 @@ from .config import (
 
 __all__ = [
     "checkpoint_policy",
+    "decoding_suffix",
     "eval_env_options",
     "evaluate_checkpoint",
     "main",
     "option_groups",
     "policy_label",
+    "stored_decoding",
     "subgoal_success_rate",
 ]
 
+# the training config's decision-rule fields -> (checkpoint_policy's argument, type, default)
+DECODING = {
+    "eval_greedy": ("greedy", bool, True),
+    "eval_temperature": ("temperature", float, 1.0),
+    "eval_occupied_penalty": ("occupied_penalty", float, 0.0),
+}
 # fields a case (its generated instance and Table I's episode limit) fixes, not the environment options
 _INSTANCE_FIELDS = ("map_size", "num_agents", "obstacle_density", "max_episode_steps")
 
@@ -201,14 +211,30 @@ def policy_label(
     occupied_penalty: float = 0.0,
     temperature: float = 1.0,
 ) -> str:
-    """The CSV's ``policy`` value of a checkpoint: ``helsa:<run name>``, then ``:sampled``
-    (``:sampled-T<t>`` at a temperature other than 1), ``:occupied-<penalty>`` and
-    ``:<shield>-shielded`` where those apply."""
-    label = f"helsa:{name}"
+    """The CSV's ``policy`` value of a checkpoint: ``helsa:<run name>``, then `decoding_suffix`."""
+    return f"helsa:{name}" + decoding_suffix(greedy, shield, occupied_penalty, temperature)
+
+
+def decoding_suffix(
+    greedy: bool = True, shield: str | None = None, occupied_penalty: float = 0.0, temperature: float = 1.0
+) -> str:
+    """The decision rule as a label's tail: ``:sampled`` (``:sampled-T<t>`` at a temperature other than
+    1), ``:occupied-<penalty>`` and ``:<shield>-shielded`` where those apply ("" for plain argmax)."""
+    label = ""
     if not greedy:
         label += ":sampled" + (f"-T{temperature:g}" if temperature != 1 else "")
     label += f":occupied-{occupied_penalty:g}" if occupied_penalty else ""
     return label + (f":{shield}-shielded" if shield else "")
+
+
+def stored_decoding(checkpoint: str | os.PathLike) -> dict[str, Any]:
+    """The decision rule `checkpoint` was evaluated with after training (its config's ``eval_greedy``,
+    ``eval_temperature`` and ``eval_occupied_penalty``; the defaults where an older file lacks one), as
+    the keyword arguments ``greedy`` / ``temperature`` / ``occupied_penalty`` of `checkpoint_policy`."""
+    from .checkpoint import checkpoint_info
+
+    stored = checkpoint_info(checkpoint)["config"] or {}
+    return {arg: kind(stored.get(key, default)) for key, (arg, kind, default) in DECODING.items()}
 
 
 def option_groups(cfg: DictConfig, cases: Sequence[harness.Case]) -> list[tuple[list, dict[str, Any]]]:
@@ -286,14 +312,16 @@ def _env_overrides_from_command_line(cfg: DictConfig) -> dict[str, Any]:
     }
 
 
-def _greedy(cfg: DictConfig) -> bool:
-    """``eval_greedy`` as given on the command line, else the checkpoint's own (the decision mode it was
-    evaluated in after training, e.g. sampled moves for the imitation policies)."""
-    from .checkpoint import checkpoint_info
-
-    given = "eval_greedy" in _command_line_keys()
-    stored = None if given else (checkpoint_info(cfg.checkpoint)["config"] or {}).get("eval_greedy")
-    return bool(cfg.eval_greedy if stored is None else stored)
+def _decoding(cfg: DictConfig) -> dict[str, Any]:
+    """``eval_greedy`` / ``eval_temperature`` / ``eval_occupied_penalty`` each as given on the command
+    line, else the checkpoint's own (the decision rule it was evaluated with after training, e.g.
+    sampled moves for the imitation policies), as `checkpoint_policy`'s keyword arguments."""
+    given = _command_line_keys()
+    rule = stored_decoding(cfg.checkpoint)
+    for key, (arg, kind, _) in DECODING.items():
+        if key in given:
+            rule[arg] = kind(cfg[key])
+    return rule
 
 
 def _meta_controller_from_command_line() -> str | None:
@@ -328,13 +356,11 @@ def main(cfg: DictConfig) -> None:
         workers=int(cfg.eval_workers),
         env_overrides=_env_overrides_from_command_line(cfg),
         out_dir=out,
-        greedy=_greedy(cfg),
         shield=cfg.shield,
         instances=cfg.instances,
         instances_agents=cfg.instances_agents,
-        occupied_penalty=float(cfg.eval_occupied_penalty),
         meta_controller=_meta_controller_from_command_line(),
-        temperature=float(cfg.eval_temperature),
+        **_decoding(cfg),
     )
     print(table)
     print(f"rows: {out / 'results.csv'} ({len(rows)} cases)", file=sys.stderr)

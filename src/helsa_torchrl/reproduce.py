@@ -17,13 +17,15 @@
 * ``fig5``: the checkpoint (default ``pretrained``) at test-time region sizes (``region_sizes=``),
   success rate per scale; a flat-trained checkpoint again under the shortest-route upper level.
 
-``shield=pibt`` adds the learned policies' rows with the PIBT collision shield beside the unshielded
-ones; ``instances=DIR`` replaces Table I's generated cases by a MovingAI folder (``instances_agents``).
-Every row of ``results.csv`` in ``out_dir`` (default ``runs/reproduce/<table>``) is one case with the
-harness's columns (``policy`` names the model and its setting); a stopped run started again with the
-same ``out_dir`` skips the cases already there. Writes ``<table>.md`` (ours beside the paper) and, with
-matplotlib (the ``[plots]`` extra) and ``plots=true``, ``<table>.png``. A wrong table name, an unknown
-key, a missing checkpoint or an unknown baseline fails before any work.
+Each checkpoint's moves are decided by its own rule (its ``eval_greedy``, ``eval_temperature`` and
+``eval_occupied_penalty``: what it was evaluated with after training) unless ``greedy=``, ``temperature=``
+or ``occupied_penalty=`` is given. ``shield=pibt`` adds the learned policies' rows with the PIBT collision
+shield beside the unshielded ones; ``instances=DIR`` replaces Table I's generated cases by a MovingAI folder
+(``instances_agents``). Every row of ``results.csv`` in ``out_dir`` (default ``runs/reproduce/<table>``) is
+one case with the harness's columns (``policy`` names the model and its setting); a stopped run started
+again with the same ``out_dir`` skips the cases already there. Writes ``<table>.md`` (ours beside the paper)
+and, with matplotlib (the ``[plots]`` extra) and ``plots=true``, ``<table>.png``. A wrong table name, an
+unknown key, a missing checkpoint or an unknown baseline fails before any work.
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ from mapf_regions_env import evaluate as harness
 
 from .checkpoints import resolve_checkpoint
 from .config import SHIELDS, conf_dir
-from .evaluate import checkpoint_policy, option_groups
+from .evaluate import checkpoint_policy, decoding_suffix, option_groups, stored_decoding
 
 __all__ = ["TABLES", "VARIANTS", "ReproduceConfig", "main", "reproduce"]
 
@@ -78,7 +80,11 @@ class ReproduceConfig:
     seed: int = 1_000_000  # case k of a scale uses seed + k
     workers: int = 1
     shield: str | None = None  # "pibt": shielded rows beside the unshielded ones
-    greedy: bool = True  # argmax moves (false: sampled, seeded per case)
+    # the decision rule; null: each checkpoint's own (its eval_greedy / eval_temperature /
+    # eval_occupied_penalty, what it was evaluated with after training)
+    greedy: bool | None = None  # argmax moves (false: sampled, seeded per case)
+    temperature: float | None = None  # sampled moves: logits / temperature
+    occupied_penalty: float | None = None  # >0: moves into seen-occupied or claimed cells lowered
     baselines: list[str] = field(default_factory=lambda: ["greedy", "congestion", "pibt"])
     region_sizes: list[int] = field(default_factory=lambda: [6, 8, 10, 12, 14])  # fig5
     instances: str | None = None  # a MovingAI .map/.scen folder instead of Table I
@@ -119,6 +125,11 @@ def _check(cfg: DictConfig) -> None:
     for key in ("cases", "workers"):
         if int(cfg[key]) < 1:
             raise ValueError(f"{key} must be >= 1, got {cfg[key]!r}")
+    if cfg.temperature is not None and not 0 < float(cfg.temperature) < np.inf:
+        raise ValueError(f"temperature must be null or a finite number > 0, got {cfg.temperature!r}")
+    if cfg.occupied_penalty is not None and not 0 <= float(cfg.occupied_penalty) < np.inf:
+        penalty = cfg.occupied_penalty
+        raise ValueError(f"occupied_penalty must be null or a finite number >= 0, got {penalty!r}")
     if cfg.shield is not None and cfg.shield not in SHIELDS:
         raise ValueError(f"shield must be null or one of {list(SHIELDS)}, got {cfg.shield!r}")
     for name in cfg.baselines:
@@ -144,12 +155,15 @@ def _learned_jobs(
     upper level (a flat checkpoint with the hierarchy)."""
     jobs = []
     model_cfg = None
+    rule = stored_decoding(path)  # the checkpoint's own decision rule, where the config leaves it null
+    given = {key: cfg[key] for key in ("greedy", "temperature", "occupied_penalty")}
+    rule.update({key: value for key, value in given.items() if value is not None})
     for shield in (None, cfg.shield) if cfg.shield else (None,):
         model_cfg, factory = checkpoint_policy(
-            path, env_overrides=overrides, greedy=bool(cfg.greedy), shield=shield,
-            workers=int(cfg.workers), flat=flat, meta_controller=meta,
+            path, env_overrides=overrides, shield=shield, workers=int(cfg.workers), flat=flat,
+            meta_controller=meta, **rule,
         )  # fmt: skip
-        name = label + ("" if cfg.greedy else ":sampled") + (f":{shield}-shielded" if shield else "")
+        name = label + decoding_suffix(shield=shield, **rule)
         factory = replace(factory, name=name)
         groups = option_groups(model_cfg, _cases(cfg))
         jobs.append(Job(name, factory, groups, learned=True, meta_controller=meta, **place))

@@ -300,6 +300,36 @@ def test_occupied_penalty_lowers_exactly_the_moves_into_seen_agents(models):
         HELSAPolicy(models.actor, models.qnet, temperature=0)
 
 
+def test_occupied_penalty_with_intent_marks_covers_where_neighbours_stand_and_go(models):
+    """Agent 1 stands above agent 0 with a higher priority and intends to move up: the intent marks draw
+    it one cell further up, so the cell above agent 0 looks free in the marked map. The decoding still
+    lowers agent 0's move up (occupied now) and to the claimed cell; agent 1 only its move into agent 0."""
+    from mapf_regions_env.planners import priority_marks
+
+    pos = np.array([[10, 10], [9, 10]])
+    agents = np.zeros((2, 11, 11), np.uint8)
+    agents[0, 4, 5] = 1  # agent 0 sees agent 1 above it
+    agents[1, 6, 5] = 1  # agent 1 sees agent 0 below it
+    obs = {
+        "agents": agents,
+        "obstacles": np.zeros((2, 11, 11), np.uint8),
+        "heuristic": np.ones((2, 4, 11, 11), np.uint8),
+        "action_mask": np.ones((2, 5), np.int8),
+        "position": pos,
+        "priority": np.array([1.0, 5.0]),
+        "intent": np.array([0, 1]),
+    }
+    marked = priority_marks(agents, pos, obs["priority"], obs["intent"])
+    assert marked[0, 4, 5] == 0 and marked[0, 3, 5] == 2  # drawn where it goes, not where it stands
+    marks = {"priority_marks": True, "intent_marks": True}
+    policy = HELSAPolicy(models.actor, meta_mode="goal", greedy=False, occupied_penalty=1e6, **marks)
+    torch.manual_seed(0)
+    moves = np.stack([policy.low_level(obs) for _ in range(40)])
+    assert not (moves[:, 0] == 1).any()  # agent 0 never moves up into agent 1
+    assert not (moves[:, 1] == 2).any()  # agent 1 never moves down into agent 0
+    assert (moves[:, 1] == 1).any()  # its own intended move stays open
+
+
 def test_load_helsa_policy_rebuilds_from_the_checkpoint_config(tmp_path, smoke):
     torch.manual_seed(3)
     trained = build_models(smoke)

@@ -22,6 +22,7 @@ from omegaconf import OmegaConf
 from helsa_torchrl.checkpoint import checkpoint_info
 from helsa_torchrl.checkpoints import DIR, resolve_checkpoint, shipped_checkpoints
 from helsa_torchrl.config import config_to_dict, load_config, validate
+from helsa_torchrl.evaluate import decoding_suffix, stored_decoding
 from helsa_torchrl.models import HELSAPolicy, build_models, load_helsa_policy, meta_mode
 
 REPO = Path(__file__).resolve().parents[2]
@@ -133,8 +134,9 @@ def test_reproduce_defaults_to_the_shipped_checkpoints():
 
 
 def test_solves_fixed_40x40_cases(info, tmp_path):
-    """The README's command on three seeded Table I cases at 40x40/8: the moves are greedy or sampled as
-    the stored config documents (eval_greedy), and every case is solved."""
+    """The README's command on three seeded Table I cases at 40x40/8: the moves are decided by the rule
+    the stored config documents (eval_greedy, eval_temperature, eval_occupied_penalty), and every case
+    is solved."""
     proc = subprocess.run(
         [sys.executable, "-m", "helsa_torchrl.evaluate", "checkpoint=pretrained", "eval_scales=[40]"]
         + ["eval_cases=3", f"eval_seed={CASES_SEED}", "eval_workers=1", f"out_dir={tmp_path / 'eval'}"]
@@ -148,6 +150,13 @@ def test_solves_fixed_40x40_cases(info, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     with open(tmp_path / "eval" / "results.csv") as f:
         rows = list(csv.DictReader(f))
-    label = "helsa:pretrained" + ("" if info["config"]["eval_greedy"] else ":sampled")
+    composed = load_config(["+experiment=pretrained"])  # the decision rule the experiment documents
+    rule = {
+        "greedy": composed.eval_greedy,
+        "temperature": composed.eval_temperature,
+        "occupied_penalty": composed.eval_occupied_penalty,
+    }
+    assert stored_decoding("pretrained") == rule
+    label = "helsa:pretrained" + decoding_suffix(**rule)
     assert [(row["scale"], row["policy"]) for row in rows] == [("40x40/8", label)] * 3
     assert [float(row["success"]) for row in rows] == [1.0] * 3, rows

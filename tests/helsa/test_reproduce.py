@@ -161,6 +161,27 @@ def test_fig5_evaluates_each_region_size(tmp_path, checkpoint, tiny):
     assert_png(out / "fig5.png")
 
 
+def test_each_checkpoint_is_decided_by_its_own_rule_unless_given(tmp_path):
+    """A checkpoint evaluated after training with sampled moves at T 1.5 and occupied penalty 6 runs
+    its rows so (and says so in the label); greedy= / occupied_penalty= on the command line win."""
+    import torch
+
+    from helsa_torchrl.checkpoint import save_checkpoint
+    from helsa_torchrl.models import build_models
+
+    rule = ["eval_greedy=false", "eval_temperature=1.5", "eval_occupied_penalty=6"]
+    smoke = load_config(["+experiment=smoke", *rule])
+    torch.manual_seed(0)
+    modules = build_models(smoke).modules()
+    path = save_checkpoint(tmp_path / "sampled.pt", modules=modules, optimizers={}, counters={}, config=smoke)
+    (job,) = plan(config("table2", tmp_path / "a", f"checkpoint={path}", "baselines=[]"))
+    assert job.label == "helsa:smoke:sampled-T1.5:occupied-6" == job.policy.name
+    assert (job.policy.greedy, job.policy.temperature, job.policy.occupied_penalty) == (False, 1.5, 6.0)
+    given = ("greedy=true", "occupied_penalty=0")
+    (job,) = plan(config("table2", tmp_path / "b", f"checkpoint={path}", "baselines=[]", *given))
+    assert job.label == "helsa:smoke" and (job.policy.greedy, job.policy.occupied_penalty) == (True, 0.0)
+
+
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [
@@ -169,6 +190,8 @@ def test_fig5_evaluates_each_region_size(tmp_path, checkpoint, tiny):
         (["checkpoint=nosuch"], "checkpoint = 'nosuch' is not a shipped checkpoint"),
         (["baselines=[nosuch]"], "unknown policy 'nosuch'"),
         (["shield=cbs"], "shield must be null or one of \\['pibt'\\], got 'cbs'"),
+        (["temperature=0"], "temperature must be null or a finite number > 0, got 0.0"),
+        (["occupied_penalty=-1"], "occupied_penalty must be null or a finite number >= 0, got -1.0"),
     ],
 )
 def test_bad_settings_fail_before_any_work(tmp_path, overrides, message):
