@@ -139,3 +139,27 @@ def test_meta_controller_runs_a_flat_checkpoint_under_the_hierarchy(tmp_path):
     assert option_groups(cfg, cases)[0][1]["region_size"] == flat.env.region_size < 40
     with pytest.raises(ValueError, match="meta_controller must be one of .*got 'oracle'"):
         checkpoint_policy(path, meta_controller="oracle")
+
+
+def test_the_checkpoints_own_decision_rule_unless_the_command_line_sets_one(tmp_path, monkeypatch):
+    """A checkpoint evaluated after training with sampled moves at T 1.5 and occupied penalty 6 is
+    evaluated so again; each of the three fields given on the command line replaces its stored value."""
+    import torch
+
+    from helsa_torchrl import evaluate as ev
+    from helsa_torchrl.checkpoint import save_checkpoint
+    from helsa_torchrl.models import build_models
+
+    rule = ["eval_greedy=false", "eval_temperature=1.5", "eval_occupied_penalty=6"]
+    smoke = load_config(["+experiment=smoke", *rule])
+    torch.manual_seed(0)
+    modules = build_models(smoke).modules()
+    path = save_checkpoint(tmp_path / "rule.pt", modules=modules, optimizers={}, counters={}, config=smoke)
+    stored = {"greedy": False, "temperature": 1.5, "occupied_penalty": 6.0}
+    assert ev.stored_decoding(path) == stored
+    monkeypatch.setattr(ev, "_command_line_keys", lambda: {"checkpoint": str(path)})
+    assert ev._decoding(load_config([f"checkpoint={path}"])) == stored
+    keys = {"eval_occupied_penalty": "0", "eval_greedy": "true"}
+    monkeypatch.setattr(ev, "_command_line_keys", lambda: keys)
+    given = load_config([f"checkpoint={path}", *(f"{key}={value}" for key, value in keys.items())])
+    assert ev._decoding(given) == {"greedy": True, "temperature": 1.5, "occupied_penalty": 0.0}
