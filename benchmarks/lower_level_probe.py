@@ -87,6 +87,7 @@ def main() -> None:
     args = parser.parse_args()
     base = ["+experiment=quickstart", "eval_after_train=false", "meta_controller=shortest_route"]
     base += ["model.priority_marks=false", "model.intent_marks=false"]  # imitation-only inputs
+    base += ["algorithm.imitation.critic=true"]  # COMA fine-tuning reads the pretrained critic
     cfg = load_config([*base, "checkpoint_interval=0", *args.overrides])
     options = env_kwargs(cfg)
     with tempfile.TemporaryDirectory() as tmp:

@@ -5,7 +5,7 @@
 # Table II. Measured (README, docs/helsa.md section 7): see the README for the fresh-clone run; one
 # 6-round checkpoint of this recipe gave SR 1.00 / 1.00 and CA 0.00 / 1.75 per case on these cases.
 #   python -m helsa_torchrl.train +experiment=quickstart
-#   python -m helsa_torchrl.train +experiment=quickstart total_frames=8192 \
+#   python -m helsa_torchrl.train +experiment=quickstart total_frames=8192 algorithm.imitation.critic=true \
 #       model.priority_marks=false model.intent_marks=false   # + COMA fine-tuning (no marks there)
 # COMA fine-tuning is off here (total_frames: 0) because it made the policy worse in every run
 # measured (docs/helsa.md, section 7: SR 0.95 -> 0.40 at 40x40/8 after 8192 frames); the settings
@@ -61,7 +61,8 @@ algorithm:
     batch_size: 256
     slice_len: 16
     lr: 0.001
-    critic_every: 4             # the critic learns on every 4th minibatch (it costs ~2x BC)
+    critic: false               # only COMA fine-tuning (off) reads the critic: not pretrained here
+    critic_every: 4             # with critic=true: on every 4th minibatch (it costs ~2x BC)
     dagger_rounds: 6             # none starts after max_train_time_s
     dagger_episodes: 60
     dagger_epochs: 1
