@@ -123,11 +123,13 @@ def test_reproduce_defaults_to_the_shipped_checkpoints():
     cfg = load_config(["table=table3", "scales=[40]", "cases=1", "baselines=[]"], config_name="reproduce")
     assert dict(cfg.checkpoints) == dict(zip(KEYS, VARIANTS))
     jobs = plan(cfg)
+    rule = {key: decoding_suffix(**stored_decoding(name)) for key, name in cfg.checkpoints.items()}
     assert [(job.label, job.meta_controller) for job in jobs] == [
-        (f"{method}:{setting}", meta)
-        for method in KEYS.values()
+        (f"{method}:{setting}{rule[key]}", meta)  # each variant decided by its own stored rule
+        for key, method in KEYS.items()
         for setting, meta in (("hierarchy", "shortest_route"), ("flat", None))
     ]
+    assert set(rule.values()) == {":sampled:occupied-6"}  # the pretrained recipe's
     for table in ("table2", "fig5"):
         cfg = load_config([f"table={table}", "scales=[40]", "baselines=[]"], config_name="reproduce")
         assert cfg.checkpoint == "pretrained" and plan(cfg)[0].label.startswith("helsa:pretrained")
