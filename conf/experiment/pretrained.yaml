@@ -6,11 +6,11 @@
 #   OMP_NUM_THREADS=1 python -m helsa_torchrl.train +experiment=pretrained
 # The budget is set by episodes and rounds (reproducible for a fixed seed and thread count);
 # max_train_time_s is only a safety cap (no DAgger round starts after it).
-# Departures from the quickstart, from its measurements (docs/helsa.md, section 7): more DAgger
+# The departure from the quickstart, from its measurements (docs/helsa.md, section 7): more DAgger
 # rounds helped most there (1 -> 3 -> 5 rounds: CA 497 -> 481 -> 83 per case at 80x80/32, before the
-# marks); the COMA critic is not pretrained (critic: false; it costs ~2x a BC update and only COMA
-# fine-tuning, off here, reads it). Flat: a controller trained on 40x40/8 keeps the agent density of
-# every Table I scale; `helsa_torchrl.evaluate ... meta_controller=shortest_route` runs it under the
+# marks). As there, the COMA critic is not pretrained (critic: false; it costs ~2x a BC update and
+# only COMA fine-tuning, off here, reads it). Flat: a controller trained on 40x40/8 keeps the agent
+# density of every Table I scale; `helsa_torchrl.evaluate ... meta_controller=shortest_route` runs it under the
 # hierarchy.
 name: pretrained
 seed: 0
