@@ -82,7 +82,7 @@ def experiment_keys(name: str) -> set[str]:
     return keys
 
 
-@pytest.mark.parametrize("name", VARIANTS)
+@pytest.mark.parametrize("name", [*VARIANTS, "pretrained_route"])
 def test_config_is_the_composed_experiment(name):
     """Every key conf/experiment/<name>.yaml (or its parent) sets has its composed value in the stored
     config."""
@@ -161,4 +161,26 @@ def test_solves_fixed_40x40_cases(info, tmp_path):
     assert stored_decoding("pretrained") == rule
     label = "helsa:pretrained" + decoding_suffix(**rule)
     assert [(row["scale"], row["policy"]) for row in rows] == [("40x40/8", label)] * 3
+    assert [float(row["success"]) for row in rows] == [1.0] * 3, rows
+
+
+def test_route_checkpoint_is_imitated_and_run_under_the_region_route():
+    """``pretrained_route``: made by its recorded command, a small policy file of the main model trained
+    with the hierarchy (the shortest region route sets the subgoals; no learned upper level), that runs
+    under that route and solves fixed 40x40/8 cases there with its own decision rule."""
+    from helsa_torchrl.evaluate import evaluate_checkpoint
+
+    name = "pretrained_route"
+    info = checkpoint_info(name)
+    assert name in shipped_checkpoints() and info["command"] == COMMAND.format(name)
+    assert info["size_bytes"] <= MAX_BYTES, info["size_bytes"]
+    assert info["replay_buffers"] == [] and info["optimizers"] == []
+    cfg = info["config"]
+    assert (cfg["hierarchy"], cfg["meta_controller"]) == (True, "shortest_route")
+    model = cfg["model"]
+    assert (model["comm"], model["attention"], model["intent_marks"]) == (True, True, True)
+    rule = stored_decoding(name)
+    assert load_helsa_policy(name, **rule).meta_mode == "shortest_route"
+    rows, _ = evaluate_checkpoint(name, [40], 3, seed=CASES_SEED, progress=False, **rule)
+    assert {row["policy"] for row in rows} == {"helsa:pretrained_route" + decoding_suffix(**rule)}
     assert [float(row["success"]) for row in rows] == [1.0] * 3, rows
