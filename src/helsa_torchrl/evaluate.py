@@ -227,14 +227,21 @@ def decoding_suffix(
     return label + (f":{shield}-shielded" if shield else "")
 
 
-def stored_decoding(checkpoint: str | os.PathLike) -> dict[str, Any]:
+def stored_decoding(checkpoint: str | os.PathLike, **given: Any) -> dict[str, Any]:
     """The decision rule `checkpoint` was evaluated with after training (its config's ``eval_greedy``,
     ``eval_temperature`` and ``eval_occupied_penalty``; the defaults where an older file lacks one), as
-    the keyword arguments ``greedy`` / ``temperature`` / ``occupied_penalty`` of `checkpoint_policy`."""
+    the keyword arguments ``greedy`` / ``temperature`` / ``occupied_penalty`` of `checkpoint_policy`;
+    each of those in `given` that is not None replaces the stored one."""
     from .checkpoint import checkpoint_info
 
     stored = checkpoint_info(checkpoint)["config"] or {}
-    return {arg: kind(stored.get(key, default)) for key, (arg, kind, default) in DECODING.items()}
+    rule = {}
+    for key, (arg, kind, default) in DECODING.items():
+        value = given.pop(arg, None)
+        rule[arg] = kind(stored.get(key, default) if value is None else value)
+    if given:
+        raise ValueError(f"unknown decision-rule argument(s) {sorted(given)}; known: {sorted(rule)}")
+    return rule
 
 
 def option_groups(cfg: DictConfig, cases: Sequence[harness.Case]) -> list[tuple[list, dict[str, Any]]]:
@@ -317,11 +324,9 @@ def _decoding(cfg: DictConfig) -> dict[str, Any]:
     line, else the checkpoint's own (the decision rule it was evaluated with after training, e.g.
     sampled moves for the imitation policies), as `checkpoint_policy`'s keyword arguments."""
     given = _command_line_keys()
-    rule = stored_decoding(cfg.checkpoint)
-    for key, (arg, kind, _) in DECODING.items():
-        if key in given:
-            rule[arg] = kind(cfg[key])
-    return rule
+    return stored_decoding(
+        cfg.checkpoint, **{arg: cfg[key] for key, (arg, _, _) in DECODING.items() if key in given}
+    )
 
 
 def _meta_controller_from_command_line() -> str | None:

@@ -155,9 +155,10 @@ def _learned_jobs(
     upper level (a flat checkpoint with the hierarchy)."""
     jobs = []
     model_cfg = None
-    rule = stored_decoding(path)  # the checkpoint's own decision rule, where the config leaves it null
-    given = {key: cfg[key] for key in ("greedy", "temperature", "occupied_penalty")}
-    rule.update({key: value for key, value in given.items() if value is not None})
+    # the checkpoint's own decision rule, where the config leaves it null
+    rule = stored_decoding(
+        path, greedy=cfg.greedy, temperature=cfg.temperature, occupied_penalty=cfg.occupied_penalty
+    )
     for shield in (None, cfg.shield) if cfg.shield else (None,):
         model_cfg, factory = checkpoint_policy(
             path, env_overrides=overrides, shield=shield, workers=int(cfg.workers), flat=flat,

@@ -156,7 +156,10 @@ def test_the_checkpoints_own_decision_rule_unless_the_command_line_sets_one(tmp_
     modules = build_models(smoke).modules()
     path = save_checkpoint(tmp_path / "rule.pt", modules=modules, optimizers={}, counters={}, config=smoke)
     stored = {"greedy": False, "temperature": 1.5, "occupied_penalty": 6.0}
-    assert ev.stored_decoding(path) == stored
+    assert ev.stored_decoding(path) == stored == ev.stored_decoding(path, temperature=None)
+    assert ev.stored_decoding(path, occupied_penalty=0) == {**stored, "occupied_penalty": 0.0}
+    with pytest.raises(ValueError, match=r"unknown decision-rule argument\(s\) \['temp'\]"):
+        ev.stored_decoding(path, temp=2.0)
     monkeypatch.setattr(ev, "_command_line_keys", lambda: {"checkpoint": str(path)})
     assert ev._decoding(load_config([f"checkpoint={path}"])) == stored
     keys = {"eval_occupied_penalty": "0", "eval_greedy": "true"}
