@@ -52,13 +52,15 @@ def step_checked(sim: Simulator, actions: np.ndarray) -> None:
     np.testing.assert_array_equal(sim.positions(), expected)
 
 
-def run_episode(instance, seed: int, steps: int = 60, region_size=None) -> tuple[MAPFCore, list[np.ndarray]]:
+def run_episode(
+    instance, seed: int, steps: int = 60, region_size=None, swap: bool = True
+) -> tuple[MAPFCore, list[np.ndarray]]:
     """An episode driven by PIBTController (flat unless `region_size` is given: then the env's
     region route), each step checked; returns the core and positions."""
     regions = instance.shape if region_size is None else region_size
     core = MAPFCore(EnvConfig(region_size=regions, max_episode_steps=steps), instance)
     obs = core.reset(seed)
-    ctl = PIBTController(seed)
+    ctl = PIBTController(seed, swap=swap)
     seen = [core.positions()]
     while not (core.terminated or core.truncated):
         actions = ctl({**obs, "position": core.positions()})
@@ -271,21 +273,61 @@ def test_crossing_onto_a_parked_goal_does_not_shuttle():
 
 
 def test_agents_stalled_in_a_dead_end_get_out():
-    """A heads for a dead end and pushes B, parked on the corridor, ahead of it into the dead end
-    for most seeds: PIBT alone holds them there for good (B has no cell left, A no other way). The
-    one of them stalled longer yields its priority: B leads out, and both reach their goals."""
+    """Without the swap operation, A heads for a dead end and pushes B, parked on the corridor, ahead
+    of it into the dead end for most seeds: PIBT alone holds them there for good (B has no cell left,
+    A no other way). The one of them stalled longer yields its priority: B leads out, and both reach
+    their goals. With the swap operation, B is never pushed in."""
     text = """
     @@@.@@@
     .......
     @@@.@@@
     """
     inst = make_instance(text, [(1, 6), (1, 3)], [(1, 0), (1, 3)])
-    trapped = 0
-    for seed in range(12):
-        core, seen = run_episode(inst, seed, steps=200)
-        assert core.terminated
-        trapped += any(p[1].tolist() == [1, 0] for p in seen)
-    assert trapped >= 6
+    trapped = {True: 0, False: 0}
+    for swap in trapped:
+        for seed in range(12):
+            core, seen = run_episode(inst, seed, steps=200, swap=swap)
+            assert core.terminated
+            trapped[swap] += any(p[1].tolist() == [1, 0] for p in seen)
+    assert trapped[False] >= 6 and trapped[True] == 0
+
+
+DEAD_END = """
+@@@@@@@
+@@@.@@@
+@@@.@@@
+@@@.@@@
+@.....@
+@.....@
+@@@@@@@
+"""
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_swap_out_of_a_dead_end_corridor(seed):
+    """B stands at the end of a dead-end corridor, A just outside it, and each one's goal is the
+    other's cell (a Table I case at 240x240 had this). Plain PIBT pushes them back and forth for
+    good; with the swap operation A backs out of the corridor pulling B after it, steps aside, and
+    both go back in in the right order: the optimal makespan 7, every move conflict-free."""
+    inst = make_instance(DEAD_END, [(2, 3), (1, 3)], [(1, 3), (2, 3)])
+    core, seen = run_episode(inst, seed, steps=100)
+    assert core.terminated and core.metrics()["makespan"] == 7
+    assert [p[1].tolist() for p in seen[:4]] == [[1, 3], [2, 3], [3, 3], [4, 3]]  # B pulled out
+    plain, _ = run_episode(inst, seed, steps=100, swap=False)
+    assert not plain.terminated
+
+
+def test_swap_views_are_checked():
+    inst = make_instance(DEAD_END, [(2, 3), (1, 3)], [(1, 3), (2, 3)])
+    core = MAPFCore(EnvConfig(region_size=inst.shape, fov=3), inst)
+    obs = core.reset(0)
+    args = (np.zeros((2, 5)), core.positions(), obs["action_mask"], np.ones(2), np.random.default_rng(0))
+    with pytest.raises(ValueError, match="odd field of view of at least 5"):
+        pibt_moves(*args, swap_views=(obs["heuristic"], obs["obstacles"]))
+    bad = r"swap_views obstacles must have shape \(2, 5, 5\), got \(2, 3, 3\)"
+    with pytest.raises(ValueError, match=bad):
+        pibt_moves(*args, swap_views=(np.zeros((2, 4, 5, 5)), np.zeros((2, 3, 3))))
+    assert PIBTController(0)({**obs, "position": core.positions()}).shape == (2,)  # too small: plain PIBT
 
 
 def test_shield_resolves_conflicting_argmax_and_keeps_uncontested_choices():

@@ -6,6 +6,13 @@ another (undecided) agent stands on pushes it, and the pushed agent plans next w
 forbidden (no swaps); a pushed agent that finds no cell stays and its pusher tries its next choice.
 The result has no vertex and no swap conflict, so the simulator executes every move unreverted
 (following and rotations of three or more are allowed there).
+
+With the agents' views (`swap_views`), PIBT also runs the swap operation of LaCAM* (Okumura 2023):
+two agents that must pass each other in a corridor (one parked deep in a dead end, the other wanting
+its cell) would push each other back and forth forever under plain PIBT; instead the blocked agent
+walks away, pulling the other after it, until they reach a cell where they can pass. The distances
+it compares are those of adjacent cells, read from each agent's own heuristic bits, and its corridor
+walks stay inside the viewing agent's field of view (a walk that leaves it does not swap).
 """
 
 from __future__ import annotations
@@ -30,10 +37,13 @@ def pibt_moves(
     priority: np.ndarray,
     rng: np.random.Generator,
     order: np.ndarray | None = None,
+    swap_views: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """(M,) int64 conflict-free actions: each agent tries its actions by decreasing `preferences`
     (M, 5) (masked ones never, stay always allowed), higher `priority` (M,) first, ties by `rng`.
-    `order` (M, 5): the candidates as `rank_moves` ranked them (drawn here when not given)."""
+    `order` (M, 5): the candidates as `rank_moves` ranked them (drawn here when not given).
+    `swap_views` = (heuristic (M, 4, l, l), obstacles (M, l, l)), the agents' own views with l >= 5,
+    turns on the swap operation (module docstring)."""
     prefs = np.asarray(preferences, dtype=np.float64)
     pos = np.asarray(positions)
     if pos.ndim != 2 or pos.shape[1] != 2 or pos.dtype.kind not in "iu":
@@ -52,10 +62,20 @@ def pibt_moves(
         return np.zeros(0, dtype=np.int64)
     allowed = mask.astype(bool)
     allowed[:, 0] = True
-    # Cells as ints on a grid padded by one (a neighbour may lie just outside the positions' box).
+    swap = None
+    pad = 1
+    if swap_views is not None:
+        heuristic, obstacles = (np.asarray(v) for v in swap_views)
+        _check_shape("swap_views heuristic", heuristic, (m, 4, *heuristic.shape[2:]))
+        side = heuristic.shape[-1]
+        if side < 5 or side % 2 == 0 or heuristic.shape[2] != side:
+            raise ValueError(f"swap_views need an odd field of view of at least 5, got {heuristic.shape}")
+        _check_shape("swap_views obstacles", obstacles, (m, side, side))
+        pad = side // 2 + 1  # the swap's walks reach the edge of an agent's view
+    # Cells as ints on a grid padded by `pad` (a neighbour may lie just outside the positions' box).
     pos = pos.astype(np.int64)
-    width = int(pos[:, 1].max()) + 3
-    cell = (pos[:, 0] + 1) * width + pos[:, 1] + 1
+    width = int(pos[:, 1].max()) + 2 * pad + 1
+    cell = (pos[:, 0] + pad) * width + pos[:, 1] + pad
     step = DELTAS[:, 0] * width + DELTAS[:, 1]
     if len(np.unique(cell)) != m:
         raise ValueError("positions must be distinct cells")
@@ -78,10 +98,14 @@ def pibt_moves(
     contested[cand[claim[cand - lo] != owner] - lo] = True
     first = targets[:, 0]
     free_first = ~contested[first - lo]
+    if swap_views is not None:
+        # the swap operation may turn back an agent whose first choice is free: plan it in full
+        swap = _Swap(pos, heuristic, obstacles, width, pad)
+        free_first &= ~swap.may_clear(cell, order[:, 0])
     nxt = np.where(free_first, first, -1)
 
     if not free_first.all():
-        _plan(agents_order[~free_first[agents_order]], targets, cell, nxt)
+        _plan(agents_order[~free_first[agents_order]], targets, cell, nxt, swap)
     return _actions(cell, nxt, width)
 
 
@@ -94,22 +118,37 @@ def rank_moves(preferences: np.ndarray, action_mask: np.ndarray, rng: np.random.
     return np.lexsort((rng.random(prefs.shape), -prefs, ~allowed), axis=1)
 
 
-def _plan(agents: np.ndarray, targets: np.ndarray, cell: np.ndarray, nxt: np.ndarray) -> None:
+def _plan(
+    agents: np.ndarray, targets: np.ndarray, cell: np.ndarray, nxt: np.ndarray, swap: _Swap | None = None
+) -> None:
     """The sequential PIBT recursion (as an explicit stack) for the agents not settled yet, in
-    priority order; fills `nxt` (next cell per agent, -1 = undecided) in place."""
+    priority order; fills `nxt` (next cell per agent, -1 = undecided) in place. With `swap`, an agent
+    that must let another pass tries its candidates in reverse and pulls that agent into its cell."""
     cand = targets.tolist()
     here = cell.tolist()
     nx = nxt.tolist()
     occ_now = dict(zip(here, range(len(here))))
     occ_next: dict[int, int] = {_BLOCKED: -1}
+    if swap is not None:
+        swap.occ = occ_now
+
+    def frame(a: int, pusher: int) -> list:
+        """agent, its pusher, index of its next candidate, candidates, the agent it pulls, taken"""
+        options, pulled = cand[a], -1
+        if swap is not None:
+            pulled = swap.partner(a, options[0], here[a], nx)
+            if pulled >= 0:
+                real = [u for u in options if u != _BLOCKED]
+                options = real[::-1] + [_BLOCKED] * (5 - len(real))
+        return [a, pusher, 0, options, pulled, -1]
+
     for root in agents.tolist():
         if nx[root] >= 0:
             continue
-        stack = [[root, -1, 0]]  # agent, its pusher, index of its next candidate
+        stack = [frame(root, -1)]
         while stack:
-            frame = stack[-1]
-            a, pusher, k = frame
-            options = cand[a]
+            top = stack[-1]
+            a, pusher, k, options = top[0], top[1], top[2], top[3]
             forbidden = here[pusher] if pusher >= 0 else _BLOCKED
             status = 0  # 0: no cell left, 1: pushed someone, 2: settled
             while k < 5:
@@ -119,21 +158,154 @@ def _plan(agents: np.ndarray, targets: np.ndarray, cell: np.ndarray, nxt: np.nda
                     continue
                 occ_next[u] = a
                 nx[a] = u
+                top[5] = k - 1
                 b = occ_now.get(u, -1)
                 if b >= 0 and nx[b] < 0:  # push the undecided agent standing there
-                    frame[2] = k
-                    stack.append([b, a, 0])
+                    top[2] = k
+                    stack.append(frame(b, a))
                     status = 1
                 else:
                     status = 2
                 break
             if status == 2:  # so is every agent below it (their reservations stand)
+                for f in reversed(stack):  # pulls, deepest first: who turned back at its first cell
+                    pulled = f[4]
+                    if pulled >= 0 and f[5] == 0 and nx[pulled] < 0 and here[f[0]] not in occ_next:
+                        occ_next[here[f[0]]] = pulled
+                        nx[pulled] = here[f[0]]
                 break
             if status == 0:  # stay; the pusher (if any) tries its next candidate
                 occ_next[here[a]] = a
                 nx[a] = here[a]
                 stack.pop()
     nxt[:] = nx
+
+
+class _Swap:
+    """LaCAM*'s swap test over the agents' own views (cells as `pibt_moves`' padded ints): D(a, x) <
+    D(a, y) for adjacent x, y is agent a's heuristic bit at y towards x; a cell's free neighbours come
+    from the viewing agent's obstacle map. Anything outside the view reads as unknown (no swap)."""
+
+    def __init__(self, pos: np.ndarray, heuristic: np.ndarray, obstacles: np.ndarray, width: int, pad: int):
+        self.row, self.col = pos[:, 0].tolist(), pos[:, 1].tolist()
+        self.pad = pad
+        self.h, self.o = heuristic, obstacles
+        self.side = heuristic.shape[-1]
+        self.r = self.side // 2
+        self.width = width
+        self.channel = {-width: 0, width: 1, -1: 2, 1: 3}  # the heuristic channel of each step
+        self.at_goal = (~heuristic[:, :, self.r, self.r].astype(bool).any(axis=1)).tolist()
+        self.occ: dict[int, int] = {}
+
+    def may_clear(self, cell: np.ndarray, first: np.ndarray) -> np.ndarray:
+        """(M,) agents the swap operation could turn back although their first choice is free: they
+        move, another agent stands next to them, and the cell they enter has at most 2 free sides."""
+        r, width = self.r, self.width
+        grid = np.zeros(int(cell.max()) + width + 2, dtype=bool)
+        grid[cell] = True
+        step = DELTAS[1:, 0] * width + DELTAS[1:, 1]
+        beside = grid[cell[:, None] + step].any(axis=1)
+        m = cell.size
+        rows = r + DELTAS[first, 0][:, None] + DELTAS[1:, 0]
+        cols = r + DELTAS[first, 1][:, None] + DELTAS[1:, 1]
+        sides = (self.o[np.arange(m)[:, None], rows, cols] == 0).sum(axis=1)
+        return (first != 0) & beside & (sides <= 2)
+
+    def _view(self, a: int, v: int) -> tuple[int, int]:
+        vr, vc = divmod(v, self.width)
+        return vr - self.pad - self.row[a] + self.r, vc - self.pad - self.col[a] + self.r
+
+    def _inside(self, lr: int, lc: int, margin: int = 0) -> bool:
+        return margin <= lr < self.side - margin and margin <= lc < self.side - margin
+
+    def neighbours(self, a: int, v: int) -> list[int] | None:
+        lr, lc = self._view(a, v)
+        if not self._inside(lr, lc, 1):
+            return None
+        o, w = self.o[a], self.width
+        return [v + dr * w + dc for dr, dc in DELTAS[1:].tolist() if not o[lr + dr, lc + dc]]
+
+    def closer(self, a: int, x: int, y: int) -> bool | None:
+        """D(a, x) < D(a, y) for adjacent cells (None outside a's view)."""
+        lr, lc = self._view(a, y)
+        if not self._inside(lr, lc):
+            return None
+        return bool(self.h[a, self.channel[x - y], lr, lc])
+
+    def on_target(self, a: int, v: int) -> bool:
+        """D(a, v) = 0 at a lone target cell (a goal vertex: every free neighbour one farther), not a
+        cell of a region subgoal's border, which the agent only crosses."""
+        lr, lc = self._view(a, v)
+        if not self._inside(lr, lc) or self.o[a, lr, lc] or self.h[a, :, lr, lc].any():
+            return False
+        around = self.neighbours(a, v)
+        return around is not None and all(self.closer(a, v, u) is True for u in around)
+
+    def _exits(self, a: int, v: int, came: int) -> tuple[int, int] | None:
+        """(how many cells an agent on `v` arriving from `came` could be pulled on to, one of them);
+        a dead end held by an agent on its goal does not count (None: outside a's view)."""
+        nbs = self.neighbours(a, v)
+        if nbs is None:
+            return None
+        n, last = 0, -1
+        for u in nbs:
+            if u == came:
+                continue
+            b = self.occ.get(u, -1)
+            if b >= 0 and self.at_goal[b]:
+                around = self.neighbours(a, u)
+                if around is not None and len(around) == 1:
+                    continue
+            n, last = n + 1, u
+        return n, last
+
+    def required(self, pusher: int, puller: int, v_pusher: int, v_puller: int) -> bool:
+        """The pusher, going on through the puller, would push it down a corridor it cannot leave,
+        and the puller wants to go the other way."""
+        for _ in range(self.side * self.side):
+            closer = self.closer(pusher, v_puller, v_pusher)
+            if closer is None:
+                return False
+            if not closer:
+                break
+            exits = self._exits(pusher, v_puller, v_pusher)
+            if exits is None or exits[0] >= 2:
+                return False
+            if exits[0] == 0:
+                break
+            v_pusher, v_puller = v_puller, exits[1]
+        return self.closer(puller, v_pusher, v_puller) is True and (
+            self.on_target(pusher, v_pusher) or self.closer(pusher, v_puller, v_pusher) is True
+        )
+
+    def possible(self, a: int, v_pusher: int, v_puller: int) -> bool:
+        """Agent a on `v_puller`, walking away from `v_pusher` down its corridor, reaches a cell with
+        two ways on (where the two can pass)."""
+        origin = v_pusher
+        for _ in range(self.side * self.side):
+            if v_puller == origin:
+                return False
+            exits = self._exits(a, v_puller, v_pusher)
+            if exits is None or exits[0] == 0:
+                return False
+            if exits[0] >= 2:
+                return True
+            v_pusher, v_puller = v_puller, exits[1]
+        return False
+
+    def partner(self, a: int, first: int, here: int, nx: list[int]) -> int:
+        """The agent `a` must let pass (it then turns back and pulls it), or -1: the one on its first
+        choice, or (the clear operation) a neighbour that wants to go on through `first`."""
+        if first == here or first == _BLOCKED:
+            return -1
+        j = self.occ.get(first, -1)
+        if j >= 0 and nx[j] < 0 and self.required(a, j, here, first) and self.possible(a, first, here):
+            return j
+        for u in self.neighbours(a, here) or ():
+            k = self.occ.get(u, -1)
+            if k >= 0 and u != first and self.required(k, a, here, first) and self.possible(a, first, here):
+                return k
+        return -1
 
 
 def _actions(cell: np.ndarray, nxt: np.ndarray, width: int) -> np.ndarray:
@@ -289,10 +461,12 @@ class PIBTController:
     Priorities are kept across calls (see `PriorityTracker`): call it once per env step (it counts the
     steps by its calls); a new episode is detected from the positions, and `reset()` forces one.
     `priority` and `intent` hold the (M,) priorities and first choices of the last call
-    (`priority_marks` shows them to the agents)."""
+    (`priority_marks` shows them to the agents). `swap` (on by default) runs the swap operation
+    when the observations hold `obstacles` and the view is at least 5 wide (`pibt_moves`)."""
 
-    def __init__(self, seed: int | None = 0):
+    def __init__(self, seed: int | None = 0, swap: bool = True):
         self.rng = np.random.default_rng(seed)
+        self.swap = swap
         self._priorities = PriorityTracker(self.rng)
 
     def reset(self) -> None:
@@ -308,7 +482,12 @@ class PIBTController:
         self.priority = self._priorities(pos, heuristic)
         order = rank_moves(prefs, mask, self.rng)
         self.intent = order[:, 0]
-        return pibt_moves(prefs, pos, mask, self.priority, self.rng, order)
+        return pibt_moves(prefs, pos, mask, self.priority, self.rng, order, self._swap_views(obs, heuristic))
+
+    def _swap_views(self, obs: dict[str, np.ndarray], heuristic: np.ndarray):
+        if not self.swap or "obstacles" not in obs or heuristic.shape[-1] < 5:
+            return None
+        return heuristic, np.asarray(obs["obstacles"])
 
 
 class PIBTShield:
