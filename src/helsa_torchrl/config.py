@@ -48,6 +48,7 @@ TARGET_UPDATES = ("soft", "hard")
 CRITIC_LOSSES = ("l2", "smooth_l1", "l1")
 ACTOR_LOSSES = ("sampled", "expected")
 EXPERTS = ("pibt", "greedy")
+DAGGER_DRIVERS = ("sampled", "eval")  # how the actor drives the DAgger rounds
 COMM_MERGES = ("concat", "sum")
 META_CONTROLLERS = ("learned", "shortest_route")
 COLLECTOR_BACKENDS = ("local", "multiprocess", "ray")  # where the lower level's collector runs
@@ -158,7 +159,10 @@ class ImitationSchema:
     `slice_len`-step slices) while the COMA critic learns TD(lambda) targets on the same slices
     (every `critic_every`-th minibatch).
     `dagger_rounds` rounds then let the actor (sampling) drive `dagger_episodes` episodes each, the
-    expert labelling every state it visits, followed by `dagger_epochs` more passes over the buffer.
+    expert labelling every state it visits, followed by `dagger_epochs` more passes over the buffer;
+    `dagger_driver` = `eval` samples the driver's moves with the run's evaluation rule
+    (`eval_temperature`, `eval_occupied_penalty`), so DAgger labels the states the evaluated policy
+    visits, `sampled` from the plain logits.
     Fine-tuning (the COMA loop): the actor's lr ramps from 0 over `actor_lr_ramp_frames` after
     `algorithm.lower.critic_warmup_frames`, and `kl_coef * KL(warm start || actor)` decays linearly
     to 0 over `kl_decay_frames` (0: no KL term).
@@ -176,6 +180,7 @@ class ImitationSchema:
     dagger_rounds: int = 0
     dagger_episodes: int = 50
     dagger_epochs: float = 1.0
+    dagger_driver: str = "sampled"  # sampled | eval: the driver's moves with the evaluation rule
     kl_coef: float = 0.0
     kl_decay_frames: int = 0
     actor_lr_ramp_frames: int = 0
@@ -506,6 +511,7 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
     at_least("algorithm.imitation.critic_every", imi.critic_every, 1)
     at_least("algorithm.imitation.dagger_rounds", imi.dagger_rounds, 0)
     at_least("algorithm.imitation.dagger_episodes", imi.dagger_episodes, 1)
+    one_of("algorithm.imitation.dagger_driver", imi.dagger_driver, DAGGER_DRIVERS)
     if not (_is_number(imi.kl_coef) and math.isfinite(imi.kl_coef) and imi.kl_coef >= 0):
         bad("algorithm.imitation.kl_coef", imi.kl_coef, "must be >= 0")
     at_least("algorithm.imitation.kl_decay_frames", imi.kl_decay_frames, 0)

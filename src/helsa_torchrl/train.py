@@ -432,15 +432,18 @@ def build_run(cfg: DictConfig, out_dir: str | Path | None) -> Run:
     )
 
 
-def sampling_low_level(cfg: DictConfig, models: Models, device: torch.device) -> Any:
+def sampling_low_level(cfg: DictConfig, models: Models, device: torch.device, eval_rule: bool = False) -> Any:
     """The actor as a low-level controller on stacked arrays, sampling (DAgger's driver, the options
-    env's low level), with the observation marks its config asks for."""
+    env's low level), with the observation marks its config asks for; with `eval_rule`, the logits
+    as the evaluation samples them (`eval_temperature`, `eval_occupied_penalty`)."""
     m = cfg.model
     return HELSAPolicy(
         models.actor,
         meta_mode="goal",
         greedy=False,
         device=device,
+        occupied_penalty=float(cfg.eval_occupied_penalty) if eval_rule else 0.0,
+        temperature=float(cfg.eval_temperature) if eval_rule else 1.0,
         priority_marks=bool(m.priority_marks),
         intent_marks=bool(m.intent_marks),
     ).low_level
@@ -461,7 +464,7 @@ def imitation_phase(run: Run, progress: bool = True, deadline: float | None = No
     bc = BCLoss(models.actor_logits)
     bc_opt = torch.optim.Adam(models.actor.parameters(), lr=float(imi.lr))
     marks = (bool(cfg.model.priority_marks), bool(cfg.model.intent_marks))
-    learner = sampling_low_level(cfg, models, run.device)
+    learner = sampling_low_level(cfg, models, run.device, eval_rule=imi.dagger_driver == "eval")
     rounds = [(int(imi.episodes), float(imi.epochs), None)]
     rounds += [(int(imi.dagger_episodes), float(imi.dagger_epochs), learner)] * int(imi.dagger_rounds)
     run.timing.update(imitation_collect_s=0.0, imitation_update_s=0.0)

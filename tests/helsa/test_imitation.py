@@ -18,7 +18,7 @@ from helsa_torchrl.config import env_kwargs, load_config, validate
 from helsa_torchrl.imitation import collect_rollouts, make_buffer, make_expert
 from helsa_torchrl.models import HELSAPolicy, build_models, load_helsa_policy
 from helsa_torchrl.objectives import BCLoss, policy_kl
-from helsa_torchrl.train import train
+from helsa_torchrl.train import sampling_low_level, train
 from mapf_regions_env.planners import (
     PIBTController,
     PriorityTracker,
@@ -93,6 +93,18 @@ def test_bad_imitation_config_names_the_field():
         validate(cfg)
     with pytest.raises(ValueError, match="algorithm.imitation.expert = 'lacam'"):
         validate(load_config(["+experiment=smoke", "algorithm.imitation.expert=lacam"]))
+    with pytest.raises(ValueError, match="algorithm.imitation.dagger_driver = 'greedy'"):
+        validate(load_config(["+experiment=smoke", "algorithm.imitation.dagger_driver=greedy"]))
+
+
+def test_dagger_driver_samples_with_the_evaluation_rule_when_asked():
+    cfg = load_config([*SMALL, "eval_occupied_penalty=6", "eval_temperature=1.5"])
+    models = build_models(cfg)
+    plain = sampling_low_level(cfg, models, torch.device("cpu")).__self__
+    rule = sampling_low_level(cfg, models, torch.device("cpu"), eval_rule=True).__self__
+    assert (plain.occupied_penalty, plain.temperature, plain.greedy) == (0.0, 1.0, False)
+    assert (rule.occupied_penalty, rule.temperature, rule.greedy) == (6.0, 1.5, False)
+    assert rule.actor is models.actor  # the training networks, not a copy
 
 
 def test_expert_rollouts_have_the_collectors_layout():

@@ -100,8 +100,8 @@ def pibt_moves(
     free_first = ~contested[first - lo]
     if swap_views is not None:
         # the swap operation may turn back an agent whose first choice is free: plan it in full
-        swap = _Swap(pos, heuristic, obstacles, width, pad)
-        free_first &= ~swap.may_clear(cell, order[:, 0])
+        swap = _Swap(pos, heuristic, obstacles, width, pad, first)
+        free_first &= ~swap.may_clear(cell, order[:, 0], first)
     nxt = np.where(free_first, first, -1)
 
     if not free_first.all():
@@ -186,30 +186,41 @@ class _Swap:
     D(a, y) for adjacent x, y is agent a's heuristic bit at y towards x; a cell's free neighbours come
     from the viewing agent's obstacle map. Anything outside the view reads as unknown (no swap)."""
 
-    def __init__(self, pos: np.ndarray, heuristic: np.ndarray, obstacles: np.ndarray, width: int, pad: int):
+    def __init__(
+        self,
+        pos: np.ndarray,
+        heuristic: np.ndarray,
+        obstacles: np.ndarray,
+        width: int,
+        pad: int,
+        first: np.ndarray,
+    ):
         self.row, self.col = pos[:, 0].tolist(), pos[:, 1].tolist()
         self.pad = pad
+        self.first = first.tolist()  # each agent's first-choice cell
         self.h, self.o = heuristic, obstacles
         self.side = heuristic.shape[-1]
         self.r = self.side // 2
         self.width = width
         self.channel = {-width: 0, width: 1, -1: 2, 1: 3}  # the heuristic channel of each step
+        self.deltas = DELTAS[1:].tolist()
+        self.steps = [dr * width + dc for dr, dc in self.deltas]
         self.at_goal = (~heuristic[:, :, self.r, self.r].astype(bool).any(axis=1)).tolist()
         self.occ: dict[int, int] = {}
 
-    def may_clear(self, cell: np.ndarray, first: np.ndarray) -> np.ndarray:
-        """(M,) agents the swap operation could turn back although their first choice is free: they
-        move, another agent stands next to them, and the cell they enter has at most 2 free sides."""
-        r, width = self.r, self.width
-        grid = np.zeros(int(cell.max()) + width + 2, dtype=bool)
-        grid[cell] = True
-        step = DELTAS[1:, 0] * width + DELTAS[1:, 1]
-        beside = grid[cell[:, None] + step].any(axis=1)
+    def may_clear(self, cell: np.ndarray, first: np.ndarray, first_cell: np.ndarray) -> np.ndarray:
+        """(M,) agents the clear operation could turn back although their first choice (`first`
+        actions, `first_cell` cells) is free: they move, a neighbour wants their cell, and the cell
+        they enter has at most 2 free sides (a corridor)."""
+        r = self.r
+        moving = first != 0
+        wanted = np.zeros(int(max(cell.max(), first_cell.max())) + 1, dtype=bool)
+        wanted[first_cell[moving]] = True
         m = cell.size
         rows = r + DELTAS[first, 0][:, None] + DELTAS[1:, 0]
         cols = r + DELTAS[first, 1][:, None] + DELTAS[1:, 1]
         sides = (self.o[np.arange(m)[:, None], rows, cols] == 0).sum(axis=1)
-        return (first != 0) & beside & (sides <= 2)
+        return moving & wanted[cell] & (sides <= 2)
 
     def _view(self, a: int, v: int) -> tuple[int, int]:
         vr, vc = divmod(v, self.width)
@@ -222,8 +233,8 @@ class _Swap:
         lr, lc = self._view(a, v)
         if not self._inside(lr, lc, 1):
             return None
-        o, w = self.o[a], self.width
-        return [v + dr * w + dc for dr, dc in DELTAS[1:].tolist() if not o[lr + dr, lc + dc]]
+        o = self.o[a]
+        return [v + step for (dr, dc), step in zip(self.deltas, self.steps) if not o[lr + dr, lc + dc]]
 
     def closer(self, a: int, x: int, y: int) -> bool | None:
         """D(a, x) < D(a, y) for adjacent cells (None outside a's view)."""
@@ -295,15 +306,23 @@ class _Swap:
 
     def partner(self, a: int, first: int, here: int, nx: list[int]) -> int:
         """The agent `a` must let pass (it then turns back and pulls it), or -1: the one on its first
-        choice, or (the clear operation) a neighbour that wants to go on through `first`."""
+        choice, or (the clear operation) a neighbour whose first choice is `a`'s cell and that wants
+        to go on through `first`."""
         if first == here or first == _BLOCKED:
             return -1
         j = self.occ.get(first, -1)
         if j >= 0 and nx[j] < 0 and self.required(a, j, here, first) and self.possible(a, first, here):
             return j
-        for u in self.neighbours(a, here) or ():
+        for step in self.steps:
+            u = here + step
             k = self.occ.get(u, -1)
-            if k >= 0 and u != first and self.required(k, a, here, first) and self.possible(a, first, here):
+            if (
+                k >= 0
+                and u != first
+                and self.first[k] == here
+                and self.required(k, a, here, first)
+                and self.possible(a, first, here)
+            ):
                 return k
         return -1
 
