@@ -126,7 +126,9 @@ class UpperLevelSchema:
     Paper: batch 32, gamma 0.99, 2-step TD. Steps here are upper-level decisions (one per agent and
     option). `target_update_interval` counts gradient updates. Each training iteration plays
     `episodes_per_iteration` options-env episodes and, as Algorithm 1, takes one gradient step per
-    stored decision once `learning_starts` decisions are in the buffer.
+    stored decision once `learning_starts` decisions are in the buffer. `margin_coef` > 0 adds DQfD's
+    large-margin term towards the shortest region route's choices (`IQLLoss`), a warm start that
+    every decision is labelled for (the route is known at every state, as PIBT is for the lower level).
     """
 
     optimizer: str = "adam"
@@ -147,6 +149,9 @@ class UpperLevelSchema:
     max_grad_norm: float = 10.0
     episodes_per_iteration: int = 1  # options-env episodes per training iteration (not in the paper)
     total_episodes: int = 0  # options-env episodes of an upper-only run (`lower_checkpoint`); 0: time cap
+    margin_coef: float = 0.0  # >0: DQfD's large-margin term towards the shortest route (not in the paper)
+    margin: float = 0.8  # that term's margin
+    margin_decay_decisions: int = 0  # margin_coef falls linearly to 0 over this many decisions (0: kept)
 
 
 @dataclass
@@ -519,6 +524,10 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
 
     up = cfg.algorithm.upper
     one_of("algorithm.upper.optimizer", up.optimizer, OPTIMIZERS)
+    for key in ("margin_coef", "margin"):
+        if not (_is_number(up[key]) and math.isfinite(up[key]) and up[key] >= 0):
+            bad(f"algorithm.upper.{key}", up[key], "must be a finite number >= 0")
+    at_least("algorithm.upper.margin_decay_decisions", up.margin_decay_decisions, 0)
     positive("algorithm.upper.lr", up.lr)
     within("algorithm.upper.rmsprop_alpha", up.rmsprop_alpha, 0, 1, lo_open=False, hi_open=True)
     at_least("algorithm.upper.batch_size", up.batch_size, 1)

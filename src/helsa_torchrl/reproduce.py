@@ -5,16 +5,18 @@
         checkpoints.coma_comm_attention=C
     python -m helsa_torchrl.reproduce fig5 checkpoint=PATH "region_sizes=[6,8,10,12,14]"
 
-* ``table2``: the checkpoint (``checkpoint=``, default the shipped ``pretrained``) and the baselines
-  (``baselines=``: harness policy names, default greedy, congestion-aware and PIBT) at Table I's
-  scales, with the paper's Table II rows.
+* ``table2``: the checkpoint (``checkpoint=``, default the shipped ``pretrained_route``: imitated and
+  run under the hierarchy, as the paper's HELSA), the checkpoints of ``compare=`` (default the flat
+  ``pretrained``), each in its own settings, and the baselines (``baselines=``: harness policy names,
+  default greedy, congestion-aware and PIBT, in the main checkpoint's settings) at Table I's scales,
+  with the paper's Table II rows.
 * ``table3``: each lower-level variant's checkpoint (``checkpoints.coma`` / ``coma_comm`` /
   ``coma_comm_attention``, default the shipped ``pretrained_coma`` / ``pretrained_coma_comm`` /
   ``pretrained``; a variant set to null is not run) with the hierarchy and without it (the same
   controller, the whole map as one region), with the paper's rows. A checkpoint trained flat (the
   shipped ones) runs its rows with the hierarchy under the shortest-route upper level
   (``meta_controller=shortest_route``); the paper trains each variant with the hierarchy.
-* ``fig5``: the checkpoint (default ``pretrained``) at test-time region sizes (``region_sizes=``),
+* ``fig5``: the checkpoint (default ``pretrained_route``) at test-time region sizes (``region_sizes=``),
   success rate per scale; a flat-trained checkpoint again under the shortest-route upper level.
 
 Each checkpoint's moves are decided by its own rule (its ``eval_greedy``, ``eval_temperature`` and
@@ -73,7 +75,8 @@ class ReproduceConfig:
     """`conf/reproduce.yaml`'s schema: unknown keys and wrong types fail while composing."""
 
     table: str = "table2"
-    checkpoint: str | None = "pretrained"  # the main checkpoint (table2, fig5)
+    checkpoint: str | None = "pretrained_route"  # the main checkpoint (table2, fig5)
+    compare: list[str] = field(default_factory=lambda: ["pretrained"])  # table2: more checkpoints
     checkpoints: VariantCheckpoints = field(default_factory=VariantCheckpoints)  # table3
     cases: int = 20  # per scale (the paper: 100)
     scales: list[int] = field(default_factory=lambda: [40, 80, 160, 240, 320, 400])
@@ -135,6 +138,8 @@ def _check(cfg: DictConfig) -> None:
     for name in cfg.baselines:
         harness.load_policy(str(name))  # ValueError for an unknown policy
     paths = {"checkpoint": cfg.checkpoint} if cfg.table != "table3" else {}
+    if cfg.table == "table2":
+        paths.update({f"compare[{i}]": path for i, path in enumerate(cfg.compare)})
     if cfg.table == "table3":
         paths = {f"checkpoints.{k}": v for k, v in cfg.checkpoints.items() if v is not None}
         if not paths:
@@ -183,7 +188,10 @@ def plan(cfg: DictConfig) -> list[Job]:
     jobs: list[Job] = []
     if cfg.table == "table2":
         model_cfg, learned = _learned_jobs(cfg, cfg.checkpoint, f"helsa:{_run_name(cfg.checkpoint)}")
-        jobs += learned + _baseline_jobs(cfg, model_cfg)
+        jobs += learned
+        for path in cfg.compare:
+            jobs += _learned_jobs(cfg, path, f"helsa:{_run_name(path)}")[1]
+        jobs += _baseline_jobs(cfg, model_cfg)
     elif cfg.table == "table3":
         model_cfg = None
         for key, path in cfg.checkpoints.items():

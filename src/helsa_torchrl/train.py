@@ -87,6 +87,8 @@ from torchrl.objectives import HardUpdate, SoftUpdate, ValueEstimators
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
+from mapf_regions_env.controllers import route_choices
+
 from .checkpoint import command_line, export_policy, load_checkpoint, save_checkpoint, source_commit
 from .collection import learned_subgoals, make_collector
 from .config import conf_dir, config_to_dict, env_kwargs, resolve_device, resolve_out_dir, validate
@@ -136,7 +138,8 @@ def decision_spec(n_actions: int = 5) -> Composite:
 
 
 def decision_transitions(traj: TensorDictBase, group: str = GROUP) -> TensorDict:
-    """Options-env rollout [T] (all M agents every row) -> one row per decision whose option ended [K].
+    """Options-env rollout [T] (all M agents every row) -> one row per decision whose option ended [K],
+    with the shortest region route's choices (`route_choices`) beside the taken action.
 
     The env applies an agent's action only where ``needs_subgoal`` was set; that option ends at the
     first row e >= t where the next ``needs_subgoal`` or ``done`` is set, and row e's ``next`` holds its
@@ -159,6 +162,9 @@ def decision_transitions(traj: TensorDictBase, group: str = GROUP) -> TensorDict
     k = agent.numel()
     root = g.select("observation", "action_mask", "action")[t, agent]
     root.batch_size = [k]
+    # the shortest region route's choices at each decision (the IQL loss's optional margin term)
+    choices = route_choices(root.get(("observation", "heuristic")).numpy(), root.get("action_mask").numpy())
+    root.set("route_choices", torch.from_numpy(choices))
     after = nxt.select("observation", "action_mask", "reward", "done", "terminated")[e, agent]
     after.batch_size = [k]
     after.set("duration", nxt.get(("info", "duration"))[e, agent].unsqueeze(-1))
@@ -336,7 +342,12 @@ def build_run(cfg: DictConfig, out_dir: str | Path | None) -> Run:
     )
 
     # upper level: dueling IQL on options, PER with 2-step SMDP targets, periodic target copies
-    iql = IQLLoss(upper_qvalue_actor(decision_spec(), models.qnet), gamma=up.gamma, double_dqn=up.double_dqn)
+    iql = IQLLoss(
+        upper_qvalue_actor(decision_spec(), models.qnet),
+        gamma=up.gamma,
+        double_dqn=up.double_dqn,
+        margin=up.margin,
+    )
     iql_target = make_target_updater(iql, up.target_update_interval)
     upper_opt = make_optimizer(up.optimizer, models.qnet.parameters(), up.lr, up.rmsprop_alpha)
     rb = make_replay_buffer(up.buffer_size, up.batch_size, up.per_alpha, up.per_beta, up.n_steps, up.gamma)
@@ -352,7 +363,7 @@ def build_run(cfg: DictConfig, out_dir: str | Path | None) -> Run:
     env, collector = make_collector(cfg, models.actor, device, meta)
     options_env = upper_policy = egreedy = None
     if learn_upper:
-        low_level = sampling_low_level(cfg, models, device)
+        low_level = sampling_low_level(cfg, models, device, eval_rule=True)  # moves as evaluated
         options_env = make_options_env(env_kwargs(cfg, "options"), low_level=low_level, seed=int(cfg.seed))
         egreedy = make_egreedy(
             options_env.full_action_spec,
@@ -626,6 +637,7 @@ def upper_phase(run: Run, iteration: int, epsilon: float) -> None:
     run.egreedy.set_epsilon(epsilon)
     run.options_env.set_seed(iteration_seed(int(cfg.seed), iteration, 1))
     upper_losses: list[float] = []
+    margin_losses: list[float] = []
     for _ in range(int(up.episodes_per_iteration)):
         tick = time.perf_counter()
         with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
@@ -649,18 +661,34 @@ def upper_phase(run: Run, iteration: int, epsilon: float) -> None:
             continue
         tick = time.perf_counter()
         for _ in range(rows.numel()):  # Algorithm 1: one update per stored decision
+            run.iql.margin_coef = margin_coef_at(counters["decisions"], up)
             sample = run.rb.sample()
             out_iql = run.iql(sample)
-            _grad_step(out_iql["loss"], [run.upper_opt], [run.models.qnet], up.max_grad_norm)
+            margin = out_iql.get("loss_margin", None)
+            loss = out_iql["loss"] if margin is None else out_iql["loss"] + margin
+            _grad_step(loss, [run.upper_opt], [run.models.qnet], up.max_grad_norm)
             run.rb.update_tensordict_priority(sample)
             run.iql_target.step()
             counters["upper_updates"] += 1
             upper_losses.append(float(out_iql["loss"].detach()))
+            if margin is not None:
+                margin_losses.append(float(margin.detach()))
         run.timing["upper_update_s"] += time.perf_counter() - tick
     if upper_losses:
         run.scalars["upper/loss"] = float(np.mean(upper_losses))
+    if margin_losses:
+        run.scalars["upper/loss_margin"] = float(np.mean(margin_losses))
+        run.scalars["upper/margin_coef"] = run.iql.margin_coef
     run.scalars["upper/epsilon"] = epsilon
     run.scalars["upper/buffer"] = float(len(run.rb))
+
+
+def margin_coef_at(decisions: int, up: Any) -> float:
+    """The weight of the IQL loss's route-margin term after `decisions` upper-level decisions:
+    ``algorithm.upper.margin_coef``, falling linearly to 0 over ``margin_decay_decisions`` (0: kept)."""
+    decay = int(up.margin_decay_decisions)
+    keep = 1.0 if decay == 0 else max(0.0, 1.0 - decisions / decay)
+    return float(up.margin_coef) * keep
 
 
 def upper_only_phase(run: Run, started: float, progress: bool = True) -> None:

@@ -91,15 +91,28 @@ class ShortestRoutePolicy:
         return self._choose(obs, cost=np.zeros(obs["action_mask"].shape[:1] + (4,)))
 
     def _choose(self, obs: dict[str, np.ndarray], cost: np.ndarray) -> np.ndarray:
-        c = obs["heuristic"].shape[-1] // 2
-        mask = obs["action_mask"].astype(bool)
-        lower = obs["heuristic"][:, :, c, c].astype(bool) & mask[:, 1:]
-        fallback = ~lower.any(axis=1)  # (outside the goal part this cannot happen on a valid instance)
-        lower[fallback] = mask[fallback, 1:]
-        score = np.where(lower, cost + self.rng.random(cost.shape) * 0.5, np.inf)
+        choices = route_choices(obs["heuristic"], obs["action_mask"])
+        score = np.where(choices[:, 1:], cost + self.rng.random(cost.shape) * 0.5, np.inf)
         actions = np.argmin(score, axis=1) + 1
-        actions[mask[:, 0]] = 0  # in the goal part: head for the goal vertex
+        actions[choices[:, 0]] = 0  # in the goal part: head for the goal vertex
         return actions
+
+
+def route_choices(heuristic: np.ndarray, action_mask: np.ndarray) -> np.ndarray:
+    """(M, 5) bool: the options `ShortestRoutePolicy` picks among, from the options observation's H~
+    (M, 4, k, k) and `action_mask` (M, 5): only 0 in the goal part, else the valid directions H~ marks
+    at the agent's own region (every valid one where it marks none, which a valid instance never
+    shows outside the goal part)."""
+    c = heuristic.shape[-1] // 2
+    mask = np.asarray(action_mask).astype(bool)
+    lower = np.asarray(heuristic)[:, :, c, c].astype(bool) & mask[:, 1:]
+    fallback = ~lower.any(axis=1)
+    lower[fallback] = mask[fallback, 1:]
+    out = np.zeros(mask.shape, dtype=bool)
+    goal = mask[:, 0]
+    out[:, 0] = goal
+    out[:, 1:] = lower & ~goal[:, None]
+    return out
 
 
 class CongestionAwarePolicy(ShortestRoutePolicy):

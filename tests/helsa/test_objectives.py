@@ -478,6 +478,34 @@ def test_iql_two_step_smdp_target_huber_and_priority():
     assert loss(batch)["loss"].item() == pytest.approx(4.8125 / 3.25, abs=1e-6)
 
 
+def test_iql_route_margin_term_by_hand():
+    """DQfD's large margin towards the route's choices, Q(s) = [0, 3, -3] in rows 0-2, margin 0.8:
+    agent 0's only choice is action 2: max(0 + .8, 3 + .8, -3) - (-3) = 6.8; agent 1's is action 1,
+    the argmax already: max(.8, 3, -3 + .8) - 3 = 0."""
+    loss = IQLLoss(q_policy(), gamma=0.5)
+    batch = filled_buffer()[:]
+    choices = torch.zeros(3, N_AG, A, dtype=torch.bool)
+    choices[:, 0, 2] = choices[:, 1, 1] = True
+    batch["agents", "route_choices"] = choices
+    assert "loss_margin" not in loss(batch).keys()  # margin_coef 0: off
+    loss.margin_coef = 0.5
+    out = loss(batch)
+    assert out["loss_margin"].item() == pytest.approx(0.5 * 6.8 * 3 / 6, abs=1e-5)
+    assert out["loss"].item() == pytest.approx(14.25 / 6, abs=1e-6)  # the TD term is unchanged
+    out["loss_margin"].backward()  # pushes agent 0's choice up and the argmax down, in rows 0-2
+    grad = loss.value_network_params["module", "0", "module", "adv"].grad
+    assert grad[:3, 2].lt(0).all() and grad[:3, 1].gt(0).all() and not grad[3:].any()
+    batch["agents", "mask"] = torch.tensor([[True, True], [True, True], [True, False]])
+    assert loss(batch)["loss_margin"].item() == pytest.approx(0.5 * 6.8 * 3 / 5, abs=1e-5)
+    del batch["agents", "mask"]
+    valid = torch.ones(3, N_AG, A, dtype=torch.bool)
+    valid[:, 0, 1] = False  # action 1 invalid for agent 0: max(0 + .8, -3) - (-3) = 3.8
+    batch["agents", "action_mask"] = valid
+    assert loss(batch)["loss_margin"].item() == pytest.approx(0.5 * 3.8 * 3 / 6, abs=1e-5)
+    with pytest.raises(ValueError, match="margin must be a finite number >= 0, got -1"):
+        IQLLoss(q_policy(), margin=-1)
+
+
 def test_iql_double_dqn_uses_online_argmax():
     # online Adv(4) += [0, -10, 10]: Q(4) = 1 + [0, -7, 7] -> argmax 2 (plain max would pick 1);
     # the target copy evaluates action 2: Q'(4, 2) = 1 - 3 = -2.

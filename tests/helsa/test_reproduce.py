@@ -54,8 +54,11 @@ def flat_checkpoint(tmp_path_factory):
 
 
 def config(table: str, out: Path, *overrides: str):
+    """The reproduce config of a tiny run; no `compare` checkpoints (the shipped flat one by default)
+    unless given."""
+    compare = [] if any(o.startswith("compare=") for o in overrides) else ["compare=[]"]
     return load_config(
-        [f"table={table}", f"out_dir={out}", "scales=[40]", "progress=false", *overrides],
+        [f"table={table}", f"out_dir={out}", "scales=[40]", "progress=false", *compare, *overrides],
         config_name="reproduce",
     )
 
@@ -67,22 +70,30 @@ def assert_png(path: Path) -> None:
     assert width >= 400 and height >= 300
 
 
-def test_table2_writes_rows_the_paper_beside_ours_and_resumes(tmp_path, checkpoint):
+def test_table2_writes_rows_the_paper_beside_ours_and_resumes(tmp_path, checkpoint, flat_checkpoint):
     out = tmp_path / "t2"
-    first = reproduce(config("table2", out, f"checkpoint={checkpoint}", "cases=1", "baselines=[greedy]"))
-    assert first["evaluated"] == 2  # the checkpoint and greedy, one case each
-    result = reproduce(config("table2", out, f"checkpoint={checkpoint}", "cases=2", "baselines=[greedy]"))
-    assert result["evaluated"] == 2  # resumed: only the second case of each model ran
+    args = (f"checkpoint={checkpoint}", f"compare=[{flat_checkpoint}]", "baselines=[greedy]")
+    first = reproduce(config("table2", out, *args, "cases=1"))
+    assert first["evaluated"] == 3  # the checkpoint, the compared one and greedy, one case each
+    result = reproduce(config("table2", out, *args, "cases=2"))
+    assert result["evaluated"] == 3  # resumed: only the second case of each model ran
     rows = result["rows"]
     assert sorted((r["policy"], r["seed"]) for r in rows) == [
         ("greedy", "1000000"),
         ("greedy", "1000001"),
         ("helsa:smoke", "1000000"),
         ("helsa:smoke", "1000001"),
+        ("helsa:smoke_flat", "1000000"),
+        ("helsa:smoke_flat", "1000001"),
     ]
     assert {r["scale"] for r in rows} == {"40x40/8"} and "average_steps_ratio" in rows[0]
+    jobs = {job.label: job for job in plan(config("table2", out, *args))}
+    # each checkpoint in its own settings: the compared one flat (one region), the baselines the main one's
+    assert [opts["region_size"] for _, opts in jobs["helsa:smoke_flat"].groups] == [40]
+    assert [opts["region_size"] for _, opts in jobs["greedy"].groups] == [8]  # the smoke regions
     md = (out / "table2.md").read_text()
     assert "| 40x40/8 | helsa:smoke (ours) | 2 |" in md and "| 40x40/8 | greedy (ours) | 2 |" in md
+    assert "| 40x40/8 | helsa:smoke_flat (ours) | 2 |" in md
     assert "| 40x40/8 | HELSA (paper) | 100 | 1.0 | 29.71 | 52.29 | 0.21 | 0.0 |" in md
     assert "| 40x40/8 | DHC (paper) | 100 |" in md
     assert_png(out / "table2.png")
@@ -188,6 +199,7 @@ def test_each_checkpoint_is_decided_by_its_own_rule_unless_given(tmp_path):
         (["checkpoint=/no/such.pt"], "checkpoint = '/no/such.pt': no such checkpoint file"),
         (["checkpoint=null"], "table2 needs checkpoint=PATH"),
         (["checkpoint=nosuch"], "checkpoint = 'nosuch' is not a shipped checkpoint"),
+        (["compare=[nosuch]"], r"compare\[0\] = 'nosuch' is not a shipped checkpoint"),
         (["baselines=[nosuch]"], "unknown policy 'nosuch'"),
         (["shield=cbs"], "shield must be null or one of \\['pibt'\\], got 'cbs'"),
         (["temperature=0"], "temperature must be null or a finite number > 0, got 0.0"),

@@ -83,3 +83,24 @@ def test_bad_lower_checkpoint_settings_fail_before_any_work(controller, tmp_path
 def test_total_frames_0_without_a_controller_or_imitation_says_why():
     with pytest.raises(ValueError, match="total_frames = 0 .*lower_checkpoint=PATH"):
         train(load_config(["+experiment=upper"]), progress=False)
+
+
+def test_route_margin_labels_every_decision_with_the_routes_choices(controller, tmp_path, one_torch_thread):
+    """With algorithm.upper.margin_coef > 0 every stored decision carries the shortest route's choices
+    (those `ShortestRoutePolicy` draws from, recomputed here from the stored observation) and the
+    run logs the margin term."""
+    from mapf_regions_env.controllers import route_choices
+
+    path, _ = controller
+    margin = ["algorithm.upper.margin_coef=1.0", "algorithm.upper.margin_decay_decisions=1000000"]
+    cfg = load_config([*SMOKE, *UPPER, f"lower_checkpoint={path}", *margin])
+    run = build_run(cfg, tmp_path)
+    upper_only_phase(run, time.perf_counter(), progress=False)
+    run.close()
+    data = run.rb[: len(run.rb)]
+    heuristic = data["agents", "observation", "heuristic"].flatten(0, 1).numpy()
+    mask = data["agents", "action_mask"].flatten(0, 1).numpy()
+    stored = data["agents", "route_choices"].flatten(0, 1).numpy()
+    assert stored.shape == mask.shape and stored.any(axis=1).all()
+    assert (stored == route_choices(heuristic, mask)).all() and not (stored & ~mask.astype(bool)).any()
+    assert run.scalars["upper/loss_margin"] >= 0 and 0.99 < run.scalars["upper/margin_coef"] <= 1.0

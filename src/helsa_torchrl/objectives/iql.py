@@ -301,6 +301,13 @@ class IQLLoss(DQNLoss):
     The bootstrap discount per agent is ``gamma ** ("agents", "steps_to_next_obs")`` when that entry
     exists (written by :class:`SMDPMultiStepTransform`) and ``gamma`` otherwise (TD0 estimator).
 
+    With ``margin_coef`` > 0 (an attribute, set per step by the trainer) and ``("agents",
+    "route_choices")`` [B, n, A] bool in the batch (a demonstrator's acceptable actions: the shortest
+    region route's), the output also holds ``loss_margin``: ``margin_coef`` times DQfD's large-margin
+    term ``max_a [Q(s, a) + margin * (a not a choice)] - max_{a choice} Q(s, a)`` over valid actions,
+    averaged over live agents (not in the paper: it starts the Q network at the route's decisions so
+    that TD can improve on them; the trainer adds it to ``loss``).
+
     Args:
         value_network: a ``QValueActor`` / ``TensorDictSequential(q_net, QValueModule)`` writing
             ``("agents", "action_value")`` ``[B, n, A]``, ``("agents", "action")`` and
@@ -314,6 +321,7 @@ class IQLLoss(DQNLoss):
         double_dqn (bool): double DQN targets. ``False``.
         action_space: passed to ``DQNLoss`` (default ``"categorical"``).
         priority_type (str): ``"abs"`` (default) or ``"squared"``.
+        margin (float): the large-margin term's margin. 0.8 (DQfD's).
     """
 
     @dataclass
@@ -330,6 +338,8 @@ class IQLLoss(DQNLoss):
         priority_weight: NestedKey = "priority_weight"
         mask: NestedKey = ("agents", "mask")
         steps_to_next_obs: NestedKey = ("agents", "steps_to_next_obs")
+        route_choices: NestedKey = ("agents", "route_choices")
+        action_mask: NestedKey = ("agents", "action_mask")
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -345,9 +355,12 @@ class IQLLoss(DQNLoss):
         double_dqn: bool = False,
         action_space: str | TensorSpec = "categorical",
         priority_type: str = "abs",
+        margin: float = 0.8,
     ) -> None:
         if priority_type not in ("abs", "squared"):
             raise ValueError(f"priority_type must be 'abs' or 'squared', got {priority_type!r}")
+        if not (isinstance(margin, (int, float)) and 0 <= margin < float("inf")):
+            raise ValueError(f"margin must be a finite number >= 0, got {margin!r}")
         super().__init__(
             value_network,
             loss_function=loss_function,
@@ -356,6 +369,8 @@ class IQLLoss(DQNLoss):
             action_space=action_space,
         )
         self.priority_type = priority_type
+        self.margin = float(margin)
+        self.margin_coef = 0.0
         self.loss_mask_key = self.tensor_keys.mask
         self.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
 
@@ -402,7 +417,27 @@ class IQLLoss(DQNLoss):
             priority = err.flatten(td.ndim).amax(-1)  # [B]
         tensordict.set(keys.priority, priority)
         out.set("td_error_mean", priority.mean())
+        if self.margin_coef > 0 and keys.route_choices in tensordict.keys(True):
+            out.set("loss_margin", self.margin_coef * self._margin_term(tensordict, agent_shape))
         return out
+
+    def _margin_term(self, tensordict: TensorDictBase, agent_shape: torch.Size) -> torch.Tensor:
+        keys = self.tensor_keys
+        td = tensordict.select(*self.value_network.in_keys, strict=False).clone(False)
+        with self.value_network_params.to_module(self.value_network):
+            self.value_network(td)
+        q = td.get(keys.action_value)  # [B, n, A]
+        choices = tensordict.get(keys.route_choices).to(torch.bool)
+        valid = tensordict.get(keys.action_mask, None)
+        valid = choices | (torch.ones_like(choices) if valid is None else valid.to(torch.bool))
+        low = torch.finfo(q.dtype).min
+        best = torch.where(valid, q + self.margin * (~choices).to(q.dtype), low).amax(-1)
+        term = best - torch.where(choices, q, low).amax(-1)  # [B, n], >= 0
+        mask = tensordict.get(keys.mask, None)
+        if mask is None:
+            return term.mean()
+        live = mask.reshape(agent_shape).to(term.dtype)
+        return (term * live).sum() / live.sum().clamp_min(1.0)
 
 
 def make_replay_buffer(

@@ -1,0 +1,43 @@
+# @package _global_
+# The upper level (IQL meta controller, prioritized replay, 2-step SMDP targets) trained alone above
+# the shipped `pretrained_route` controller (frozen; its moves sampled with its evaluation rule) at
+# 80x80 / 32 agents, warm-started towards the shortest region route by DQfD's large-margin term
+# (algorithm.upper.margin_coef; not in the paper): every decision is labelled with the route's
+# choices, as PIBT labels every state for the controller, and TD on F may move the Q network off them
+# where that pays. Then compared with the rule-based meta controllers above the same controller:
+#   OMP_NUM_THREADS=1 python -m helsa_torchrl.train +experiment=upper_route
+#   OMP_NUM_THREADS=1 python benchmarks/upper_level_eval.py RUN/policy.pt --scales 160,240,320,400
+# Without the margin term (+experiment=upper, from random Q values and epsilon 1) no training episode
+# was solved in 35 minutes (docs/benchmarks.md, "Upper level on a trained controller").
+defaults:
+  - pretrained_route
+  - _self_
+
+name: upper_route
+lower_checkpoint: pretrained_route
+total_frames: 0
+meta_controller: learned
+log_interval: 512               # options-env primitive steps
+checkpoint_interval: 16384
+max_train_time_s: 1200
+eval_after_train: true
+eval_cases: 20
+eval_scales: [80]
+
+env:
+  map_size: 80
+  num_agents: 32
+  max_episode_steps: 512
+  region_progress_reward: 0.1   # paper: 0 (docs/options.md)
+
+algorithm:
+  imitation:
+    episodes: 0                 # the controller is trained already
+  upper:
+    eps_start: 0.2              # the margin term, not random choices, starts the Q network
+    eps_end: 0.05
+    eps_anneal_steps: 10000     # decisions
+    learning_starts: 500
+    total_episodes: 0           # until max_train_time_s
+    margin_coef: 1.0
+    margin: 0.8
