@@ -1,13 +1,13 @@
 """Meta controllers above one trained controller at the Table I scales where congestion matters.
 
-Run from the repository root (CHECKPOINT: a `+experiment=upper` run's `last.pt`, whose actor is the
-frozen controller and whose Q network is the learned upper level)::
+Run from the repository root (CHECKPOINT: a `+experiment=upper` or `upper_route` run's `last.pt` or
+`policy.pt`, whose actor is the frozen controller and whose Q network is the learned upper level)::
 
     nice -n 10 .venv/bin/python benchmarks/upper_level_eval.py CHECKPOINT \\
         --json benchmarks/results/upper_level_eval.json
 
-For each low level (`controller`: the checkpoint's actor, moves sampled as the quickstart evaluates
-it; `pibt`: `PIBTController`) and each meta controller (`learned`: the checkpoint's Q network, masked
+For each low level (`controller`: the checkpoint's actor, its moves decided by the checkpoint's own
+evaluation rule, `helsa_torchrl.evaluate.stored_decoding`; `pibt`: `PIBTController`) and each meta controller (`learned`: the checkpoint's Q network, masked
 argmax; `shortest_route`: `ShortestRoutePolicy`; `congestion`: `CongestionAwarePolicy`), the harness
 (`mapf_regions_env.evaluate.evaluate`) runs the same generated cases (seeds `--seed` + k) with the
 checkpoint's env settings (10x10 regions, FoV 11). torch is seeded with each case's seed, so a row
@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from helsa_torchrl.evaluate import checkpoint_policy, eval_env_options
+from helsa_torchrl.evaluate import checkpoint_policy, eval_env_options, stored_decoding
 from helsa_torchrl.models import load_helsa_policy, set_torch_threads
 from mapf_regions_env.controllers import CongestionAwarePolicy, ShortestRoutePolicy
 from mapf_regions_env.evaluate import Policy, evaluate, table_i_cases
@@ -55,7 +55,7 @@ class MetaOverLow:
         torch.manual_seed(seed)  # the sampled controller draws from torch's global generator
         helsa = None
         if self.meta == "learned" or self.low == "controller":
-            helsa = load_helsa_policy(self.checkpoint, seed=seed, greedy=False)
+            helsa = load_helsa_policy(self.checkpoint, seed=seed, **stored_decoding(self.checkpoint))
         if self.meta == "learned":
             meta = helsa.meta
         else:
