@@ -7,8 +7,9 @@ Run from the repository root (CHECKPOINT: a `+experiment=upper` or `upper_route`
         --json benchmarks/results/upper_level_eval.json
 
 For each low level (`controller`: the checkpoint's actor, its moves decided by the checkpoint's own
-evaluation rule, `helsa_torchrl.evaluate.stored_decoding`; `pibt`: `PIBTController`) and each meta controller (`learned`: the checkpoint's Q network, masked
-argmax; `shortest_route`: `ShortestRoutePolicy`; `congestion`: `CongestionAwarePolicy`), the harness
+evaluation rule, `helsa_torchrl.evaluate.stored_decoding`; `pibt`: `PIBTController`) and each meta
+controller (`learned`: the checkpoint's Q network, masked argmax; `shortest_route`:
+`ShortestRoutePolicy`; `congestion`: `CongestionAwarePolicy`), the harness
 (`mapf_regions_env.evaluate.evaluate`) runs the same generated cases (seeds `--seed` + k) with the
 checkpoint's env settings (10x10 regions, FoV 11). torch is seeded with each case's seed, so a row
 does not depend on which rows ran before it. Output: a markdown table (SR, AS/LB, MS/LB, CA, CO, s/case,

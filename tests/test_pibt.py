@@ -358,6 +358,24 @@ def test_shield_resolves_conflicting_argmax_and_keeps_uncontested_choices():
     assert core.last_events.collisions_agents == 2
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_shield_swaps_a_policy_out_of_a_dead_end(seed):
+    """A policy that heads straight for the goals (its preferences: the distance changes) in the
+    dead-end corridor of `test_swap_out_of_a_dead_end_corridor`: shielded with the swap operation both
+    agents arrive at the optimal makespan; without it the shield holds them there for good."""
+    inst = make_instance(DEAD_END, [(2, 3), (1, 3)], [(1, 3), (2, 3)])
+    for swap, arrives in ((True, True), (False, False)):
+        core = MAPFCore(EnvConfig(region_size=inst.shape, max_episode_steps=60), inst)
+        obs = core.reset(seed)
+        shield = PIBTShield(seed, swap=swap)
+        while not (core.terminated or core.truncated):
+            actions = shield(distance_preferences(obs["heuristic"]), {**obs, "position": core.positions()})
+            obs, _ = core.step(actions)
+            assert core.last_events.collisions_agents == 0
+        assert core.terminated == arrives
+        assert not arrives or core.metrics()["makespan"] == 7
+
+
 def test_masked_actions_are_never_taken_whatever_their_preference():
     pos = np.array([[0, 0], [2, 2]])
     mask = np.array([[1, 0, 1, 0, 1], [1, 1, 0, 0, 0]], np.int8)  # 0: down or right; 1: up

@@ -501,22 +501,27 @@ class PIBTController:
         self.priority = self._priorities(pos, heuristic)
         order = rank_moves(prefs, mask, self.rng)
         self.intent = order[:, 0]
-        return pibt_moves(prefs, pos, mask, self.priority, self.rng, order, self._swap_views(obs, heuristic))
+        views = _swap_views(obs, heuristic) if self.swap else None
+        return pibt_moves(prefs, pos, mask, self.priority, self.rng, order, views)
 
-    def _swap_views(self, obs: dict[str, np.ndarray], heuristic: np.ndarray):
-        if not self.swap or "obstacles" not in obs or heuristic.shape[-1] < 5:
-            return None
-        return heuristic, np.asarray(obs["obstacles"])
+
+def _swap_views(obs: dict[str, np.ndarray], heuristic: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """`pibt_moves`' swap_views from the observations, where they allow the swap operation."""
+    if "obstacles" not in obs or heuristic.shape[-1] < 5:
+        return None
+    return heuristic, np.asarray(obs["obstacles"])
 
 
 class PIBTShield:
     """One-step collision shield: any policy's per-agent action preferences (probabilities, logits)
     become conflict-free moves with `pibt_moves`, priorities as in `PIBTController` (so `obs` needs
-    `position`, `heuristic` and `action_mask`; one call per env step). An agent's top preference is
-    kept whenever no other agent can contest its cell."""
+    `position`, `heuristic` and `action_mask`; one call per env step), with the swap operation where
+    `obs` holds `obstacles` (`swap`). An agent's top preference is kept whenever no other agent can
+    contest its cell and the swap operation does not turn it back."""
 
-    def __init__(self, seed: int | None = 0):
+    def __init__(self, seed: int | None = 0, swap: bool = True):
         self.rng = np.random.default_rng(seed)
+        self.swap = swap
         self._priorities = PriorityTracker(self.rng)
 
     def reset(self) -> None:
@@ -526,4 +531,5 @@ class PIBTShield:
         pos, heuristic, mask = _check_obs(obs)
         prefs = np.asarray(preferences, dtype=np.float64)
         _check_shape("preferences", prefs, (pos.shape[0], 5))
-        return pibt_moves(prefs, pos, mask, self._priorities(pos, heuristic), self.rng)
+        views = _swap_views(obs, heuristic) if self.swap else None
+        return pibt_moves(prefs, pos, mask, self._priorities(pos, heuristic), self.rng, swap_views=views)
