@@ -166,7 +166,8 @@ def test_solves_fixed_40x40_cases(info, tmp_path):
 
 def test_route_checkpoint_is_imitated_and_run_under_the_region_route():
     """``pretrained_route``: made by its recorded command, a small policy file of the main model trained
-    with the hierarchy (the shortest region route sets the subgoals; no learned upper level), that runs
+    with the hierarchy (the shortest region route sets the subgoals; no learned upper level) whose DAgger
+    rounds the actor drove with its evaluation rule, that runs
     under that route and solves fixed 40x40/8 cases there with its own decision rule."""
     from helsa_torchrl.evaluate import evaluate_checkpoint
 
@@ -177,6 +178,7 @@ def test_route_checkpoint_is_imitated_and_run_under_the_region_route():
     assert info["replay_buffers"] == [] and info["optimizers"] == []
     cfg = info["config"]
     assert (cfg["hierarchy"], cfg["meta_controller"]) == (True, "shortest_route")
+    assert cfg["algorithm"]["imitation"]["dagger_driver"] == "eval"  # DAgger drove as evaluated
     model = cfg["model"]
     assert (model["comm"], model["attention"], model["intent_marks"]) == (True, True, True)
     rule = stored_decoding(name)
