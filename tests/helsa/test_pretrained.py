@@ -116,7 +116,8 @@ def test_each_table3_variant_is_a_small_policy_file_of_its_modules(name, modules
 
 def test_reproduce_defaults_to_the_shipped_checkpoints():
     """`reproduce table3` runs the three shipped variants (their hierarchy rows under the shortest
-    route, being flat), `table2` / `fig5` the main checkpoint, with no checkpoint on the command line."""
+    route, being flat), `table2` / `fig5` the main checkpoint (`pretrained_route`, and `table2` the flat
+    `pretrained` beside it), with no checkpoint on the command line."""
     from helsa_torchrl.reproduce import VARIANTS as KEYS
     from helsa_torchrl.reproduce import plan
 
@@ -130,9 +131,16 @@ def test_reproduce_defaults_to_the_shipped_checkpoints():
         for setting, meta in (("hierarchy", "shortest_route"), ("flat", None))
     ]
     assert set(rule.values()) == {":sampled:occupied-6"}  # the pretrained recipe's
+    route = "helsa:pretrained_route" + decoding_suffix(**stored_decoding("pretrained_route"))
     for table in ("table2", "fig5"):
         cfg = load_config([f"table={table}", "scales=[40]", "baselines=[]"], config_name="reproduce")
-        assert cfg.checkpoint == "pretrained" and plan(cfg)[0].label.startswith("helsa:pretrained")
+        assert cfg.checkpoint == "pretrained_route"
+        assert plan(cfg)[0].label.startswith("helsa:pretrained_route")
+    # table2: the main checkpoint under the hierarchy, then the flat one beside it (`compare`)
+    cfg = load_config(["table=table2", "scales=[40]", "baselines=[]"], config_name="reproduce")
+    assert list(cfg.compare) == ["pretrained"]
+    flat = "helsa:pretrained" + decoding_suffix(**stored_decoding("pretrained"))
+    assert [job.label for job in plan(cfg)] == [route, flat]
 
 
 def test_solves_fixed_40x40_cases(info, tmp_path):
