@@ -2,8 +2,8 @@
 # The README's main job on a 2-core CPU, in 6-11 minutes end to end: imitation of PIBT (the
 # lower level's behaviour cloning, then DAgger rounds, as many of the 6 as start within
 # max_train_time_s), then 20 evaluation cases at 40x40/8 and 80x80/32 (fresh seeds), printed beside
-# Table II. Measured (README, docs/helsa.md section 7): a fresh clone, all 6 DAgger rounds, 7 min 51 s
-# to train and evaluate after a 2.5-minute install: SR 1.00 / 1.00, CA 0.00 / 1.65 per case.
+# Table II. Measured (README, docs/helsa.md section 7): a fresh clone, all 6 DAgger rounds, 7 min 34 s
+# to train and evaluate after a 2.5-minute install: SR 1.00 / 1.00, CA 0.00 / 2.00 per case.
 #   python -m helsa_torchrl.train +experiment=quickstart
 #   python -m helsa_torchrl.train +experiment=quickstart total_frames=8192 algorithm.imitation.critic=true \
 #       model.priority_marks=false model.intent_marks=false   # + COMA fine-tuning (no marks there)

@@ -11,11 +11,11 @@
   default greedy, congestion-aware and PIBT, in the main checkpoint's settings) at Table I's scales,
   with the paper's Table II rows.
 * ``table3``: each lower-level variant's checkpoint (``checkpoints.coma`` / ``coma_comm`` /
-  ``coma_comm_attention``, default the shipped ``pretrained_coma`` / ``pretrained_coma_comm`` /
-  ``pretrained``; a variant set to null is not run) with the hierarchy and without it (the same
-  controller, the whole map as one region), with the paper's rows. A checkpoint trained flat (the
-  shipped ones) runs its rows with the hierarchy under the shortest-route upper level
-  (``meta_controller=shortest_route``); the paper trains each variant with the hierarchy.
+  ``coma_comm_attention``, default the shipped ``pretrained_route_coma`` / ``pretrained_route_coma_comm``
+  / ``pretrained_route``, imitated under the hierarchy; a variant set to null is not run) with the
+  hierarchy and without it (the same controller, the whole map as one region), with the paper's rows.
+  A checkpoint trained flat (``pretrained_coma`` / ``pretrained_coma_comm`` / ``pretrained``) runs its
+  rows with the hierarchy under the shortest-route upper level (``meta_controller=shortest_route``).
 * ``fig5``: the checkpoint (default ``pretrained_route``) at test-time region sizes (``region_sizes=``),
   success rate per scale; a flat-trained checkpoint again under the shortest-route upper level.
 
@@ -65,9 +65,9 @@ VARIANTS = {"coma": "COMA", "coma_comm": "COMA+Comm", "coma_comm_attention": "CO
 class VariantCheckpoints:
     """Table III's checkpoints, one per lower-level variant (null: that variant is not run)."""
 
-    coma: str | None = "pretrained_coma"
-    coma_comm: str | None = "pretrained_coma_comm"
-    coma_comm_attention: str | None = "pretrained"
+    coma: str | None = "pretrained_route_coma"
+    coma_comm: str | None = "pretrained_route_coma_comm"
+    coma_comm_attention: str | None = "pretrained_route"
 
 
 @dataclass

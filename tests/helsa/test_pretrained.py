@@ -1,9 +1,10 @@
 """The shipped checkpoint ``pretrained`` (``src/helsa_torchrl/checkpoints/pretrained.pt``): found by name,
 made by ``python -m helsa_torchrl.train +experiment=pretrained`` with that experiment's settings, a small
 policy file, and it solves fixed 40x40/8 cases. Its Table III variants ``pretrained_coma`` and
-``pretrained_coma_comm`` likewise: each made by its ``+experiment=`` command with its lower-level
-modules, and the default checkpoints of ``helsa_torchrl.reproduce``. A missing file fails these tests
-(it does not skip them).
+``pretrained_coma_comm`` likewise, and ``pretrained_route`` with its variants ``pretrained_route_coma``
+and ``pretrained_route_coma_comm`` (imitated under the region route): each made by its
+``+experiment=`` command with its lower-level modules; the latter three are the default checkpoints of
+``helsa_torchrl.reproduce``. A missing file fails these tests (it does not skip them).
 """
 
 from __future__ import annotations
@@ -33,6 +34,12 @@ VARIANTS = {
     "pretrained_coma": (False, False),
     "pretrained_coma_comm": (True, False),
     "pretrained": (True, True),
+}
+# the same variants imitated under the hierarchy (Table III's defaults)
+ROUTE_VARIANTS = {
+    "pretrained_route_coma": (False, False),
+    "pretrained_route_coma_comm": (True, False),
+    "pretrained_route": (True, True),
 }
 MAX_BYTES = 10 * 2**20  # 10 MiB
 CASES_SEED = 1_000_000  # Table I cases 0..2 at 40x40/8 (the evaluation seeds, not training episodes)
@@ -82,7 +89,7 @@ def experiment_keys(name: str) -> set[str]:
     return keys
 
 
-@pytest.mark.parametrize("name", [*VARIANTS, "pretrained_route"])
+@pytest.mark.parametrize("name", [*VARIANTS, *ROUTE_VARIANTS])
 def test_config_is_the_composed_experiment(name):
     """Every key conf/experiment/<name>.yaml (or its parent) sets has its composed value in the stored
     config."""
@@ -95,7 +102,7 @@ def test_config_is_the_composed_experiment(name):
     assert not wrong, f"stored != composed: {wrong}"
 
 
-@pytest.mark.parametrize(("name", "modules"), VARIANTS.items())
+@pytest.mark.parametrize(("name", "modules"), [*VARIANTS.items(), *ROUTE_VARIANTS.items()])
 def test_each_table3_variant_is_a_small_policy_file_of_its_modules(name, modules):
     """Shipped by name, made by its recorded command, comm / attention as its experiment sets them, the
     actor's parameters exactly those the composed config builds, and it loads as a policy."""
@@ -107,7 +114,8 @@ def test_each_table3_variant_is_a_small_policy_file_of_its_modules(name, modules
     composed = load_config([f"+experiment={name}"])
     assert (composed.model.comm, composed.model.attention) == modules
     assert (info["config"]["model"]["comm"], info["config"]["model"]["attention"]) == modules
-    assert info["config"]["hierarchy"] is False  # trained flat: a departure from the paper's Table III
+    # trained flat (a departure from the paper's Table III), or imitated under the region route
+    assert info["config"]["hierarchy"] is (name in ROUTE_VARIANTS)
     stored = torch.load(resolve_checkpoint(name), map_location="cpu", weights_only=False)["modules"]["actor"]
     built = build_models(composed).modules()["actor"].state_dict()
     assert {k: tuple(v.shape) for k, v in stored.items()} == {k: tuple(v.shape) for k, v in built.items()}
@@ -115,21 +123,24 @@ def test_each_table3_variant_is_a_small_policy_file_of_its_modules(name, modules
 
 
 def test_reproduce_defaults_to_the_shipped_checkpoints():
-    """`reproduce table3` runs the three shipped variants (their hierarchy rows under the shortest
-    route, being flat), `table2` / `fig5` the main checkpoint (`pretrained_route`, and `table2` the flat
+    """`reproduce table3` runs the three shipped variants imitated under the hierarchy (each under its
+    own route; the flat-trained ones, given, under the shortest route), `table2` / `fig5` the main checkpoint (`pretrained_route`, and `table2` the flat
     `pretrained` beside it), with no checkpoint on the command line."""
     from helsa_torchrl.reproduce import VARIANTS as KEYS
     from helsa_torchrl.reproduce import plan
 
     cfg = load_config(["table=table3", "scales=[40]", "cases=1", "baselines=[]"], config_name="reproduce")
-    assert dict(cfg.checkpoints) == dict(zip(KEYS, VARIANTS))
+    assert dict(cfg.checkpoints) == dict(zip(KEYS, ROUTE_VARIANTS))
     jobs = plan(cfg)
     rule = {key: decoding_suffix(**stored_decoding(name)) for key, name in cfg.checkpoints.items()}
     assert [(job.label, job.meta_controller) for job in jobs] == [
-        (f"{method}:{setting}{rule[key]}", meta)  # each variant decided by its own stored rule
+        (f"{method}:{setting}{rule[key]}", None)  # each decided by its own rule, under its own route
         for key, method in KEYS.items()
-        for setting, meta in (("hierarchy", "shortest_route"), ("flat", None))
+        for setting in ("hierarchy", "flat")
     ]
+    flat = [f"checkpoints.{key}={name}" for key, name in zip(KEYS, VARIANTS)]  # the flat-trained ones
+    cfg = load_config(["table=table3", "scales=[40]", "cases=1", "baselines=[]", *flat], config_name="reproduce")
+    assert [job.meta_controller for job in plan(cfg)] == ["shortest_route", None] * 3
     assert set(rule.values()) == {":sampled:occupied-6"}  # the pretrained recipe's
     route = "helsa:pretrained_route" + decoding_suffix(**stored_decoding("pretrained_route"))
     for table in ("table2", "fig5"):
