@@ -124,8 +124,9 @@ def test_each_table3_variant_is_a_small_policy_file_of_its_modules(name, modules
 
 def test_reproduce_defaults_to_the_shipped_checkpoints():
     """`reproduce table3` runs the three shipped variants imitated under the hierarchy (each under its
-    own route; the flat-trained ones, given, under the shortest route), `table2` / `fig5` the main checkpoint (`pretrained_route`, and `table2` the flat
-    `pretrained` beside it), with no checkpoint on the command line."""
+    own route; the flat-trained ones, given, under the shortest route), `table2` / `fig5` the main
+    checkpoint (`pretrained_route`, and `table2` the flat `pretrained` beside it), with no checkpoint
+    on the command line."""
     from helsa_torchrl.reproduce import VARIANTS as KEYS
     from helsa_torchrl.reproduce import plan
 
@@ -139,7 +140,9 @@ def test_reproduce_defaults_to_the_shipped_checkpoints():
         for setting in ("hierarchy", "flat")
     ]
     flat = [f"checkpoints.{key}={name}" for key, name in zip(KEYS, VARIANTS)]  # the flat-trained ones
-    cfg = load_config(["table=table3", "scales=[40]", "cases=1", "baselines=[]", *flat], config_name="reproduce")
+    cfg = load_config(
+        ["table=table3", "scales=[40]", "cases=1", "baselines=[]", *flat], config_name="reproduce"
+    )
     assert [job.meta_controller for job in plan(cfg)] == ["shortest_route", None] * 3
     assert set(rule.values()) == {":sampled:occupied-6"}  # the pretrained recipe's
     route = "helsa:pretrained_route" + decoding_suffix(**stored_decoding("pretrained_route"))
