@@ -163,8 +163,9 @@ def decision_transitions(traj: TensorDictBase, group: str = GROUP) -> TensorDict
     root = g.select("observation", "action_mask", "action")[t, agent]
     root.batch_size = [k]
     # the shortest region route's choices at each decision (the IQL loss's optional margin term)
-    choices = route_choices(root.get(("observation", "heuristic")).numpy(), root.get("action_mask").numpy())
-    root.set("route_choices", torch.from_numpy(choices))
+    heuristic, mask = root.get(("observation", "heuristic")), root.get("action_mask")
+    choices = route_choices(heuristic.cpu().numpy(), mask.cpu().numpy())
+    root.set("route_choices", torch.from_numpy(choices).to(mask.device))
     after = nxt.select("observation", "action_mask", "reward", "done", "terminated")[e, agent]
     after.batch_size = [k]
     after.set("duration", nxt.get(("info", "duration"))[e, agent].unsqueeze(-1))
