@@ -327,7 +327,8 @@ def test_swap_views_are_checked():
     bad = r"swap_views obstacles must have shape \(2, 5, 5\), got \(2, 3, 3\)"
     with pytest.raises(ValueError, match=bad):
         pibt_moves(*args, swap_views=(np.zeros((2, 4, 5, 5)), np.zeros((2, 3, 3))))
-    assert PIBTController(0)({**obs, "position": core.positions()}).shape == (2,)  # too small: plain PIBT
+    view = {**obs, "position": core.positions()}  # FoV 3 is too small for the swap: plain PIBT
+    np.testing.assert_array_equal(PIBTController(0)(view), PIBTController(0, swap=False)(view))
 
 
 def test_shield_resolves_conflicting_argmax_and_keeps_uncontested_choices():

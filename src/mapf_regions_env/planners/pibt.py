@@ -101,7 +101,7 @@ def pibt_moves(
     if swap_views is not None:
         # the swap operation may turn back an agent whose first choice is free: plan it in full
         swap = _Swap(pos, heuristic, obstacles, width, pad, first)
-        free_first &= ~swap.may_clear(cell, order[:, 0], first)
+        free_first &= ~swap.may_clear(cell, order[:, 0])
     nxt = np.where(free_first, first, -1)
 
     if not free_first.all():
@@ -197,6 +197,7 @@ class _Swap:
     ):
         self.row, self.col = pos[:, 0].tolist(), pos[:, 1].tolist()
         self.pad = pad
+        self.first_cell = first
         self.first = first.tolist()  # each agent's first-choice cell
         self.h, self.o = heuristic, obstacles
         self.side = heuristic.shape[-1]
@@ -205,14 +206,14 @@ class _Swap:
         self.channel = {-width: 0, width: 1, -1: 2, 1: 3}  # the heuristic channel of each step
         self.deltas = DELTAS[1:].tolist()
         self.steps = [dr * width + dc for dr, dc in self.deltas]
-        self.at_goal = (~heuristic[:, :, self.r, self.r].astype(bool).any(axis=1)).tolist()
+        self.at_goal = on_subgoal(heuristic).tolist()
         self.occ: dict[int, int] = {}
 
-    def may_clear(self, cell: np.ndarray, first: np.ndarray, first_cell: np.ndarray) -> np.ndarray:
+    def may_clear(self, cell: np.ndarray, first: np.ndarray) -> np.ndarray:
         """(M,) agents the clear operation could turn back although their first choice (`first`
-        actions, `first_cell` cells) is free: they move, a neighbour wants their cell, and the cell
-        they enter has at most 2 free sides (a corridor)."""
-        r = self.r
+        actions) is free: they move, a neighbour wants their cell, and the cell they enter has at most
+        2 free sides (a corridor)."""
+        r, first_cell = self.r, self.first_cell
         moving = first != 0
         wanted = np.zeros(int(max(cell.max(), first_cell.max())) + 1, dtype=bool)
         wanted[first_cell[moving]] = True
@@ -335,6 +336,12 @@ def _actions(cell: np.ndarray, nxt: np.ndarray, width: int) -> np.ndarray:
     return actions
 
 
+def on_subgoal(heuristic: np.ndarray) -> np.ndarray:
+    """(M,) bool: the agent stands on its subgoal (no heuristic bit set at its own cell)."""
+    c = heuristic.shape[-1] // 2
+    return ~heuristic[:, :, c, c].astype(bool).any(axis=1)
+
+
 def _check_obs(obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(positions, heuristic, action_mask) of the stacked observations, or a ValueError."""
     for key in ("position", "heuristic", "action_mask"):
@@ -378,9 +385,9 @@ class PriorityTracker:
         self._pos: np.ndarray | None = None
 
     def __call__(self, pos: np.ndarray, heuristic: np.ndarray) -> np.ndarray:
-        m, c = pos.shape[0], heuristic.shape[-1] // 2
+        m = pos.shape[0]
         pos = pos.astype(np.int64)
-        at_goal = ~heuristic[:, :, c, c].any(axis=1)
+        at_goal = on_subgoal(heuristic)
         prev = self._pos
         if (
             prev is None
