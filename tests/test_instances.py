@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import grid, plain_bfs
-from mapf_regions_env.instances import TABLE_I, Instance, generate_instance
+from mapf_regions_env.instances import TABLE_I, Instance, generate_instance, plant_dead_end_swaps
 
 
 @pytest.mark.parametrize("shape, agents", [((40, 40), 8), ((31, 57), 20), ((80, 80), 32)])
@@ -85,3 +85,62 @@ def test_instance_is_read_only():
         inst.starts[0, 0] = 1
     with pytest.raises(ValueError):
         inst.obstacles[0, 0] = True
+
+
+DEAD_END_MAP = """
+@@@@@@@
+@.@@@@@
+@.@@@@@
+@.....@
+@@@.@.@
+@@@...@
+@@@@@@@
+"""  # one dead-end corridor, (1,1) (2,1) (3,1) (3,2), opening on the junction (3,3) of a loop
+CORRIDOR = {(2, 1), (3, 1), (3, 2), (3, 3)}
+
+
+def test_plant_dead_end_swaps_on_a_known_corridor():
+    """A starts at the closed end, B's goal is the closed end, and both A's goal and B's start lie
+    further out in the corridor (up to the junction); a kept agent on those cells moves off them."""
+    base = Instance(grid(DEAD_END_MAP), starts=[(1, 1), (5, 3), (5, 5)], goals=[(2, 1), (3, 5), (4, 3)])
+    seen = set()
+    for seed in range(20):
+        out = plant_dead_end_swaps(base, 1, seed=seed)
+        a, b = 1, 2
+        assert out.num_agents == 3 and out.name.endswith("+1swaps")
+        assert tuple(out.starts[a]) == (1, 1) and tuple(out.goals[b]) == (1, 1)
+        assert tuple(out.goals[a]) in CORRIDOR and tuple(out.starts[b]) in CORRIDOR
+        assert tuple(out.starts[0]) not in CORRIDOR | {(1, 1)}
+        assert tuple(out.goals[0]) not in CORRIDOR | {(1, 1)}
+        seen.add((tuple(out.goals[a]), tuple(out.starts[b])))
+    assert len(seen) > 3  # the corridor positions are drawn
+
+
+def test_plant_dead_end_swaps_on_random_maps_keeps_a_valid_instance():
+    for seed in range(30):
+        base = generate_instance(40, 16, seed=seed)
+        out = plant_dead_end_swaps(base, 2, seed=seed)  # Instance() re-checks uniqueness and reachability
+        assert out.num_agents == 16 and np.array_equal(out.obstacles, base.obstacles)
+        np.testing.assert_array_equal(out.starts[-4::2], out.goals[-3::2])  # A starts where B ends
+        assert plant_dead_end_swaps(base, 0) is base
+
+
+@pytest.mark.parametrize(
+    "pairs, match",
+    [
+        (-1, "pairs must be an int >= 0"),
+        (2, "pairs = 2 needs 4 agents, the instance has 3"),
+        (1.5, "pairs must"),
+    ],
+)
+def test_plant_dead_end_swaps_errors(pairs, match):
+    base = Instance(grid(DEAD_END_MAP), starts=[(1, 1), (5, 3), (5, 5)], goals=[(2, 1), (3, 5), (4, 3)])
+    with pytest.raises(ValueError, match=match):
+        plant_dead_end_swaps(base, pairs)
+
+
+def test_plant_dead_end_swaps_without_enough_corridors():
+    starts, goals = [(1, 1), (5, 3), (5, 5), (3, 4)], [(2, 1), (3, 5), (4, 3), (5, 4)]
+    base = Instance(grid(DEAD_END_MAP), starts=starts, goals=goals)
+    with pytest.raises(ValueError, match="the map has 1 disjoint dead-end corridors, pairs = 2"):
+        plant_dead_end_swaps(base, 2)

@@ -167,7 +167,9 @@ class ImitationSchema:
     expert labelling every state it visits, followed by `dagger_epochs` more passes over the buffer;
     `dagger_driver` = `eval` samples the driver's moves with the run's evaluation rule
     (`eval_temperature`, `eval_occupied_penalty`), so DAgger labels the states the evaluated policy
-    visits, `sampled` from the plain logits.
+    visits, `sampled` from the plain logits. `dead_end_swaps` = k > 0 plants k agent pairs that must
+    swap out of a dead-end corridor into every imitation episode's map (its last 2k agents;
+    `mapf_regions_env.instances.plant_dead_end_swaps`), a situation random maps seldom produce.
     Fine-tuning (the COMA loop): the actor's lr ramps from 0 over `actor_lr_ramp_frames` after
     `algorithm.lower.critic_warmup_frames`, and `kl_coef * KL(warm start || actor)` decays linearly
     to 0 over `kl_decay_frames` (0: no KL term).
@@ -186,6 +188,7 @@ class ImitationSchema:
     dagger_episodes: int = 50
     dagger_epochs: float = 1.0
     dagger_driver: str = "sampled"  # sampled | eval: the driver's moves with the evaluation rule
+    dead_end_swaps: int = 0  # pairs per imitation episode planted as dead-end swaps (plant_dead_end_swaps)
     kl_coef: float = 0.0
     kl_decay_frames: int = 0
     actor_lr_ramp_frames: int = 0
@@ -514,6 +517,14 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
     positive("algorithm.imitation.lr", imi.lr)
     at_least("algorithm.imitation.buffer_size", imi.buffer_size, 1)
     at_least("algorithm.imitation.critic_every", imi.critic_every, 1)
+    at_least("algorithm.imitation.dead_end_swaps", imi.dead_end_swaps, 0)
+    agents = cfg.env.num_agents
+    if _is_int(imi.dead_end_swaps) and _is_int(agents) and 2 * imi.dead_end_swaps > agents:
+        bad(
+            "algorithm.imitation.dead_end_swaps",
+            imi.dead_end_swaps,
+            f"needs 2 agents a pair, env.num_agents = {agents}",
+        )
     at_least("algorithm.imitation.dagger_rounds", imi.dagger_rounds, 0)
     at_least("algorithm.imitation.dagger_episodes", imi.dagger_episodes, 1)
     one_of("algorithm.imitation.dagger_driver", imi.dagger_driver, DAGGER_DRIVERS)

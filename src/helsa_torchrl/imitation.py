@@ -9,6 +9,7 @@ cloning of the COMA actor with the COMA critic learning the same rollouts (not i
   (sampling) while the expert labels every state it visits. Rows use the collector's keys (group
   ``"agents"``), one row per step with every agent, plus ``("agents", "expert_action")`` and an
   ``"episode"`` id for the `SliceSampler`.
+* :func:`swap_instance` draws an episode's map with dead-end swaps planted (``dead_end_swaps``).
 * :func:`make_buffer` is a `TensorDictReplayBuffer` over a `LazyTensorStorage` sampling slices of
   consecutive steps (the critic's TD(lambda) needs trajectories; BC reads the same rows).
 * :func:`fit` runs the updates: `BCLoss` on the actor (Adam), `COMALoss`'s critic term on the critic.
@@ -25,12 +26,14 @@ from tensordict import TensorDict
 from torch import nn
 from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 
+from mapf_regions_env.config import EnvConfig
 from mapf_regions_env.envs.primitive import make_core
+from mapf_regions_env.instances import Instance, generate_instance, plant_dead_end_swaps
 from mapf_regions_env.planners import priority_marks as mark
 
 from .modules.policy import GROUP, PRIMITIVE_OBS
 
-__all__ = ["collect_rollouts", "fit", "make_buffer", "make_expert"]
+__all__ = ["collect_rollouts", "fit", "make_buffer", "make_expert", "swap_instance"]
 
 Controller = Callable[[dict[str, np.ndarray]], np.ndarray]
 
@@ -78,6 +81,7 @@ def collect_rollouts(
     learner: Controller | None = None,
     first_episode: int = 0,
     priority_marks: tuple[bool, bool] = (False, False),
+    dead_end_swaps: int = 0,
 ) -> tuple[TensorDict, dict[str, float]]:
     """One episode per seed: rows [N] (every step of every episode) and the driver's episode metrics.
 
@@ -86,11 +90,16 @@ def collect_rollouts(
     Episodes are numbered from `first_episode` in the ``"episode"`` entry. `priority_marks`
     (``model.priority_marks``, ``model.intent_marks``): the rows' agents channel marks the expert's
     priorities (and intended moves; a `PIBTController`'s), which the learner gets as
-    ``obs["priority"]`` (and ``obs["intent"]``).
+    ``obs["priority"]`` (and ``obs["intent"]``). `dead_end_swaps` = k > 0: every episode's map (drawn
+    from its seed by the env's recipe) gets k planted dead-end swaps (`swap_instance`).
     """
     core = make_core(None, None, None, dict(env_options))
     parts, success, steps = [], [], []
     for k, seed in enumerate(seeds):
+        if dead_end_swaps:
+            core = make_core(
+                swap_instance(core.config, dead_end_swaps, int(seed)), None, None, dict(env_options)
+            )
         expert = expert_factory(int(seed))
         obs = [core.reset(seed=int(seed))]
         pos = [core.positions()]
@@ -156,6 +165,19 @@ def collect_rollouts(
         "frames": rows.numel(),
     }
     return rows, stats
+
+
+def swap_instance(config: EnvConfig, pairs: int, seed: int) -> Instance:
+    """An instance drawn from `seed` by the env's recipe (`config`) with `pairs` dead-end swaps planted,
+    fewer where the map has fewer dead-end corridors."""
+    rng = np.random.default_rng(seed)
+    instance = generate_instance(config.map_size, config.num_agents, config.obstacle_density, seed=rng)
+    for k in range(pairs, 0, -1):
+        try:
+            return plant_dead_end_swaps(instance, k, seed=rng)
+        except ValueError:
+            continue
+    return instance
 
 
 def make_buffer(size: int, batch_size: int, slice_len: int) -> TensorDictReplayBuffer:

@@ -489,7 +489,13 @@ def imitation_phase(run: Run, progress: bool = True, deadline: float | None = No
         seeds = [iteration_seed(seed, episodes + i, 2) for i in range(count)]
         with torch.no_grad():
             rows, stats = collect_rollouts(
-                env_options, expert, seeds, learner=driver, first_episode=episodes, priority_marks=marks
+                env_options,
+                expert,
+                seeds,
+                learner=driver,
+                first_episode=episodes,
+                priority_marks=marks,
+                dead_end_swaps=int(imi.dead_end_swaps),
             )
         episodes += count
         rb.extend(rows)

@@ -15,7 +15,7 @@ from pettingzoo.utils.conversions import parallel_to_aec
 
 from .config import EnvConfig, OptionsConfig
 from .envs import MAPFCore, OptionsJointEnv, OptionsParallelEnv, PrimitiveJointEnv, PrimitiveParallelEnv
-from .instances import TABLE_I, Instance, generate_instance
+from .instances import TABLE_I, Instance, generate_instance, plant_dead_end_swaps
 from .movingai import load_movingai, save_movingai
 
 __version__ = "0.1.0"
@@ -91,6 +91,7 @@ __all__ = [
     "PrimitiveParallelEnv",
     "env",
     "generate_instance",
+    "plant_dead_end_swaps",
     "options_env",
     "options_parallel_env",
     "load_movingai",

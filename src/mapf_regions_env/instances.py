@@ -187,3 +187,83 @@ def generate_instance(
         goals=np.stack(np.divmod(goals, w), axis=1),
         name=f"random-{h}x{w}-{num_agents}",
     )
+
+
+def plant_dead_end_swaps(
+    instance: Instance, pairs: int, seed: int | np.random.Generator | None = None, max_depth: int = 6
+) -> Instance:
+    """`instance` with its last ``2 * pairs`` agents replaced by dead-end swaps: in each, agent A starts
+    at the closed end of a dead-end corridor with its goal further out in it, agent B starts in the
+    same corridor (or at the junction it opens on) with its goal at the closed end, so they must swap
+    where the corridor meets a junction. The situation random Table I maps produce only rarely; for
+    training data (the imitation phase's ``dead_end_swaps``). Other agents keep their starts and goals
+    unless those fall on the planted cells, then get fresh ones in the same component. Raises
+    ValueError when the map has fewer than `pairs` disjoint dead-end corridors."""
+    m = instance.num_agents
+    if isinstance(pairs, bool) or not isinstance(pairs, (int, np.integer)) or pairs < 0:
+        raise ValueError(f"pairs must be an int >= 0, got {pairs!r}")
+    if 2 * pairs > m:
+        raise ValueError(f"pairs = {pairs} needs {2 * pairs} agents, the instance has {m}")
+    if pairs == 0:
+        return instance
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    free = ~instance.obstacles
+    h, w = free.shape
+    padded = np.pad(free, 1)
+    degree = padded[:-2, 1:-1].astype(int) + padded[2:, 1:-1] + padded[1:-1, :-2] + padded[1:-1, 2:]
+    deltas = ((-1, 0), (1, 0), (0, -1), (0, 1))
+
+    def corridor(cell: tuple[int, int]) -> list[tuple[int, int]]:
+        """The dead end's cells from its closed end up to the first junction (at most max_depth)."""
+        cells, previous = [cell], None
+        while len(cells) <= max_depth:
+            r, c = cells[-1]
+            nxt = [
+                (r + dr, c + dc)
+                for dr, dc in deltas
+                if 0 <= r + dr < h
+                and 0 <= c + dc < w
+                and free[r + dr, c + dc]
+                and (r + dr, c + dc) != previous
+            ]
+            if len(nxt) != 1:
+                break
+            previous = cells[-1]
+            cells.append(nxt[0])
+            if degree[nxt[0]] >= 3:
+                break
+        return cells
+
+    used = np.zeros_like(free)
+    starts, goals = [], []
+    for d in rng.permutation(np.argwhere(free & (degree == 1))):
+        cells = corridor((int(d[0]), int(d[1])))
+        if len(cells) < 3 or degree[cells[-1]] < 3 or any(used[c] for c in cells):
+            continue
+        a, b = rng.integers(1, len(cells), size=2)
+        starts += [cells[0], cells[b]]
+        goals += [cells[a], cells[0]]
+        for c in cells:
+            used[c] = True
+        if len(starts) == 2 * pairs:
+            break
+    if len(starts) < 2 * pairs:
+        raise ValueError(f"the map has {len(starts) // 2} disjoint dead-end corridors, pairs = {pairs}")
+    keep = m - 2 * pairs
+    new_starts = [tuple(s) for s in instance.starts[:keep].tolist()] + starts
+    new_goals = [tuple(g) for g in instance.goals[:keep].tolist()] + goals
+    labels = instance.components
+    for cells in (new_starts, new_goals):  # kept agents on a corridor cell move, within their component
+        taken = set(cells)
+        for i in range(keep):
+            if used[cells[i]]:
+                options = np.argwhere((labels == labels[new_starts[i]]) & ~used)
+                options = [tuple(o) for o in options.tolist() if tuple(o) not in taken]
+                cells[i] = options[int(rng.integers(len(options)))]
+                taken.add(cells[i])
+    return Instance(
+        obstacles=instance.obstacles,
+        starts=np.asarray(new_starts),
+        goals=np.asarray(new_goals),
+        name=f"{instance.name}+{pairs}swaps",
+    )

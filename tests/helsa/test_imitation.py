@@ -15,10 +15,11 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from helsa_torchrl.config import env_kwargs, load_config, validate
-from helsa_torchrl.imitation import collect_rollouts, make_buffer, make_expert
+from helsa_torchrl.imitation import collect_rollouts, make_buffer, make_expert, swap_instance
 from helsa_torchrl.models import HELSAPolicy, build_models, load_helsa_policy
 from helsa_torchrl.objectives import BCLoss, policy_kl
 from helsa_torchrl.train import sampling_low_level, train
+from mapf_regions_env.config import EnvConfig
 from mapf_regions_env.planners import (
     PIBTController,
     PriorityTracker,
@@ -95,6 +96,29 @@ def test_bad_imitation_config_names_the_field():
         validate(load_config(["+experiment=smoke", "algorithm.imitation.expert=lacam"]))
     with pytest.raises(ValueError, match="algorithm.imitation.dagger_driver = 'greedy'"):
         validate(load_config(["+experiment=smoke", "algorithm.imitation.dagger_driver=greedy"]))
+    with pytest.raises(ValueError, match="algorithm.imitation.dead_end_swaps = -1"):
+        validate(load_config(["+experiment=smoke", "algorithm.imitation.dead_end_swaps=-1"]))
+    with pytest.raises(ValueError, match=r"dead_end_swaps = 5 \(needs 2 agents a pair, env.num_agents = 8"):
+        validate(
+            load_config(["+experiment=smoke", "env.num_agents=8", "algorithm.imitation.dead_end_swaps=5"])
+        )
+
+
+def test_rollouts_with_planted_dead_end_swaps():
+    """Each episode's map is its seed's own, with the last 2k agents planted as dead-end swaps (A starts
+    where B's goal is), and PIBT's swap operation still solves them."""
+    cfg = load_config(SMALL)
+    options = env_kwargs(cfg)
+    expert = functools.partial(make_expert, "pibt")
+    rows, stats = collect_rollouts(options, expert, [3, 4], dead_end_swaps=1)
+    plain, _ = collect_rollouts(options, expert, [3, 4])
+    pos = rows.get(("agents", "position"))
+    first = rows.get("episode") == 0
+    instance = swap_instance(EnvConfig(**options).resolve(None), 1, 3)
+    np.testing.assert_array_equal(pos[first][0].numpy(), instance.starts)
+    np.testing.assert_array_equal(instance.starts[-2], instance.goals[-1])
+    assert not torch.equal(pos[first][0], plain.get(("agents", "position"))[plain.get("episode") == 0][0])
+    assert stats["success"] == 1.0
 
 
 def test_dagger_driver_samples_with_the_evaluation_rule_when_asked():
