@@ -8,7 +8,9 @@ Run from the repository root (CHECKPOINT: a `+experiment=upper` or `upper_route`
 
 For each low level (`controller`: the checkpoint's actor, its moves decided by the checkpoint's own
 evaluation rule, `helsa_torchrl.evaluate.stored_decoding`; `pibt`: `PIBTController`) and each meta
-controller (`learned`: the checkpoint's Q network, masked argmax; `shortest_route`:
+controller (`learned`: the checkpoint's Q network, masked argmax; `learned_no_return`: the same,
+with a choice straight back into the region the agent came from replaced by the shortest route's
+(`HELSAPolicy(no_return=True)`); `shortest_route`:
 `ShortestRoutePolicy`; `congestion`: `CongestionAwarePolicy`), the harness
 (`mapf_regions_env.evaluate.evaluate`) runs the same generated cases (seeds `--seed` + k) with the
 checkpoint's env settings (10x10 regions, FoV 11). torch is seeded with each case's seed, so a row
@@ -36,7 +38,7 @@ from mapf_regions_env.evaluate import Policy, evaluate, table_i_cases
 from mapf_regions_env.planners import PIBTController
 from policy_decision_time import cpu_model, git_state
 
-METAS = ("learned", "shortest_route", "congestion")
+METAS = ("learned", "learned_no_return", "shortest_route", "congestion")
 LOWS = ("controller", "pibt")
 
 
@@ -55,9 +57,11 @@ class MetaOverLow:
     def __call__(self, seed: int = 0) -> Policy:
         torch.manual_seed(seed)  # the sampled controller draws from torch's global generator
         helsa = None
-        if self.meta == "learned" or self.low == "controller":
+        learned = self.meta.startswith("learned")
+        if learned or self.low == "controller":
             helsa = load_helsa_policy(self.checkpoint, seed=seed, **stored_decoding(self.checkpoint))
-        if self.meta == "learned":
+            helsa.no_return = self.meta == "learned_no_return"
+        if learned:
             meta = helsa.meta
         else:
             meta = (ShortestRoutePolicy if self.meta == "shortest_route" else CongestionAwarePolicy)(seed)

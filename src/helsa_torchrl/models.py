@@ -322,7 +322,10 @@ class HELSAPolicy:
     upper Q network (``meta_mode="learned"``), the env's shortest region route (``"shortest_route"``)
     or 0 = the goal vertex (``"goal"``, the flat ablation, where every agent is in its goal region).
     With ``needs_subgoal`` (M,) in `obs` (the harness adds it) the Q network runs only on those agents
-    and the other entries are 0 (the env ignores them).
+    and the other entries are 0 (the env ignores them). ``no_return=True`` (off by default; not in the
+    paper): a learned choice straight back into the region the agent came from (``came_from``) becomes
+    the shortest region route's choice, so two regions whose Q values point at each other cannot keep
+    an agent shuttling between them.
     ``low_level(obs)``: primitive observations plus ``position`` (M, 2) -> (M,) moves from the COMA
     actor: the masked argmax (``greedy=True``, with the communication's hard gates deterministic) or a
     sample (``greedy=False``, as during training; draws from torch's global generator).
@@ -355,6 +358,7 @@ class HELSAPolicy:
         temperature: float = 1.0,
         priority_marks: bool = False,
         intent_marks: bool = False,
+        no_return: bool = False,
     ):
         if shield not in (None, *SHIELDS):
             raise ValueError(f"shield must be None or one of {list(SHIELDS)}, got {shield!r}")
@@ -378,6 +382,7 @@ class HELSAPolicy:
         self._marks_rng = np.random.default_rng(seed)
         self._priorities = PriorityTracker(self._marks_rng) if priority_marks else None
         self._kept: dict[str, Any] | None = None  # the last step's observations and embeddings
+        self.no_return = bool(no_return)
 
     def meta(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         mask = np.asarray(obs["action_mask"]).astype(bool)
@@ -386,15 +391,24 @@ class HELSAPolicy:
         if self.meta_mode == "goal":
             return masked_argmax(torch.zeros(mask.shape), torch.from_numpy(mask)).numpy()
         if "needs_subgoal" not in obs:
-            q = q_values(self.qnet, obs).cpu()
-            return masked_argmax(q, torch.from_numpy(mask)).numpy()
-        # the harness says who decides: the Q network runs on those rows only (the env ignores the rest)
-        rows = np.flatnonzero(obs["needs_subgoal"])
+            rows = np.arange(mask.shape[0])
+        else:  # the harness says who decides: the Q network runs on those rows only
+            rows = np.flatnonzero(obs["needs_subgoal"])
         out = np.zeros(mask.shape[0], dtype=np.int64)
         if rows.size:
-            q = q_values(self.qnet, obs, rows).cpu()
+            q = q_values(self.qnet, obs, None if "needs_subgoal" not in obs else rows).cpu()
             out[rows] = masked_argmax(q, torch.from_numpy(mask[rows])).numpy()
+            if self.no_return:
+                self._no_return(obs, rows, out)
         return out
+
+    def _no_return(self, obs: dict[str, np.ndarray], rows: np.ndarray, out: np.ndarray) -> None:
+        """Where the learned choice of `rows` leads straight back into the region the agent came from,
+        take the shortest region route's choice instead (in place)."""
+        came = np.asarray(obs["came_from"])
+        back = rows[came[rows, out[rows]] > 0]
+        if back.size:
+            out[back] = np.asarray(self._route(obs), dtype=np.int64)[back]
 
     @torch.no_grad()
     def low_level(self, obs: dict[str, np.ndarray]) -> np.ndarray:

@@ -211,6 +211,28 @@ def test_helsa_policy_meta_runs_the_q_network_on_the_deciding_agents_only(models
     assert not calls
 
 
+def test_no_return_replaces_a_choice_back_by_the_route(models):
+    """``no_return``: where the learned choice is the direction ``came_from`` marks, the shortest
+    route's choice is taken; every other row keeps the learned one."""
+    from mapf_regions_env.controllers import ShortestRoutePolicy
+
+    env = OptionsJointEnv(map_size=40, num_agents=24, region_size=8)
+    obs, _ = env.reset(seed=2)
+    learned = HELSAPolicy(models.actor, models.qnet).meta(obs)
+    came = np.zeros_like(obs["came_from"])
+    came[:, 0] = 1
+    back = np.arange(24) % 3 == 0  # pretend these came from where the Q network sends them
+    back &= learned > 0
+    came[back, 0], came[back, learned[back]] = 0, 1
+    obs = {**obs, "came_from": came}
+    out = HELSAPolicy(models.actor, models.qnet, no_return=True, seed=4).meta(obs)
+    route = np.asarray(ShortestRoutePolicy(4)(obs))
+    assert back.sum() >= 3 and (route[back] != learned[back]).any()  # the test can tell them apart
+    np.testing.assert_array_equal(out[back], route[back])
+    np.testing.assert_array_equal(out[~back], learned[~back])
+    assert np.array_equal(HELSAPolicy(models.actor, models.qnet).meta(obs), learned)  # off: unchanged
+
+
 def test_helsa_policy_low_level_reencodes_only_changed_observations(models, one_torch_thread):
     """The kept embeddings of agents whose observation did not change give the plain actor's logits
     (up to float rounding) and, with the same torch seed, the same sampled moves; new weights (an
