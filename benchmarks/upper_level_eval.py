@@ -59,8 +59,9 @@ class MetaOverLow:
         helsa = None
         learned = self.meta.startswith("learned")
         if learned or self.low == "controller":
-            helsa = load_helsa_policy(self.checkpoint, seed=seed, **stored_decoding(self.checkpoint))
-            helsa.no_return = self.meta == "learned_no_return"
+            no_return = self.meta == "learned_no_return"
+            rule = stored_decoding(self.checkpoint)
+            helsa = load_helsa_policy(self.checkpoint, seed=seed, no_return=no_return, **rule)
         if learned:
             meta = helsa.meta
         else:

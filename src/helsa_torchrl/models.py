@@ -390,13 +390,11 @@ class HELSAPolicy:
             return np.asarray(self._route(obs), dtype=np.int64)
         if self.meta_mode == "goal":
             return masked_argmax(torch.zeros(mask.shape), torch.from_numpy(mask)).numpy()
-        if "needs_subgoal" not in obs:
-            rows = np.arange(mask.shape[0])
-        else:  # the harness says who decides: the Q network runs on those rows only
-            rows = np.flatnonzero(obs["needs_subgoal"])
+        given = obs.get("needs_subgoal")  # the harness says who decides: the Q network runs on those only
+        rows = np.arange(mask.shape[0]) if given is None else np.flatnonzero(given)
         out = np.zeros(mask.shape[0], dtype=np.int64)
         if rows.size:
-            q = q_values(self.qnet, obs, None if "needs_subgoal" not in obs else rows).cpu()
+            q = q_values(self.qnet, obs, None if given is None else rows).cpu()
             out[rows] = masked_argmax(q, torch.from_numpy(mask[rows])).numpy()
             if self.no_return:
                 self._no_return(obs, rows, out)
@@ -525,10 +523,11 @@ def load_helsa_policy(
     occupied_penalty: float = 0.0,
     meta_controller: str | None = None,
     temperature: float = 1.0,
+    no_return: bool = False,
 ) -> HELSAPolicy:
     """Rebuild the networks from the config stored in a training checkpoint and load their weights;
     `meta_controller` (``learned`` / ``shortest_route``) replaces the checkpoint's upper level (a flat
-    checkpoint then runs under the hierarchy)."""
+    checkpoint then runs under the hierarchy); `no_return` as in `HELSAPolicy`."""
     info = checkpoint_info(checkpoint_path)
     if info["config"] is None:
         raise ValueError(f"checkpoint {checkpoint_path} stores no config: cannot rebuild its networks")
@@ -558,6 +557,7 @@ def load_helsa_policy(
         temperature=temperature,
         priority_marks=bool(cfg.model.priority_marks),
         intent_marks=bool(cfg.model.intent_marks),
+        no_return=no_return,
     )
 
 
