@@ -59,9 +59,8 @@ class MetaOverLow:
         helsa = None
         learned = self.meta.startswith("learned")
         if learned or self.low == "controller":
-            no_return = self.meta == "learned_no_return"
-            rule = stored_decoding(self.checkpoint)
-            helsa = load_helsa_policy(self.checkpoint, seed=seed, no_return=no_return, **rule)
+            rule = stored_decoding(self.checkpoint, no_return=self.meta == "learned_no_return")
+            helsa = load_helsa_policy(self.checkpoint, seed=seed, **rule)
         if learned:
             meta = helsa.meta
         else:

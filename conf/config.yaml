@@ -37,6 +37,7 @@ eval_workers: 1
 eval_greedy: true
 eval_temperature: 1.0        # eval_greedy=false: sampled moves from logits / temperature
 eval_occupied_penalty: 0.0   # >0: lowers the logits of moves into cells the agent sees occupied
+eval_no_return: false        # learned upper level: a choice back into the region left becomes the route's
 shield: null            # evaluate/reproduce: pibt resolves the learned moves into conflict-free ones
 instances: null         # evaluate/reproduce: a folder of MovingAI .map/.scen files instead of Table I
 instances_agents: null  # the first k agents of each .scen (null: all)

@@ -269,6 +269,7 @@ class TrainConfig:
     eval_greedy: bool = True  # argmax moves at evaluation; false samples them (seeded per case)
     eval_temperature: float = 1.0  # sampled moves: logits / temperature (> 1: flatter)
     eval_occupied_penalty: float = 0.0  # >0: moves into cells the agent sees occupied lose this much logit
+    eval_no_return: bool = False  # learned upper level: a choice back into `came_from` -> the route's
     shield: str | None = None  # helsa_torchrl.evaluate: "pibt" resolves the actor's moves conflict-free
     instances: str | None = None  # helsa_torchrl.evaluate: a MovingAI .map/.scen folder, not Table I
     instances_agents: int | None = None  # the first k agents of each .scen (None: all of them)

@@ -83,6 +83,7 @@ DECODING = {
     "eval_greedy": ("greedy", bool, True),
     "eval_temperature": ("temperature", float, 1.0),
     "eval_occupied_penalty": ("occupied_penalty", float, 0.0),
+    "eval_no_return": ("no_return", bool, False),
 }
 # fields a case (its generated instance and Table I's episode limit) fixes, not the environment options
 _INSTANCE_FIELDS = ("map_size", "num_agents", "obstacle_density", "max_episode_steps")
@@ -112,13 +113,15 @@ def evaluate_checkpoint(
     occupied_penalty: float = 0.0,
     meta_controller: str | None = None,
     temperature: float = 1.0,
+    no_return: bool = False,
 ) -> tuple[list[dict[str, Any]], str]:
     """Evaluate a checkpoint's `HELSAPolicy` on `cases` Table I cases per scale; returns (rows, table).
 
     `greedy` False samples the controller's moves (torch seeded with each case's seed, so the rows
     do not depend on `workers`) instead of taking the argmax. `shield="pibt"` resolves them into
     conflict-free moves. `temperature` divides the sampled moves' logits; `occupied_penalty` > 0
-    lowers the logits of moves into cells the agent sees occupied (`HELSAPolicy`). `meta_controller`
+    lowers the logits of moves into cells the agent sees occupied and `no_return` keeps a learned
+    upper level from sending an agent straight back (`HELSAPolicy`). `meta_controller`
     (``"shortest_route"`` / ``"learned"``) runs the checkpoint under the hierarchy with that upper
     level, also a flat one (its controller then follows the region route's subgoals). `instances` (a
     MovingAI folder) replaces `scales` / `cases` by one case per ``.scen`` with its first
@@ -139,6 +142,7 @@ def evaluate_checkpoint(
         occupied_penalty=occupied_penalty,
         meta_controller=meta_controller,
         temperature=temperature,
+        no_return=no_return,
     )
     if case_list is None:
         case_list = harness.table_i_cases([int(s) for s in scales], cases, seed)
@@ -163,6 +167,7 @@ def checkpoint_policy(
     occupied_penalty: float = 0.0,
     meta_controller: str | None = None,
     temperature: float = 1.0,
+    no_return: bool = False,
 ) -> tuple[DictConfig, Any]:
     """(the checkpoint's config with `env_overrides` applied, its picklable policy factory); `flat`
     evaluates a hierarchical checkpoint with the whole map as one region (Table III, w/o hierarchy),
@@ -192,7 +197,7 @@ def checkpoint_policy(
         cfg.hierarchy = False
     factory = CheckpointPolicyFactory(
         str(resolve_checkpoint(checkpoint).resolve()),
-        name=policy_label(cfg.name, greedy, shield, occupied_penalty, temperature)
+        name=policy_label(cfg.name, greedy, shield, occupied_penalty, temperature, no_return)
         + (f":{meta_controller}" if meta_controller else ""),
         greedy=greedy,
         processes=workers,
@@ -200,6 +205,7 @@ def checkpoint_policy(
         occupied_penalty=occupied_penalty,
         meta_controller=meta_controller,
         temperature=temperature,
+        no_return=no_return,
     )
     return cfg, factory
 
@@ -210,27 +216,35 @@ def policy_label(
     shield: str | None = None,
     occupied_penalty: float = 0.0,
     temperature: float = 1.0,
+    no_return: bool = False,
 ) -> str:
     """The CSV's ``policy`` value of a checkpoint: ``helsa:<run name>``, then `decoding_suffix`."""
-    return f"helsa:{name}" + decoding_suffix(greedy, shield, occupied_penalty, temperature)
+    return f"helsa:{name}" + decoding_suffix(greedy, shield, occupied_penalty, temperature, no_return)
 
 
 def decoding_suffix(
-    greedy: bool = True, shield: str | None = None, occupied_penalty: float = 0.0, temperature: float = 1.0
+    greedy: bool = True,
+    shield: str | None = None,
+    occupied_penalty: float = 0.0,
+    temperature: float = 1.0,
+    no_return: bool = False,
 ) -> str:
     """The decision rule as a label's tail: ``:sampled`` (``:sampled-T<t>`` at a temperature other than
-    1), ``:occupied-<penalty>`` and ``:<shield>-shielded`` where those apply ("" for plain argmax)."""
+    1), ``:occupied-<penalty>``, ``:no-return`` and ``:<shield>-shielded`` where those apply ("" for
+    plain argmax)."""
     label = ""
     if not greedy:
         label += ":sampled" + (f"-T{temperature:g}" if temperature != 1 else "")
     label += f":occupied-{occupied_penalty:g}" if occupied_penalty else ""
+    label += ":no-return" if no_return else ""
     return label + (f":{shield}-shielded" if shield else "")
 
 
 def stored_decoding(checkpoint: str | os.PathLike, **given: Any) -> dict[str, Any]:
     """The decision rule `checkpoint` was evaluated with after training (its config's ``eval_greedy``,
-    ``eval_temperature`` and ``eval_occupied_penalty``; the defaults where an older file lacks one), as
-    the keyword arguments ``greedy`` / ``temperature`` / ``occupied_penalty`` of `checkpoint_policy`;
+    ``eval_temperature``, ``eval_occupied_penalty`` and ``eval_no_return``; the defaults where an older
+    file lacks one), as the keyword arguments ``greedy`` / ``temperature`` / ``occupied_penalty`` /
+    ``no_return`` of `checkpoint_policy`;
     each of those in `given` that is not None replaces the stored one."""
     from .checkpoint import checkpoint_info
 
@@ -320,9 +334,10 @@ def _env_overrides_from_command_line(cfg: DictConfig) -> dict[str, Any]:
 
 
 def _decoding(cfg: DictConfig) -> dict[str, Any]:
-    """``eval_greedy`` / ``eval_temperature`` / ``eval_occupied_penalty`` each as given on the command
-    line, else the checkpoint's own (the decision rule it was evaluated with after training, e.g.
-    sampled moves for the imitation policies), as `checkpoint_policy`'s keyword arguments."""
+    """``eval_greedy`` / ``eval_temperature`` / ``eval_occupied_penalty`` / ``eval_no_return`` each as
+    given on the command line, else the checkpoint's own (the decision rule it was evaluated with
+    after training, e.g. sampled moves for the imitation policies), as `checkpoint_policy`'s keyword
+    arguments."""
     given = _command_line_keys()
     return stored_decoding(
         cfg.checkpoint, **{arg: cfg[key] for key, (arg, _, _) in DECODING.items() if key in given}

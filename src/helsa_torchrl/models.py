@@ -566,7 +566,8 @@ class CheckpointPolicyFactory:
     """Picklable policy factory for `mapf_regions_env.evaluate.evaluate`: ``factory(seed=s)`` loads the
     checkpoint's `HELSAPolicy` (in the worker process that runs the case). `name` fills the CSV's
     ``policy`` column; with `processes` > 1 (evaluation workers sharing the cores) each process gets
-    its share of torch threads; `shield`, `occupied_penalty` and `temperature` as in `HELSAPolicy`."""
+    its share of torch threads; `shield`, `occupied_penalty`, `temperature` and `no_return` as in
+    `HELSAPolicy`."""
 
     path: str
     name: str = "helsa"
@@ -576,6 +577,7 @@ class CheckpointPolicyFactory:
     occupied_penalty: float = 0.0
     meta_controller: str | None = None  # None: the checkpoint's own upper level
     temperature: float = 1.0
+    no_return: bool = False
 
     def __call__(self, seed: int = 0) -> HELSAPolicy:
         if self.processes > 1:
@@ -590,4 +592,5 @@ class CheckpointPolicyFactory:
             occupied_penalty=self.occupied_penalty,
             meta_controller=self.meta_controller,
             temperature=self.temperature,
+            no_return=self.no_return,
         )

@@ -820,6 +820,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
             greedy=bool(cfg.eval_greedy),
             occupied_penalty=float(cfg.eval_occupied_penalty),
             temperature=float(cfg.eval_temperature),
+            no_return=bool(cfg.eval_no_return),
         )
         print(table)
         result.update(rows=rows, table=table)

@@ -142,27 +142,32 @@ def test_meta_controller_runs_a_flat_checkpoint_under_the_hierarchy(tmp_path):
 
 
 def test_the_checkpoints_own_decision_rule_unless_the_command_line_sets_one(tmp_path, monkeypatch):
-    """A checkpoint evaluated after training with sampled moves at T 1.5 and occupied penalty 6 is
-    evaluated so again; each of the three fields given on the command line replaces its stored value."""
+    """A checkpoint evaluated after training with sampled moves at T 1.5, occupied penalty 6 and the
+    no-return rule is evaluated so again; each field given on the command line replaces its stored
+    value, and the rule names the policy's rows."""
     import torch
 
     from helsa_torchrl import evaluate as ev
     from helsa_torchrl.checkpoint import save_checkpoint
     from helsa_torchrl.models import build_models
 
-    rule = ["eval_greedy=false", "eval_temperature=1.5", "eval_occupied_penalty=6"]
+    rule = ["eval_greedy=false", "eval_temperature=1.5", "eval_occupied_penalty=6", "eval_no_return=true"]
     smoke = load_config(["+experiment=smoke", *rule])
     torch.manual_seed(0)
     modules = build_models(smoke).modules()
     path = save_checkpoint(tmp_path / "rule.pt", modules=modules, optimizers={}, counters={}, config=smoke)
-    stored = {"greedy": False, "temperature": 1.5, "occupied_penalty": 6.0}
+    stored = {"greedy": False, "temperature": 1.5, "occupied_penalty": 6.0, "no_return": True}
     assert ev.stored_decoding(path) == stored == ev.stored_decoding(path, temperature=None)
     assert ev.stored_decoding(path, occupied_penalty=0) == {**stored, "occupied_penalty": 0.0}
     with pytest.raises(ValueError, match=r"unknown decision-rule argument\(s\) \['temp'\]"):
         ev.stored_decoding(path, temp=2.0)
     monkeypatch.setattr(ev, "_command_line_keys", lambda: {"checkpoint": str(path)})
     assert ev._decoding(load_config([f"checkpoint={path}"])) == stored
-    keys = {"eval_occupied_penalty": "0", "eval_greedy": "true"}
+    _, factory = ev.checkpoint_policy(path, **stored)
+    assert factory.name == "helsa:smoke:sampled-T1.5:occupied-6:no-return" and factory.no_return
+    assert factory(seed=0).no_return
+    keys = {"eval_occupied_penalty": "0", "eval_greedy": "true", "eval_no_return": "false"}
     monkeypatch.setattr(ev, "_command_line_keys", lambda: keys)
     given = load_config([f"checkpoint={path}", *(f"{key}={value}" for key, value in keys.items())])
-    assert ev._decoding(given) == {"greedy": True, "temperature": 1.5, "occupied_penalty": 0.0}
+    expected = {"greedy": True, "temperature": 1.5, "occupied_penalty": 0.0, "no_return": False}
+    assert ev._decoding(given) == expected
