@@ -89,7 +89,7 @@ def experiment_keys(name: str) -> set[str]:
     return keys
 
 
-@pytest.mark.parametrize("name", [*VARIANTS, *ROUTE_VARIANTS])
+@pytest.mark.parametrize("name", [*VARIANTS, *ROUTE_VARIANTS, "pretrained_helsa"])
 def test_config_is_the_composed_experiment(name):
     """Every key conf/experiment/<name>.yaml (or its parent) sets has its composed value in the stored
     config."""
@@ -179,6 +179,7 @@ def test_solves_fixed_40x40_cases(info, tmp_path):
         "greedy": composed.eval_greedy,
         "temperature": composed.eval_temperature,
         "occupied_penalty": composed.eval_occupied_penalty,
+        "no_return": composed.eval_no_return,
     }
     assert stored_decoding("pretrained") == rule
     label = "helsa:pretrained" + decoding_suffix(**rule)
@@ -207,4 +208,38 @@ def test_route_checkpoint_is_imitated_and_run_under_the_region_route():
     assert load_helsa_policy(name, **rule).meta_mode == "shortest_route"
     rows, _ = evaluate_checkpoint(name, [40], 3, seed=CASES_SEED, progress=False, **rule)
     assert {row["policy"] for row in rows} == {"helsa:pretrained_route" + decoding_suffix(**rule)}
+    assert [float(row["success"]) for row in rows] == [1.0] * 3, rows
+
+
+def test_helsa_checkpoint_learns_the_upper_level_above_the_frozen_route_controller():
+    """``pretrained_helsa`` (both levels learned, as the paper's HELSA): made by its recorded command, a
+    small policy file whose actor is `pretrained_route`'s, weight for weight (frozen while the upper
+    level trained), whose IQL upper level decides the subgoals with the no-return rule stored as its
+    decision rule, and which solves fixed 40x40/8 cases so."""
+    from helsa_torchrl.evaluate import evaluate_checkpoint
+
+    name = "pretrained_helsa"
+    info = checkpoint_info(name)
+    assert name in shipped_checkpoints() and info["command"] == COMMAND.format(name)
+    assert info["size_bytes"] <= MAX_BYTES, info["size_bytes"]
+    assert info["replay_buffers"] == [] and info["optimizers"] == []
+    cfg = info["config"]
+    assert (cfg["hierarchy"], cfg["meta_controller"], cfg["lower_checkpoint"]) == (
+        True,
+        "learned",
+        "pretrained_route",
+    )
+    assert info["counters"]["upper_updates"] > 0 and info["counters"]["lower_updates"] == 0
+    load = {
+        n: torch.load(resolve_checkpoint(n), map_location="cpu", weights_only=False)
+        for n in (name, cfg["lower_checkpoint"])
+    }
+    actor, lower = (load[n]["modules"]["actor"] for n in (name, "pretrained_route"))
+    assert actor.keys() == lower.keys() and all(torch.equal(actor[k], lower[k]) for k in actor)
+    rule = stored_decoding(name)
+    assert rule == {"greedy": False, "temperature": 1.0, "occupied_penalty": 6.0, "no_return": True}
+    policy = load_helsa_policy(name, **rule)
+    assert policy.meta_mode == "learned" and policy.no_return
+    rows, _ = evaluate_checkpoint(name, [40], 3, seed=CASES_SEED, progress=False, **rule)
+    assert {row["policy"] for row in rows} == {"helsa:pretrained_helsa:sampled:occupied-6:no-return"}
     assert [float(row["success"]) for row in rows] == [1.0] * 3, rows
