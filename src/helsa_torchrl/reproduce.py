@@ -7,9 +7,9 @@
 
 * ``table2``: the checkpoint (``checkpoint=``, default the shipped ``pretrained_route``: imitated and
   run under the hierarchy, as the paper's HELSA), the checkpoints of ``compare=`` (default the flat
-  ``pretrained``), each in its own settings, and the baselines (``baselines=``: harness policy names,
-  default greedy, congestion-aware and PIBT, in the main checkpoint's settings) at Table I's scales,
-  with the paper's Table II rows.
+  ``pretrained`` and ``pretrained_helsa``, both levels learned), each in its own settings, and the
+  baselines (``baselines=``: harness policy names, default greedy, congestion-aware and PIBT, in the
+  main checkpoint's settings) at Table I's scales, with the paper's Table II rows.
 * ``table3``: each lower-level variant's checkpoint (``checkpoints.coma`` / ``coma_comm`` /
   ``coma_comm_attention``, default the shipped ``pretrained_route_coma`` / ``pretrained_route_coma_comm``
   / ``pretrained_route``, imitated under the hierarchy; a variant set to null is not run) with the
@@ -76,7 +76,7 @@ class ReproduceConfig:
 
     table: str = "table2"
     checkpoint: str | None = "pretrained_route"  # the main checkpoint (table2, fig5)
-    compare: list[str] = field(default_factory=lambda: ["pretrained"])  # table2: more checkpoints
+    compare: list[str] = field(default_factory=lambda: ["pretrained", "pretrained_helsa"])  # table2: more
     checkpoints: VariantCheckpoints = field(default_factory=VariantCheckpoints)  # table3
     cases: int = 20  # per scale (the paper: 100)
     scales: list[int] = field(default_factory=lambda: [40, 80, 160, 240, 320, 400])

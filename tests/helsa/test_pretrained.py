@@ -125,8 +125,8 @@ def test_each_table3_variant_is_a_small_policy_file_of_its_modules(name, modules
 def test_reproduce_defaults_to_the_shipped_checkpoints():
     """`reproduce table3` runs the three shipped variants imitated under the hierarchy (each under its
     own route; the flat-trained ones, given, under the shortest route), `table2` / `fig5` the main
-    checkpoint (`pretrained_route`, and `table2` the flat `pretrained` beside it), with no checkpoint
-    on the command line."""
+    checkpoint (`pretrained_route`, and `table2` the flat `pretrained` and `pretrained_helsa` beside
+    it), with no checkpoint on the command line."""
     from helsa_torchrl.reproduce import VARIANTS as KEYS
     from helsa_torchrl.reproduce import plan
 
@@ -150,11 +150,14 @@ def test_reproduce_defaults_to_the_shipped_checkpoints():
         cfg = load_config([f"table={table}", "scales=[40]", "baselines=[]"], config_name="reproduce")
         assert cfg.checkpoint == "pretrained_route"
         assert plan(cfg)[0].label.startswith("helsa:pretrained_route")
-    # table2: the main checkpoint under the hierarchy, then the flat one beside it (`compare`)
+    # table2: the main checkpoint under the hierarchy, then the flat one and the one with both levels
+    # learned beside it (`compare`)
     cfg = load_config(["table=table2", "scales=[40]", "baselines=[]"], config_name="reproduce")
-    assert list(cfg.compare) == ["pretrained"]
+    assert list(cfg.compare) == ["pretrained", "pretrained_helsa"]
     flat = "helsa:pretrained" + decoding_suffix(**stored_decoding("pretrained"))
-    assert [job.label for job in plan(cfg)] == [route, flat]
+    helsa = "helsa:pretrained_helsa" + decoding_suffix(**stored_decoding("pretrained_helsa"))
+    assert [job.label for job in plan(cfg)] == [route, flat, helsa]
+    assert helsa.endswith(":no-return")
 
 
 def test_solves_fixed_40x40_cases(info, tmp_path):
