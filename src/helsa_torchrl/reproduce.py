@@ -19,15 +19,16 @@
 * ``fig5``: the checkpoint (default ``pretrained_route``) at test-time region sizes (``region_sizes=``),
   success rate per scale; a flat-trained checkpoint again under the shortest-route upper level.
 
-Each checkpoint's moves are decided by its own rule (its ``eval_greedy``, ``eval_temperature`` and
-``eval_occupied_penalty``: what it was evaluated with after training) unless ``greedy=``, ``temperature=``
-or ``occupied_penalty=`` is given. ``shield=pibt`` adds the learned policies' rows with the PIBT collision
-shield beside the unshielded ones; ``instances=DIR`` replaces Table I's generated cases by a MovingAI folder
-(``instances_agents``). Every row of ``results.csv`` in ``out_dir`` (default ``runs/reproduce/<table>``) is
-one case with the harness's columns (``policy`` names the model and its setting); a stopped run started
-again with the same ``out_dir`` skips the cases already there. Writes ``<table>.md`` (ours beside the paper)
-and, with matplotlib (the ``[plots]`` extra) and ``plots=true``, ``<table>.png``. A wrong table name, an
-unknown key, a missing checkpoint or an unknown baseline fails before any work.
+Each checkpoint's moves are decided by its own rule (its ``eval_greedy``, ``eval_temperature``,
+``eval_occupied_penalty`` and ``eval_no_return``: what it was evaluated with after training) unless
+``greedy=``, ``temperature=`` or ``occupied_penalty=`` is given. ``shield=pibt`` adds the learned
+policies' rows with the PIBT collision shield beside the unshielded ones; ``instances=DIR`` replaces
+Table I's generated cases by a MovingAI folder (``instances_agents``). Every row of ``results.csv`` in
+``out_dir`` (default ``runs/reproduce/<table>``) is one case with the harness's columns (``policy``
+names the model and its setting); a stopped run started again with the same ``out_dir`` skips the cases
+already there. Writes ``<table>.md`` (ours beside the paper) and, with matplotlib (the ``[plots]``
+extra) and ``plots=true``, ``<table>.png``. A wrong table name, an unknown key, a missing checkpoint or
+an unknown baseline fails before any work.
 """
 
 from __future__ import annotations
@@ -76,7 +77,8 @@ class ReproduceConfig:
 
     table: str = "table2"
     checkpoint: str | None = "pretrained_route"  # the main checkpoint (table2, fig5)
-    compare: list[str] = field(default_factory=lambda: ["pretrained", "pretrained_helsa"])  # table2: more
+    # table2: the checkpoints run beside the main one
+    compare: list[str] = field(default_factory=lambda: ["pretrained", "pretrained_helsa"])
     checkpoints: VariantCheckpoints = field(default_factory=VariantCheckpoints)  # table3
     cases: int = 20  # per scale (the paper: 100)
     scales: list[int] = field(default_factory=lambda: [40, 80, 160, 240, 320, 400])
