@@ -66,12 +66,28 @@ def at(tree: dict[str, Any], dotted: str) -> Any:
     return tree
 
 
-def test_found_by_name_and_a_small_policy_file(info):
-    assert "pretrained" in shipped_checkpoints()
-    assert resolve_checkpoint("pretrained") == DIR / "pretrained.pt"
-    assert info["command"] == COMMAND.format("pretrained")
+def shipped_policy_info(name: str) -> dict[str, Any]:
+    """`checkpoint_info(name)` of a shipped file, after asserting its provenance: found by name, made by
+    its recorded command, a small policy file (no replay buffer, no optimizer state)."""
+    info = checkpoint_info(name)
+    assert name in shipped_checkpoints() and resolve_checkpoint(name) == DIR / f"{name}.pt"
+    assert info["command"] == COMMAND.format(name)
     assert info["size_bytes"] <= MAX_BYTES, info["size_bytes"]
     assert info["replay_buffers"] == [] and info["optimizers"] == []
+    return info
+
+
+def assert_solves_fixed_cases(name: str, rule: dict[str, Any], label: str) -> None:
+    """Three seeded Table I cases at 40x40/8, decided by `rule`: rows labelled `label`, all solved."""
+    from helsa_torchrl.evaluate import evaluate_checkpoint
+
+    rows, _ = evaluate_checkpoint(name, [40], 3, seed=CASES_SEED, progress=False, **rule)
+    assert {row["policy"] for row in rows} == {label}
+    assert [float(row["success"]) for row in rows] == [1.0] * 3, rows
+
+
+def test_found_by_name_and_a_small_policy_file(info):
+    assert shipped_policy_info("pretrained") == info
     assert {"actor", "qnet"} <= set(info["modules"])
     policy = load_helsa_policy("pretrained")
     assert isinstance(policy, HELSAPolicy)
@@ -106,11 +122,7 @@ def test_config_is_the_composed_experiment(name):
 def test_each_table3_variant_is_a_small_policy_file_of_its_modules(name, modules):
     """Shipped by name, made by its recorded command, comm / attention as its experiment sets them, the
     actor's parameters exactly those the composed config builds, and it loads as a policy."""
-    info = checkpoint_info(name)
-    assert name in shipped_checkpoints() and resolve_checkpoint(name) == DIR / f"{name}.pt"
-    assert info["command"] == COMMAND.format(name)
-    assert info["size_bytes"] <= MAX_BYTES, info["size_bytes"]
-    assert info["replay_buffers"] == [] and info["optimizers"] == []
+    info = shipped_policy_info(name)
     composed = load_config([f"+experiment={name}"])
     assert (composed.model.comm, composed.model.attention) == modules
     assert (info["config"]["model"]["comm"], info["config"]["model"]["attention"]) == modules
@@ -195,23 +207,15 @@ def test_route_checkpoint_is_imitated_and_run_under_the_region_route():
     with the hierarchy (the shortest region route sets the subgoals; no learned upper level) whose DAgger
     rounds the actor drove with its evaluation rule, that runs
     under that route and solves fixed 40x40/8 cases there with its own decision rule."""
-    from helsa_torchrl.evaluate import evaluate_checkpoint
-
     name = "pretrained_route"
-    info = checkpoint_info(name)
-    assert name in shipped_checkpoints() and info["command"] == COMMAND.format(name)
-    assert info["size_bytes"] <= MAX_BYTES, info["size_bytes"]
-    assert info["replay_buffers"] == [] and info["optimizers"] == []
-    cfg = info["config"]
+    cfg = shipped_policy_info(name)["config"]
     assert (cfg["hierarchy"], cfg["meta_controller"]) == (True, "shortest_route")
     assert cfg["algorithm"]["imitation"]["dagger_driver"] == "eval"  # DAgger drove as evaluated
     model = cfg["model"]
     assert (model["comm"], model["attention"], model["intent_marks"]) == (True, True, True)
     rule = stored_decoding(name)
     assert load_helsa_policy(name, **rule).meta_mode == "shortest_route"
-    rows, _ = evaluate_checkpoint(name, [40], 3, seed=CASES_SEED, progress=False, **rule)
-    assert {row["policy"] for row in rows} == {"helsa:pretrained_route" + decoding_suffix(**rule)}
-    assert [float(row["success"]) for row in rows] == [1.0] * 3, rows
+    assert_solves_fixed_cases(name, rule, "helsa:pretrained_route" + decoding_suffix(**rule))
 
 
 def test_helsa_checkpoint_learns_the_upper_level_above_the_frozen_route_controller():
@@ -219,13 +223,8 @@ def test_helsa_checkpoint_learns_the_upper_level_above_the_frozen_route_controll
     small policy file whose actor is `pretrained_route`'s, weight for weight (frozen while the upper
     level trained), whose IQL upper level decides the subgoals with the no-return rule stored as its
     decision rule, and which solves fixed 40x40/8 cases so."""
-    from helsa_torchrl.evaluate import evaluate_checkpoint
-
     name = "pretrained_helsa"
-    info = checkpoint_info(name)
-    assert name in shipped_checkpoints() and info["command"] == COMMAND.format(name)
-    assert info["size_bytes"] <= MAX_BYTES, info["size_bytes"]
-    assert info["replay_buffers"] == [] and info["optimizers"] == []
+    info = shipped_policy_info(name)
     cfg = info["config"]
     assert (cfg["hierarchy"], cfg["meta_controller"], cfg["lower_checkpoint"]) == (
         True,
@@ -233,16 +232,13 @@ def test_helsa_checkpoint_learns_the_upper_level_above_the_frozen_route_controll
         "pretrained_route",
     )
     assert info["counters"]["upper_updates"] > 0 and info["counters"]["lower_updates"] == 0
-    load = {
-        n: torch.load(resolve_checkpoint(n), map_location="cpu", weights_only=False)
+    actor, lower = (
+        torch.load(resolve_checkpoint(n), map_location="cpu", weights_only=False)["modules"]["actor"]
         for n in (name, cfg["lower_checkpoint"])
-    }
-    actor, lower = (load[n]["modules"]["actor"] for n in (name, "pretrained_route"))
+    )
     assert actor.keys() == lower.keys() and all(torch.equal(actor[k], lower[k]) for k in actor)
     rule = stored_decoding(name)
     assert rule == {"greedy": False, "temperature": 1.0, "occupied_penalty": 6.0, "no_return": True}
     policy = load_helsa_policy(name, **rule)
     assert policy.meta_mode == "learned" and policy.no_return
-    rows, _ = evaluate_checkpoint(name, [40], 3, seed=CASES_SEED, progress=False, **rule)
-    assert {row["policy"] for row in rows} == {"helsa:pretrained_helsa:sampled:occupied-6:no-return"}
-    assert [float(row["success"]) for row in rows] == [1.0] * 3, rows
+    assert_solves_fixed_cases(name, rule, "helsa:pretrained_helsa:sampled:occupied-6:no-return")
