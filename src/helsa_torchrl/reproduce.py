@@ -22,7 +22,8 @@
 Each checkpoint's moves are decided by its own rule (its ``eval_greedy``, ``eval_temperature``,
 ``eval_occupied_penalty`` and ``eval_no_return``: what it was evaluated with after training) unless
 ``greedy=``, ``temperature=`` or ``occupied_penalty=`` is given. ``shield=pibt`` adds the learned
-policies' rows with the PIBT collision shield beside the unshielded ones; ``instances=DIR`` replaces
+policies' rows with the PIBT collision shield beside the unshielded ones (``unshielded=false``: the
+shielded ones only); ``instances=DIR`` replaces
 Table I's generated cases by a MovingAI folder (``instances_agents``). Every row of ``results.csv`` in
 ``out_dir`` (default ``runs/reproduce/<table>``) is one case with the harness's columns (``policy``
 names the model and its setting); a stopped run started again with the same ``out_dir`` skips the cases
@@ -85,6 +86,7 @@ class ReproduceConfig:
     seed: int = 1_000_000  # case k of a scale uses seed + k
     workers: int = 1
     shield: str | None = None  # "pibt": shielded rows beside the unshielded ones
+    unshielded: bool = True  # false (with a shield): the shielded rows only, e.g. added to a finished run
     # the decision rule; null: each checkpoint's own (its eval_greedy / eval_temperature /
     # eval_occupied_penalty, what it was evaluated with after training)
     greedy: bool | None = None  # argmax moves (false: sampled, seeded per case)
@@ -137,6 +139,8 @@ def _check(cfg: DictConfig) -> None:
         raise ValueError(f"occupied_penalty must be null or a finite number >= 0, got {penalty!r}")
     if cfg.shield is not None and cfg.shield not in SHIELDS:
         raise ValueError(f"shield must be null or one of {list(SHIELDS)}, got {cfg.shield!r}")
+    if not cfg.unshielded and cfg.shield is None:
+        raise ValueError("unshielded=false drops the unshielded rows: it needs shield=pibt, got shield=null")
     for name in cfg.baselines:
         harness.load_policy(str(name))  # ValueError for an unknown policy
     paths = {"checkpoint": cfg.checkpoint} if cfg.table != "table3" else {}
@@ -166,7 +170,8 @@ def _learned_jobs(
     rule = stored_decoding(
         path, greedy=cfg.greedy, temperature=cfg.temperature, occupied_penalty=cfg.occupied_penalty
     )
-    for shield in (None, cfg.shield) if cfg.shield else (None,):
+    shields = [None] if cfg.unshielded else []
+    for shield in shields + ([cfg.shield] if cfg.shield else []):
         model_cfg, factory = checkpoint_policy(
             path, env_overrides=overrides, shield=shield, workers=int(cfg.workers), flat=flat,
             meta_controller=meta, **rule,

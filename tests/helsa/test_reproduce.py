@@ -172,6 +172,15 @@ def test_fig5_evaluates_each_region_size(tmp_path, checkpoint, tiny):
     assert_png(out / "fig5.png")
 
 
+def test_shield_adds_shielded_rows_and_unshielded_false_keeps_only_those(tmp_path, checkpoint):
+    args = ("fig5", tmp_path / "s", f"checkpoint={checkpoint}", "region_sizes=[4]", "baselines=[greedy]")
+    both = [job.label for job in plan(config(*args, "shield=pibt"))]
+    assert both == ["helsa:smoke:region4", "helsa:smoke:region4:pibt-shielded", "greedy:region4"]
+    only = plan(config(*args, "shield=pibt", "unshielded=false"))
+    assert [job.label for job in only] == ["helsa:smoke:region4:pibt-shielded", "greedy:region4"]
+    assert only[0].policy.shield == "pibt"
+
+
 def test_each_checkpoint_is_decided_by_its_own_rule_unless_given(tmp_path):
     """A checkpoint evaluated after training with sampled moves at T 1.5 and occupied penalty 6 runs
     its rows so (and says so in the label); greedy= / occupied_penalty= on the command line win."""
@@ -202,6 +211,7 @@ def test_each_checkpoint_is_decided_by_its_own_rule_unless_given(tmp_path):
         (["compare=[nosuch]"], r"compare\[0\] = 'nosuch' is not a shipped checkpoint"),
         (["baselines=[nosuch]"], "unknown policy 'nosuch'"),
         (["shield=cbs"], "shield must be null or one of \\['pibt'\\], got 'cbs'"),
+        (["unshielded=false"], "unshielded=false drops the unshielded rows: it needs shield=pibt"),
         (["temperature=0"], "temperature must be null or a finite number > 0, got 0.0"),
         (["occupied_penalty=-1"], "occupied_penalty must be null or a finite number >= 0, got -1.0"),
     ],
