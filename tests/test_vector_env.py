@@ -1,5 +1,6 @@
-"""The batched primitive level (`BatchedCore`, `PrimitiveVectorEnv`): sub-env i behaves exactly like the
-single joint env reset with seed s + i, over whole episodes and across NEXT_STEP autoresets."""
+"""The batched levels (`BatchedCore` / `PrimitiveVectorEnv`, `BatchedOptionsCore` / `OptionsVectorEnv`):
+sub-env i behaves exactly like the single joint env reset with seed s + i, over whole episodes and
+across NEXT_STEP autoresets."""
 
 from __future__ import annotations
 
@@ -10,7 +11,9 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 
 import mapf_regions_env  # noqa: F401  (registers the ids)
 from mapf_regions_env.envs.batched import BatchedCore, PrimitiveVectorEnv
+from mapf_regions_env.envs.batched_options import OptionsVectorEnv
 from mapf_regions_env.envs.joint import PrimitiveJointEnv
+from mapf_regions_env.envs.options import OptionsJointEnv
 
 INFO_KEYS = ("row", "col", "region", "subgoal_region", "subgoal_direction", "collided", "rewards")
 
@@ -117,19 +120,79 @@ def test_make_vec_and_seeding():
         PrimitiveVectorEnv(num_envs=0)
 
 
-def test_make_vec_options_level_steps_each_sub_env_until_its_own_options_end():
-    kwargs = dict(map_size=20, num_agents=3, max_episode_steps=40)
+OPTION_INFO_KEYS = (*INFO_KEYS, "needs_subgoal", "duration", "invalid_subgoal")
+
+
+def run_options_side_by_side(vec: OptionsVectorEnv, options: dict, seed: int, steps: int) -> dict[str, int]:
+    """Step `vec` and one `OptionsJointEnv` per sub-env with the same subgoals (mostly the route's, a
+    fifth random, some of those forbidden, so the shortest-route fallback runs); assert every output
+    is equal."""
+    b = vec.num_envs
+    singles = [OptionsJointEnv(**options) for _ in range(b)]
+    obs, info = vec.reset(seed=seed)
+    single_obs = [env.reset(seed=seed + i)[0] for i, env in enumerate(singles)]
+    rng = np.random.default_rng(seed)
+    pending = np.zeros(b, dtype=bool)
+    ends = {"terminated": 0, "truncated": 0, "invalid": 0}
+    for t in range(steps):
+        for i in range(b):
+            for key, value in single_obs[i].items():
+                assert np.array_equal(obs[key][i], value), (t, i, key)
+        mask = obs["action_mask"].astype(bool)
+        c = obs["heuristic"].shape[-1] // 2
+        route = mask.copy()
+        route[..., 1:] &= obs["heuristic"][..., c, c] == 1  # the env's route directions (and 0 at home)
+        allowed = np.where(route, rng.random(mask.shape), -1.0).argmax(-1)
+        actions = np.where(rng.random(allowed.shape) < 0.2, rng.integers(0, 5, allowed.shape), allowed)
+        obs, reward, term, trunc, info = vec.step(actions)
+        for i, env in enumerate(singles):
+            if pending[i]:  # NEXT_STEP: this step reset sub-env i, ignoring its actions
+                single_obs[i] = env.reset()[0]
+                assert reward[i] == 0.0 and not term[i] and not trunc[i]
+                continue
+            single_obs[i], r, te, tr, single_info = env.step(actions[i])
+            assert (r, te, tr) == (reward[i], term[i], trunc[i]), (t, i)
+            for key in OPTION_INFO_KEYS:
+                assert np.array_equal(single_info[key], info[key][i]), (t, i, key)
+            ends["invalid"] += int(single_info["invalid_subgoal"].sum())
+            if te or tr:
+                ends["terminated" if te else "truncated"] += 1
+                for key, value in env.core.metrics().items():
+                    np.testing.assert_equal(info["metrics"][key][i], value, err_msg=key)
+        pending = term | trunc
+    return ends
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        dict(map_size=20, num_agents=4, max_episode_steps=40, region_size=5),
+        dict(map_size=24, num_agents=6, max_episode_steps=60, region_size=6, region_progress_reward=0.5),
+    ],
+)
+def test_options_sub_envs_equal_single_envs_over_whole_episodes(options):
     vec = gymnasium.make_vec(
-        "mapf_regions_env/MAPFOptions-v0", num_envs=2, vectorization_mode="vector_entry_point", **kwargs
+        "mapf_regions_env/MAPFOptions-v0", num_envs=3, vectorization_mode="vector_entry_point", **options
     )
-    assert isinstance(vec, VectorEnv) and vec.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
-    obs, _ = vec.reset(seed=2)
-    single = gymnasium.make("mapf_regions_env/MAPFOptions-v0", disable_env_checker=True, **kwargs)
-    first, _ = single.reset(seed=3)
-    for key in first:
-        assert np.array_equal(obs[key][1], first[key])
-    total = np.zeros(2)
-    for _ in range(30):
-        obs, reward, term, trunc, _ = vec.step(np.zeros((2, 3), dtype=np.int64))
-        total += reward
-    assert np.isfinite(total).all()
+    assert isinstance(vec, OptionsVectorEnv) and vec.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+    ends = run_options_side_by_side(vec, options, seed=11, steps=120)
+    assert ends["terminated"] >= 5 and ends["truncated"] >= 2 and ends["invalid"] >= 10
+
+
+def test_options_vector_env_checks_its_input():
+    vec = OptionsVectorEnv(num_envs=2, map_size=20, num_agents=3, region_size=5)
+    obs, _ = vec.reset(seed=0)
+    assert vec.observation_space.contains(obs) and obs["heuristic"].shape == (2, 3, 4, 5, 5)
+    with pytest.raises(ValueError, match=r"shape \(2, 3\)"):
+        vec.step(np.zeros(3, dtype=np.int64))
+    with pytest.raises(ValueError, match="action 9 for agent 2 of env 1 is outside"):
+        vec.step(np.array([[0, 0, 0], [0, 0, 9]]))
+    strict = OptionsVectorEnv(num_envs=2, map_size=20, num_agents=3, region_size=5, invalid_subgoal="raise")
+    obs, _ = strict.reset(seed=0)
+    forbidden = np.where(obs["action_mask"] == 0, np.arange(5), -1).max(-1)
+    before = strict.core.core.pos.copy()
+    with pytest.raises(ValueError, match=r"subgoal direction \d for agent 0 of env 0 in region \d+ is not"):
+        strict.step(np.maximum(forbidden, 0))
+    assert np.array_equal(strict.core.core.pos, before) and strict.core.core.t.tolist() == [0, 0]
+    with pytest.raises(ValueError, match="low_level must be a callable"):
+        OptionsVectorEnv(num_envs=2, low_level=3)

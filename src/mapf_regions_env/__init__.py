@@ -61,7 +61,7 @@ def _register() -> None:
         (
             "mapf_regions_env/MAPFOptions-v0",
             "envs.options:OptionsJointEnv",
-            "envs.batched:options_vector_env",
+            "envs.batched_options:OptionsVectorEnv",
             "options_parallel_env",
             "options_env",
         ),

@@ -6,8 +6,10 @@ cells, agents and heuristic slots live at offsets b * H * W, b * M and b * S of 
 conflict resolution, the FoV gathers, the rewards and the subgoal rule run once over all agents: no
 move, claim or gather crosses instances. Each sub-instance is reset by its own `MAPFCore` (same
 instance, same regions, heuristics and subgoals, same generator), and then behaves exactly like the
-single env reset with that seed. Only the env's own subgoal rule is supported (no meta controller)
-and every heuristic map must fit the cache budget (they are all computed at reset).
+single env reset with that seed. Only the env's own subgoal rule is supported (no meta controller);
+with ``auto_subgoals=False`` (the options level, `batched_options`) the caller sets subgoals with
+`set_subgoals`, as on `MAPFCore`. Every heuristic map must fit the cache budget (they are all
+computed at reset).
 """
 
 from __future__ import annotations
@@ -31,11 +33,19 @@ NO_ROUTE = np.iinfo(np.int64).max // 4  # route cost of a part slot past an inst
 class BatchedCore:
     """`num_envs` independent `MAPFCore` episodes as (B, M) arrays, stepped by one vectorised call."""
 
-    def __init__(self, config: EnvConfig, num_envs: int, block_size: int = 1024, headroom: float = 0.25):
+    def __init__(
+        self,
+        config: EnvConfig,
+        num_envs: int,
+        block_size: int = 1024,
+        headroom: float = 0.25,
+        auto_subgoals: bool = True,
+    ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
         self.num_envs = b = int(num_envs)
-        self.cores = [MAPFCore(config) for _ in range(b)]
+        self.auto_subgoals = auto_subgoals
+        self.cores = [MAPFCore(config, auto_subgoals=auto_subgoals) for _ in range(b)]
         self.config = cfg = self.cores[0].config
         self.num_agents = m = cfg.num_agents
         self.height, self.width = h, w = cfg.map_size
@@ -91,6 +101,8 @@ class BatchedCore:
             ("goal_slot", np.int64),
             ("slot", np.int64),  # global slot: instance * slot capacity + the instance's own slot
             ("collided", bool),
+            ("arrived", bool),  # stepped onto its goal in the last step
+            ("needs_subgoal", bool),  # auto_subgoals=False: its option ended, it waits for set_subgoals
             ("paid_goal", bool),
         ):
             setattr(self, name, np.zeros(n, dtype=dtype))
@@ -147,6 +159,7 @@ class BatchedCore:
         # crossings' distance from the goal; `routing.route_choice` takes the cheapest)
         self.choice_edge = np.full((n, c["parts"], 4), -1, dtype=np.int64)
         self.choice_cost = np.full((n, c["parts"], 4), NO_ROUTE, dtype=np.int64)
+        self.part_edges = np.zeros((b, c["parts"], 5), dtype=bool)  # `Regions.part_edges` per instance
         self.edge_dst = np.zeros((b, c["edges"]), dtype=np.int64)
         self.edge_slot = np.zeros((b, c["edges"]), dtype=np.int64)
         self.num_edges = np.zeros(b, dtype=np.int64)
@@ -171,6 +184,8 @@ class BatchedCore:
         self.cell_part[cells] = reg.cell_part
         p, e = reg.num_parts, reg.num_edges
         self.num_edges[i] = e
+        self.part_edges[i] = False
+        self.part_edges[i, :p] = reg.part_edges
         self.edge_dst[i, :e] = reg.edge_dst
         self.edge_slot[i, :e] = cache.key_slot[:e]
         agents = slice(i * m, (i + 1) * m)
@@ -201,8 +216,8 @@ class BatchedCore:
         self.t[i] = 0
         self.collisions_agents[i] = self.collisions_obstacles[i] = 0
         self.num_on_goal[i] = sim.num_on_goal
-        self.collided[a] = False
-        for name in ("region", "part", "sub_part", "sub_dir", "sub_target", "came_from"):
+        self.collided[a] = self.arrived[a] = False
+        for name in ("region", "part", "sub_part", "sub_dir", "sub_target", "came_from", "needs_subgoal"):
             getattr(self, name)[a] = getattr(core, name)
         self.goal_part[a] = core.routes.goal_part
         self.goal_origin[a] = core.goal_origin
@@ -222,12 +237,20 @@ class BatchedCore:
         self._cell_region[i * hw : (i + 1) * hw] = core.regions.cell_region_flat
 
     # ------------------------------------------------------------------- step
-    def step(self, actions: np.ndarray, frozen: np.ndarray | None = None) -> np.ndarray:
+    def step(
+        self, actions: np.ndarray, frozen: np.ndarray | None = None, active: np.ndarray | None = None
+    ) -> np.ndarray:
         """Advance every instance one primitive step with (B, M) int64 actions; returns (B, M) rewards.
-        `frozen` instances (about to be reset) draw nothing from their generators."""
+        `frozen` instances (about to be reset) draw nothing from their generators. Instances outside
+        `active` ((B,) bool, default all) do not take this step: their agents stay, their clock, counts
+        and last-step flags (``collided``, ``arrived``) are left as they were (their rewards are 0)."""
         cfg = self.config
         b, m = self.num_envs, self.num_agents
         a = actions.reshape(-1)
+        resting = None
+        if active is not None and not active.all():
+            resting = ~active[self.inst]
+            a = np.where(resting, 0, a)  # staying agents never conflict, and instances never meet
         pos = self.pos
         channels = None
         if cfg.progress_reward:
@@ -263,7 +286,7 @@ class BatchedCore:
         flat[self._grid_index[target]] = 2
         self.pos = target
         self.row, self.col = self._cell_row[target], self._cell_col[target]
-        self.t += 1
+        self.t += 1 if resting is None else active
         on_goal = target == self.goal
         arrived = on_goal > self.on_goal
         self.arrival[arrived] = self.t[self.inst[arrived]]
@@ -273,7 +296,11 @@ class BatchedCore:
         self.collisions_agents += ca
         self.collisions_obstacles += co
         collided = hit_obstacle | hit_agent
-        self.collided = collided
+        if resting is None:
+            self.collided, self.arrived = collided, arrived
+        else:
+            self.collided = np.where(resting, self.collided, collided)
+            self.arrived = np.where(resting, self.arrived, arrived)
         # --- the intrinsic reward (rewards.IntrinsicReward), per instance
         region = self._cell_region[target].astype(np.int64)
         changed = region != self.region
@@ -306,6 +333,8 @@ class BatchedCore:
                 rewards = rewards + bonus
             rewards[collided] = cfg.collision_penalty
             rewards = rewards.reshape(b, m)
+        if resting is not None:
+            rewards = np.where(active[:, None], rewards, 0.0)
         self.rewards = rewards
         # --- subgoals of the agents that entered another region (the env's own rule)
         if any_changed:
@@ -314,6 +343,8 @@ class BatchedCore:
             moved_on = np.flatnonzero(changed)
             self.part[moved_on] = self.cell_part[target[moved_on]]
             self._route_subgoals(moved_on, frozen)
+        if not self.auto_subgoals and (any_changed or np.count_nonzero(arrived)):
+            self.needs_subgoal |= changed | (arrived & (self.sub_dir == 0))
         return rewards
 
     def _undo_vertex_conflicts(
@@ -375,8 +406,9 @@ class BatchedCore:
         self._used += count
         return self._block[inst[:, None], idx]
 
-    def _route_subgoals(self, g: np.ndarray, frozen: np.ndarray | None) -> None:
-        """`routing.route_choice` + `MAPFCore.set_subgoals` for global agents `g` (ascending)."""
+    def route_choice(self, g: np.ndarray, frozen: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """`routing.route_choice` for global agents `g` (ascending), 0 (no edge) in the goal part, as
+        `MAPFCore._meta_directions` with the env's rule: (directions, part edges)."""
         inst = self.inst[g]
         part = self.part[g]
         away = part != self.goal_part[g]
@@ -388,11 +420,33 @@ class BatchedCore:
             pick = np.argmin(cost + self._noise(inst[away], frozen) * 0.5, axis=1)
             d[away] = pick + 1
             edge[away] = self.choice_edge[ga, pa, pick]
+        return d, edge
+
+    def valid_directions(self, g: np.ndarray) -> np.ndarray:
+        """(k, 5) bool, `MAPFCore.valid_directions` of global agents `g`."""
+        part = self.part[g]
+        mask = self.part_edges[self.inst[g], part]
+        mask[:, 0] = part == self.goal_part[g]
+        return mask
+
+    def set_subgoals(self, g: np.ndarray, directions: np.ndarray) -> None:
+        """`MAPFCore.set_subgoals` of global agents `g` with valid directions (0 = goal vertex, 1..4)."""
+        d = np.asarray(directions, dtype=np.int64)
+        edge = np.where(d > 0, self.choice_edge[g, self.part[g], np.maximum(d - 1, 0)], -1)
+        self._set_subgoals(g, d, edge)
+
+    def _route_subgoals(self, g: np.ndarray, frozen: np.ndarray | None) -> None:
+        """`routing.route_choice` + `MAPFCore.set_subgoals` for global agents `g` (ascending)."""
+        self._set_subgoals(g, *self.route_choice(g, frozen))
+
+    def _set_subgoals(self, g: np.ndarray, d: np.ndarray, edge: np.ndarray) -> None:
+        inst, part = self.inst[g], self.part[g]
         region = self.region[g]
         next_part = np.where(d == 0, part, self.edge_dst[inst, edge])
         self.sub_dir[g] = d
         self.sub_target[g] = self._regions.neighbor[region, d]
         self.sub_part[g] = next_part
+        self.needs_subgoal[g] = False
         if self.config.goal_approach:
             gm = next_part == self.goal_part[g]
         else:
@@ -489,39 +543,13 @@ class BatchedCore:
         return out.reshape(3, self.num_envs, self.height, self.width).transpose(1, 0, 2, 3).copy()
 
 
-class PrimitiveVectorEnv(VectorEnv):
-    """The gymnasium joint view (`PrimitiveJointEnv`) of `num_envs` instances as one `VectorEnv`.
-
-    Autoreset: `AutoresetMode.NEXT_STEP` (gymnasium's default): the step after sub-env i terminated or
-    truncated resets it (its actions are ignored) and returns its first observation, reward 0 and
-    neither flag. `reset(seed=s)` seeds sub-env i with s + i; a sub-env's later resets draw the next
-    instances of its own generator, exactly as the single env's unseeded resets. Rewards are
-    `rewards.team_reward` per sub-env; infos hold the (num_envs, M) per-agent arrays of the single env
-    (each with its `_key` mask) and, where an episode ended this step, `metrics` of that episode.
-    """
+class BatchedVectorEnv(VectorEnv):
+    """What both levels' vector envs share: seeding, NEXT_STEP autoreset and the infos, over a batched
+    core with ``reset(seed, envs)``, ``step``-time ``terminated`` / ``truncated``, ``observe``,
+    ``agent_info`` and ``metrics``. Subclasses set `core` and the spaces, and define `step`."""
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
-
-    def __init__(self, num_envs: int = 1, max_cycles: int | None = None, **options: Any):
-        if options.pop("render_mode", None) is not None:
-            raise ValueError("render_mode: the vector env does not render; render a single env")
-        for name in ("instance", "meta_controller"):
-            if options.get(name) is not None:
-                raise ValueError(
-                    f"{name}: the vector env draws its own instances with the env's own subgoal rule"
-                )
-            options.pop(name, None)
-        config = make_core(None, None, max_cycles, options).config
-        self.core = BatchedCore(config, num_envs)
-        self.num_envs = self.core.num_envs
-        self.config = self.core.config
-        m = self.core.num_agents
-        self.single_observation_space = joint_observation_space(m, self.config.fov)
-        self.single_action_space = spaces.MultiDiscrete([5] * m)
-        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self.render_mode = None
-        self._autoreset = np.zeros(self.num_envs, dtype=bool)
+    core: Any
 
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
         if isinstance(seed, (list, tuple)):
@@ -536,15 +564,12 @@ class PrimitiveVectorEnv(VectorEnv):
         if base is not None:
             self._np_random, self._np_random_seed = gymnasium.utils.seeding.np_random(base)
             self.action_space.seed(base)
-        self._autoreset[:] = False
+        self._autoreset = np.zeros(self.num_envs, dtype=bool)
         return self.core.observe(), self._info(np.zeros((self.num_envs, self.core.num_agents)), None)
 
-    def step(self, actions):
+    def _ended(self, rewards: np.ndarray, again: np.ndarray) -> tuple:
+        """After a step: the episode-end flags and metrics, then the NEXT_STEP resets of `again`."""
         core = self.core
-        if not core.loaded.all():
-            raise RuntimeError("call reset() before step()")
-        again = self._autoreset
-        rewards = core.step(core.check_actions(actions), frozen=again if again.any() else None)
         term, trunc = core.terminated.copy(), core.truncated.copy()
         done = term | trunc
         metrics = core.metrics() if done.any() else None
@@ -568,18 +593,48 @@ class PrimitiveVectorEnv(VectorEnv):
         return info
 
 
-def options_vector_env(num_envs: int = 1, **options: Any) -> VectorEnv:
-    """The options level (`OptionsJointEnv`) of `num_envs` instances: gymnasium's `SyncVectorEnv`, so
-    each sub-env runs its own low level until its own options end (a Python loop over the sub-envs, not
-    the batched core); NEXT_STEP autoreset, sub-env i of `reset(seed=s)` seeded with s + i."""
-    from functools import partial
+def check_vector_options(options: dict[str, Any]) -> None:
+    """Drop the options a vector env does not take (ValueError for a given instance, meta controller or
+    render mode): it draws its own instances, with the env's own subgoal rule."""
+    if options.pop("render_mode", None) is not None:
+        raise ValueError("render_mode: the vector env does not render; render a single env")
+    for name in ("instance", "meta_controller"):
+        if options.get(name) is not None:
+            raise ValueError(
+                f"{name}: the vector env draws its own instances with the env's own subgoal rule"
+            )
+        options.pop(name, None)
 
-    from gymnasium.vector import SyncVectorEnv
 
-    from .options import OptionsJointEnv
+class PrimitiveVectorEnv(BatchedVectorEnv):
+    """The gymnasium joint view (`PrimitiveJointEnv`) of `num_envs` instances as one `VectorEnv`.
 
-    if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-        raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
-    make = partial(OptionsJointEnv, **options)
-    make().close()  # bad options raise here, with the single env's message
-    return SyncVectorEnv([make] * int(num_envs), autoreset_mode=AutoresetMode.NEXT_STEP)
+    Autoreset: `AutoresetMode.NEXT_STEP` (gymnasium's default): the step after sub-env i terminated or
+    truncated resets it (its actions are ignored) and returns its first observation, reward 0 and
+    neither flag. `reset(seed=s)` seeds sub-env i with s + i; a sub-env's later resets draw the next
+    instances of its own generator, exactly as the single env's unseeded resets. Rewards are
+    `rewards.team_reward` per sub-env; infos hold the (num_envs, M) per-agent arrays of the single env
+    (each with its `_key` mask) and, where an episode ended this step, `metrics` of that episode.
+    """
+
+    def __init__(self, num_envs: int = 1, max_cycles: int | None = None, **options: Any):
+        check_vector_options(options)
+        config = make_core(None, None, max_cycles, options).config
+        self.core = BatchedCore(config, num_envs)
+        self.num_envs = self.core.num_envs
+        self.config = self.core.config
+        m = self.core.num_agents
+        self.single_observation_space = joint_observation_space(m, self.config.fov)
+        self.single_action_space = spaces.MultiDiscrete([5] * m)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.render_mode = None
+        self._autoreset = np.zeros(self.num_envs, dtype=bool)
+
+    def step(self, actions):
+        core = self.core
+        if not core.loaded.all():
+            raise RuntimeError("call reset() before step()")
+        again = self._autoreset
+        rewards = core.step(core.check_actions(actions), frozen=again if again.any() else None)
+        return self._ended(rewards, again)

@@ -132,6 +132,7 @@ class OptionsCore:
             self.decided_part[deciding] = core.part[deciding]
             self.duration[deciding] = 0
             self.pending_reward[deciding] = 0.0
+            self.primitive_obs = core.observe()  # the new subgoals' heuristic channels
         while True:
             # the low level sees the stacked primitive observations plus every agent's cell
             low = np.asarray(self.low_level({**self.primitive_obs, "position": core.positions()}))
