@@ -116,6 +116,25 @@ def test_needs_subgoal_exactly_when_an_option_ends_and_f_once_per_arrival():
     assert env.core.sub_dir[1] == 0
 
 
+def test_the_low_level_sees_the_observation_of_the_subgoals_just_set():
+    """After a decision the low level's first primitive observation carries the new subgoals'
+    heuristic channels (not those of the route subgoal set when the agent entered its region)."""
+    seen = []
+
+    def low_level(obs):
+        now = env.options.core.observe()
+        seen.append(all(np.array_equal(obs[key], now[key]) for key in now))
+        return np.zeros(len(obs["action_mask"]), dtype=np.int64)
+
+    env = OptionsJointEnv(low_level=low_level, **SMALL)
+    obs, _ = env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    for _ in range(5):  # random allowed directions: most differ from the route's
+        mask = obs["action_mask"].astype(bool)
+        obs, *_ = env.step(np.where(mask, rng.random(mask.shape), -1.0).argmax(-1))
+    assert len(seen) >= 5 and all(seen)
+
+
 def test_region_progress_reward_by_hand():
     # a corridor of three 3-cell regions; agent 0 starts in the middle one, its goal in the right one
     inst = make_instance(".........", [(0, 4), (0, 8)], [(0, 7), (0, 8)])
