@@ -42,4 +42,5 @@ upper:                      # IQL meta controller over region subgoals, prioriti
   double_dqn: true
   max_grad_norm: 10.0
   episodes_per_iteration: 1  # options-env episodes per iteration (not in the paper)
+  num_envs: 1                # of those, played at once as one BatchedOptionsEnv (must divide them)
   total_episodes: 0          # upper-only runs (lower_checkpoint): options-env episodes; 0 = until max_train_time_s

@@ -1,4 +1,5 @@
-"""The primitive level of B instances as one TorchRL `EnvBase` over `BatchedCore`: batch size [B].
+"""Both levels of B instances as TorchRL `EnvBase`s: `BatchedMAPFEnv` (the primitive level, over
+`BatchedCore`) and `BatchedOptionsEnv` (the options level, over `BatchedOptionsCore`); batch size [B].
 
 No PettingZoo, no per-agent code and no transforms between the env's stacked arrays and the
 tensordict: each step copies every key once. The keys, shapes (with a leading B) and dtypes are those
@@ -23,6 +24,8 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from mapf_regions_env.envs.batched import BatchedCore
+from mapf_regions_env.envs.batched_options import BatchedLowLevelFn, BatchedOptionsCore
+from mapf_regions_env.envs.options import make_options_core
 from mapf_regions_env.envs.primitive import make_core
 from mapf_regions_env.simulator import METRIC_NAMES
 
@@ -36,35 +39,38 @@ INFO_DTYPES = {
     "subgoal_direction": torch.int64,
     "collided": torch.bool,
 }
+OPTIONS_INFO_DTYPES = {
+    **INFO_DTYPES,
+    "needs_subgoal": torch.bool,
+    "duration": torch.int64,
+    "invalid_subgoal": torch.bool,
+}
 OBS_KEYS = ("agents", "heuristic", "obstacles")
+OPTIONS_OBS_KEYS = ("agents", "came_from", "heuristic", "off_map", "targets")
 
 
-class BatchedMAPFEnv(EnvBase):
-    """`num_envs` primitive-level MAPF instances stepped by one vectorised call (see the module doc).
+def _env_options(env_options: Mapping[str, Any] | None, cls: str) -> tuple[dict[str, Any], int | None]:
+    """(`env_options` without ``max_cycles``, ``max_cycles``); a ValueError for what a batch cannot take."""
+    options = dict(env_options or {})
+    for name in ("instance", "meta_controller", "render_mode", "low_level"):
+        if options.get(name) is not None:
+            raise ValueError(f"{name}: {cls} draws its own instances with the env's own rule")
+        options.pop(name, None)
+    return options, options.pop("max_cycles", None)
 
-    `env_options`: `mapf_regions_env.parallel_env` keywords (``map_size``, ``num_agents``, ``fov``,
-    ``max_cycles``, ...; no ``instance`` or ``meta_controller``). `metrics` / `position` as in
-    `make_primitive_env`.
-    """
+
+class _BatchedLevelEnv(EnvBase):
+    """What both batched levels share: batch size [B], the agent group, info, done and reward specs,
+    seeding and partial resets, and one copy per key from the core's arrays to the tensordict."""
+
+    info_dtypes: Mapping[str, torch.dtype] = INFO_DTYPES
+    obs_keys: tuple[str, ...] = OBS_KEYS
 
     def __init__(
-        self,
-        num_envs: int,
-        env_options: Mapping[str, Any] | None = None,
-        device: str | torch.device = "cpu",
-        seed: int | None = None,
-        metrics: bool = True,
-        position: bool = True,
+        self, core: Any, device: str | torch.device, seed: int | None, metrics: bool, position: bool
     ):
-        options = dict(env_options or {})
-        for name in ("instance", "meta_controller", "render_mode"):
-            if options.get(name) is not None:
-                raise ValueError(f"{name}: BatchedMAPFEnv draws its own instances with the env's own rule")
-            options.pop(name, None)
-        max_cycles = options.pop("max_cycles", None)
-        config = make_core(None, None, max_cycles, options).config
-        self.core = BatchedCore(config, num_envs)
-        super().__init__(device=device, batch_size=torch.Size([self.core.num_envs]))
+        self.core = core
+        super().__init__(device=device, batch_size=torch.Size([core.num_envs]))
         self.metrics = metrics
         self.position = position
         self._make_specs()
@@ -73,28 +79,32 @@ class BatchedMAPFEnv(EnvBase):
         if seed is not None:
             self.set_seed(seed)
 
+    @property
+    def sim(self) -> BatchedCore:
+        """The batched simulator (positions, state, map size)."""
+        return self.core
+
+    def _observation_spec(self) -> Composite:
+        """The (B, M) spec of ``(GROUP, "observation")``."""
+        raise NotImplementedError
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        """The core's (B, M, ...) observations, ``action_mask`` among them."""
+        return self.core.observe()
+
     # ------------------------------------------------------------------ specs
     def _make_specs(self) -> None:
-        b, m, fov = self.core.num_envs, self.core.num_agents, self.core.fov
-        h, w = self.core.height, self.core.width
+        b, m = self.core.num_envs, self.core.num_agents
+        h, w = self.sim.height, self.sim.width
         dev = self.device
-
-        def box(*shape):
-            return Bounded(low=0, high=1, shape=(b, m, *shape), dtype=torch.uint8, device=dev)
-
-        observation = Composite(
-            agents=box(fov, fov),
-            heuristic=box(4, fov, fov),
-            obstacles=box(fov, fov),
-            shape=(b, m),
-            device=dev,
-        )
-        info = {key: Unbounded(shape=(b, m), dtype=dtype, device=dev) for key, dtype in INFO_DTYPES.items()}
+        info = {
+            key: Unbounded(shape=(b, m), dtype=dtype, device=dev) for key, dtype in self.info_dtypes.items()
+        }
         if self.metrics:
             for name in METRIC_NAMES:
                 info[METRICS_PREFIX + name] = Unbounded(shape=(b, m), dtype=torch.float32, device=dev)
         group = {
-            "observation": observation,
+            "observation": self._observation_spec(),
             "action_mask": Categorical(n=2, shape=(b, m, 5), dtype=torch.bool, device=dev),
             "info": Composite(info, shape=(b, m), device=dev),
         }
@@ -162,17 +172,11 @@ class BatchedMAPFEnv(EnvBase):
         falses = np.zeros(self.core.num_envs, dtype=bool)
         return self._output(falses, falses, None)
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get((GROUP, "action"))
-        actions = action.detach().cpu().numpy().astype(np.int64, copy=False)
-        rewards = self.core.step(self.core.check_actions(actions))
-        return self._output(self.core.terminated, self.core.truncated, rewards)
-
     def _output(self, term: np.ndarray, trunc: np.ndarray, rewards: np.ndarray | None) -> TensorDictBase:
         core, dev = self.core, self.device
         b, m = core.num_envs, core.num_agents
-        obs = core.observe()
-        mask = torch.from_numpy(obs["action_mask"]).to(dev, torch.bool)
+        obs = self._observe()
+        mask = torch.from_numpy(np.asarray(obs["action_mask"])).to(dev, torch.bool)
         info = {key: torch.from_numpy(value).to(dev) for key, value in core.agent_info().items()}
         if self.metrics:
             for name, value in core.metrics().items():
@@ -181,13 +185,15 @@ class BatchedMAPFEnv(EnvBase):
                 )
         group: dict[str, Any] = {
             "observation": TensorDict(
-                {key: torch.from_numpy(obs[key]).to(dev) for key in OBS_KEYS}, batch_size=(b, m), device=dev
+                {key: torch.from_numpy(obs[key]).to(dev) for key in self.obs_keys},
+                batch_size=(b, m),
+                device=dev,
             ),
             "action_mask": mask,
             "info": TensorDict(info, batch_size=(b, m), device=dev),
         }
         if self.position:
-            group["position"] = torch.from_numpy(core.positions()).to(dev)
+            group["position"] = torch.from_numpy(self.sim.positions()).to(dev)
         term_t = torch.from_numpy(np.ascontiguousarray(term)).to(dev)[:, None]
         trunc_t = torch.from_numpy(np.ascontiguousarray(trunc)).to(dev)[:, None]
         done_t = term_t | trunc_t
@@ -200,7 +206,7 @@ class BatchedMAPFEnv(EnvBase):
         return TensorDict(
             {
                 GROUP: TensorDict(group, batch_size=(b, m), device=dev),
-                "state": torch.from_numpy(core.state()).to(dev),
+                "state": torch.from_numpy(self.sim.state()).to(dev),
                 "done": done_t,
                 "terminated": term_t,
                 "truncated": trunc_t,
@@ -208,3 +214,116 @@ class BatchedMAPFEnv(EnvBase):
             batch_size=(b,),
             device=dev,
         )
+
+
+class BatchedMAPFEnv(_BatchedLevelEnv):
+    """`num_envs` primitive-level MAPF instances stepped by one vectorised call (see the module doc).
+
+    `env_options`: `mapf_regions_env.parallel_env` keywords (``map_size``, ``num_agents``, ``fov``,
+    ``max_cycles``, ...; no ``instance`` or ``meta_controller``). `metrics` / `position` as in
+    `make_primitive_env`.
+    """
+
+    def __init__(
+        self,
+        num_envs: int,
+        env_options: Mapping[str, Any] | None = None,
+        device: str | torch.device = "cpu",
+        seed: int | None = None,
+        metrics: bool = True,
+        position: bool = True,
+    ):
+        options, max_cycles = _env_options(env_options, "BatchedMAPFEnv")
+        config = make_core(None, None, max_cycles, options).config
+        super().__init__(BatchedCore(config, num_envs), device, seed, metrics, position)
+
+    def _observation_spec(self) -> Composite:
+        b, m, fov = self.core.num_envs, self.core.num_agents, self.core.fov
+        dev = self.device
+
+        def box(*shape):
+            return Bounded(low=0, high=1, shape=(b, m, *shape), dtype=torch.uint8, device=dev)
+
+        return Composite(
+            agents=box(fov, fov),
+            heuristic=box(4, fov, fov),
+            obstacles=box(fov, fov),
+            shape=(b, m),
+            device=dev,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        core = self.core
+        action = tensordict.get((GROUP, "action"))
+        actions = action.detach().cpu().numpy().astype(np.int64, copy=False)
+        rewards = core.step(core.check_actions(actions))
+        return self._output(core.terminated, core.truncated, rewards)
+
+
+class BatchedOptionsEnv(_BatchedLevelEnv):
+    """`num_envs` options-level instances as one TorchRL env over `BatchedOptionsCore`: batch size [B],
+    the keys, shapes (with a leading B) and dtypes of `helsa_torchrl.envs.make_options_env`.
+
+    Each step gives the deciding agents of every sub-env their subgoals, then that sub-env's low level
+    drives it until one of its options ends (the primitive steps of all sub-envs still running are one
+    vectorised call). `low_level`: a batched low level ((B, M, ...) primitive observations,
+    ``position`` and ``active`` -> (B, M) moves, e.g. `helsa_torchrl.models.BatchedLowLevel`); None is
+    one seeded `GreedyController` per sub-env. Sub-env i of ``set_seed(s)`` starts the episode of
+    ``make_options_env(...).reset(seed=s + i)``. Done sub-envs, and those a partial step (``"_step"``,
+    as `rollout(break_when_all_done=True)` sends) leaves out, rest until reset.
+    """
+
+    info_dtypes = OPTIONS_INFO_DTYPES
+    obs_keys = OPTIONS_OBS_KEYS
+
+    @property
+    def sim(self) -> BatchedCore:
+        return self.core.core
+
+    def __init__(
+        self,
+        num_envs: int,
+        env_options: Mapping[str, Any] | None = None,
+        low_level: BatchedLowLevelFn | None = None,
+        device: str | torch.device = "cpu",
+        seed: int | None = None,
+        metrics: bool = True,
+        position: bool = True,
+    ):
+        options, max_cycles = _env_options(env_options, "BatchedOptionsEnv")
+        single = make_options_core(None, None, max_cycles, options)  # bad options raise here
+        self.view = single.config.region_view
+        core = BatchedOptionsCore(single.core.config, single.config, num_envs, low_level)
+        super().__init__(core, device, seed, metrics, position)
+
+    def _observation_spec(self) -> Composite:
+        b, m, v = self.core.num_envs, self.core.num_agents, self.view
+        dev = self.device
+
+        def grid(dtype, *shape, high=1):
+            return Bounded(low=0, high=high, shape=(b, m, *shape), dtype=dtype, device=dev)
+
+        return Composite(
+            agents=grid(torch.int32, v, v, high=m),
+            targets=grid(torch.int32, v, v, high=m),
+            heuristic=grid(torch.uint8, 4, v, v),
+            off_map=grid(torch.uint8, v, v),
+            came_from=grid(torch.int8, 5),
+            shape=(b, m),
+            device=dev,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        core = self.core
+        active = ~(core.terminated | core.truncated)
+        partial = tensordict.get("_step", None)
+        # rollout(break_when_all_done=True) writes "_neg_step" beside every done key but pops only the
+        # root one; the group's would reach the stacked rows (only those after a sub-env ended: KeyError)
+        tensordict.pop((GROUP, "_neg_step"), None)
+        if partial is not None:
+            active &= partial.reshape(-1).cpu().numpy()
+        actions = tensordict.get((GROUP, "action")).detach().cpu().numpy().astype(np.int64, copy=False)
+        rewards = np.zeros((core.num_envs, core.num_agents))
+        if active.any():
+            rewards, _ = core.step(actions, active=active)
+        return self._output(core.terminated, core.truncated, rewards)

@@ -125,7 +125,8 @@ class UpperLevelSchema:
 
     Paper: batch 32, gamma 0.99, 2-step TD. Steps here are upper-level decisions (one per agent and
     option). `target_update_interval` counts gradient updates. Each training iteration plays
-    `episodes_per_iteration` options-env episodes and, as Algorithm 1, takes one gradient step per
+    `episodes_per_iteration` options-env episodes (`num_envs` at a time: one `BatchedOptionsEnv`, the
+    actor below driving their agents in one batch) and, as Algorithm 1, takes one gradient step per
     stored decision once `learning_starts` decisions are in the buffer. `margin_coef` > 0 adds DQfD's
     large-margin term towards the shortest region route's choices (`IQLLoss`), a warm start that
     every decision is labelled for (the route is known at every state, as PIBT is for the lower level).
@@ -148,6 +149,7 @@ class UpperLevelSchema:
     double_dqn: bool = True
     max_grad_norm: float = 10.0
     episodes_per_iteration: int = 1  # options-env episodes per training iteration (not in the paper)
+    num_envs: int = 1  # options-env instances played at once (one BatchedOptionsEnv); divides the above
     total_episodes: int = 0  # options-env episodes of an upper-only run (`lower_checkpoint`); 0: time cap
     margin_coef: float = 0.0  # >0: DQfD's large-margin term towards the shortest route (not in the paper)
     margin: float = 0.8  # that term's margin
@@ -560,6 +562,17 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
     at_least("algorithm.upper.target_update_interval", up.target_update_interval, 1)
     positive("algorithm.upper.max_grad_norm", up.max_grad_norm)
     at_least("algorithm.upper.episodes_per_iteration", up.episodes_per_iteration, 1)
+    at_least("algorithm.upper.num_envs", up.num_envs, 1)
+    if (
+        _is_int(up.num_envs)
+        and _is_int(up.episodes_per_iteration)
+        and up.episodes_per_iteration % up.num_envs
+    ):
+        bad(
+            "algorithm.upper.num_envs",
+            up.num_envs,
+            f"must divide algorithm.upper.episodes_per_iteration = {up.episodes_per_iteration}",
+        )
     at_least("algorithm.upper.total_episodes", up.total_episodes, 0)
 
     # model

@@ -60,6 +60,7 @@ from .modules.policy import (
 from .schedules import check_epsilon
 
 __all__ = [
+    "BatchedLowLevel",
     "CheckpointPolicyFactory",
     "Decision",
     "HELSAPolicy",
@@ -410,7 +411,21 @@ class HELSAPolicy:
 
     @torch.no_grad()
     def low_level(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        td, tensors = self._primitive_td(self._marked(obs) if self.priority_marks else obs)
+        action, logits = self.moves(self._marked(obs) if self.priority_marks else obs, obs)
+        if self._shield is None:
+            return action.numpy().astype(np.int64)
+        probs = torch.softmax(logits.double(), dim=-1)  # masked moves: 0
+        if not self.greedy:  # the sampled move first, the others by probability
+            probs = probs + torch.nn.functional.one_hot(action, N_ACTIONS)
+        return self._shield(probs.numpy(), obs)
+
+    @torch.no_grad()
+    def moves(
+        self, marked: dict[str, np.ndarray], obs: dict[str, np.ndarray]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(moves, the logits they were drawn from) for the (already marked) observations `marked` of
+        M agents, or of (A, M) agents of A instances at once (`BatchedLowLevel`); `obs` unmarked."""
+        td, tensors = self._primitive_td(marked)
         mode = ExplorationType.DETERMINISTIC if self.greedy else ExplorationType.RANDOM
         was_training = self.actor.training
         if self.greedy and was_training:
@@ -431,12 +446,7 @@ class HELSAPolicy:
             logits = decoding_logits(logits, seen, temperature, self.occupied_penalty)
             sampled = not self.greedy
             action = torch.distributions.Categorical(logits=logits).sample() if sampled else logits.argmax(-1)
-        if self._shield is None:
-            return action.numpy().astype(np.int64)
-        probs = torch.softmax(logits.double(), dim=-1)  # masked moves: 0
-        if not self.greedy:  # the sampled move first, the others by probability
-            probs = probs + torch.nn.functional.one_hot(action, N_ACTIONS)
-        return self._shield(probs.numpy(), obs)
+        return action, logits
 
     def _marked(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """`obs` with its agents channel marked by priority (and intent): the given ones or our own."""
@@ -452,16 +462,16 @@ class HELSAPolicy:
     def _primitive_td(self, obs: dict[str, np.ndarray]) -> tuple[TensorDict, dict[str, torch.Tensor]]:
         """(the actor's input tensordict on `device`, the observation tensors on the CPU)."""
         tensors = {key: torch.as_tensor(np.ascontiguousarray(obs[key])) for key in PRIMITIVE_OBS}
-        m = tensors["agents"].shape[0]
+        lead = tensors["agents"].shape[:-2]  # (M,) or (A, M)
         group = TensorDict(
             {
-                "observation": TensorDict(tensors, [m]),
+                "observation": TensorDict(tensors, lead),
                 "action_mask": torch.as_tensor(np.asarray(obs["action_mask"])).to(torch.bool),
                 "position": torch.as_tensor(np.asarray(obs["position"])).to(torch.int64),
             },
-            [m],
+            lead,
         )
-        return TensorDict({GROUP: group}, []).to(self.device), tensors
+        return TensorDict({GROUP: group}, lead[:-1]).to(self.device), tensors
 
     def _run_actor(self, td: TensorDict, tensors: dict[str, torch.Tensor]) -> TensorDict:
         """The actor on `td`, with the encoder run only on the agents whose observation changed since
@@ -472,7 +482,7 @@ class HELSAPolicy:
         stage = logits.module[0] if isinstance(logits, TensorDictSequential) else None
         m = tensors["agents"].shape[0]
         plain = stage is None or list(stage.out_keys) != [(GROUP, "embedding")] or torch.is_grad_enabled()
-        if plain or m < _KEEP_MIN_AGENTS:
+        if plain or m < _KEEP_MIN_AGENTS or tensors["agents"].dim() != 3:  # (A, M, ...): no kept rows
             return self.actor(td)
         version = (id(stage), stage.training, *(p._version for p in stage.parameters()))
         kept = self._kept
@@ -494,6 +504,44 @@ class HELSAPolicy:
         for module in logits.module[1:]:
             td = module(td)
         return self.actor.module[-1](td)
+
+
+class BatchedLowLevel:
+    """A `HELSAPolicy`'s low level for B instances at once (the low level of
+    `mapf_regions_env.envs.batched_options.BatchedOptionsCore`): (B, M, ...) primitive observations,
+    ``position`` (B, M, 2) and ``active`` (B,) -> (B, M) moves, 0 for resting instances. The agents of
+    the active instances go through the actor as one (A, M) batch (communication stays within an
+    instance); each instance keeps its own observation marks (PIBT priorities belong to one episode),
+    seeded ``seed + i``. No shield (a training-time low level)."""
+
+    def __init__(self, policy: HELSAPolicy, num_envs: int, seed: int = 0):
+        if policy.shield is not None:
+            raise ValueError(f"BatchedLowLevel runs without a shield, got shield={policy.shield!r}")
+        self.policy = policy
+        self.marks = [
+            HELSAPolicy(
+                policy.actor,
+                meta_mode="goal",
+                seed=seed + i,
+                priority_marks=policy.priority_marks,
+                intent_marks=policy.intent_marks,
+            )
+            for i in range(num_envs)
+        ]
+
+    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        active = np.flatnonzero(obs["active"])
+        moves = np.zeros(np.shape(obs["action_mask"])[:2], dtype=np.int64)
+        if not active.size:
+            return moves
+        keys = (*PRIMITIVE_OBS, "action_mask", "position")
+        raw = {key: np.asarray(obs[key])[active] for key in keys}
+        marked = raw
+        if self.policy.priority_marks:
+            rows = [self.marks[i]._marked({key: raw[key][k] for key in keys}) for k, i in enumerate(active)]
+            marked = {**raw, "agents": np.stack([row["agents"] for row in rows])}
+        moves[active] = self.policy.moves(marked, raw)[0].numpy()
+        return moves
 
 
 def _changed_rows(tensors: dict[str, torch.Tensor], kept: dict[str, Any], m: int) -> np.ndarray:

@@ -82,6 +82,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torch import nn
 from torchrl.data import Categorical, Composite
+from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import HardUpdate, SoftUpdate, ValueEstimators
 from torchrl.record.loggers import get_logger
@@ -89,12 +90,20 @@ from tqdm import tqdm
 
 from mapf_regions_env.controllers import route_choices
 
+from .batched_env import BatchedOptionsEnv
 from .checkpoint import command_line, export_policy, load_checkpoint, save_checkpoint, source_commit
 from .collection import learned_subgoals, make_collector
 from .config import conf_dir, config_to_dict, env_kwargs, resolve_device, resolve_out_dir, validate
 from .envs import GROUP, make_options_env
 from .imitation import collect_rollouts, fit, make_buffer, make_expert
-from .models import HELSAPolicy, LearnedMetaController, Models, build_models, set_torch_threads
+from .models import (
+    BatchedLowLevel,
+    HELSAPolicy,
+    LearnedMetaController,
+    Models,
+    build_models,
+    set_torch_threads,
+)
 from .modules import retain_freed_memory
 from .modules.policy import upper_qvalue_actor
 from .objectives import (
@@ -139,7 +148,9 @@ def decision_spec(n_actions: int = 5) -> Composite:
 
 def decision_transitions(traj: TensorDictBase, group: str = GROUP) -> TensorDict:
     """Options-env rollout [T] (all M agents every row) -> one row per decision whose option ended [K],
-    with the shortest region route's choices (`route_choices`) beside the taken action.
+    with the shortest region route's choices (`route_choices`) beside the taken action. A rollout
+    [B, T] of B sub-envs (``break_when_all_done``) counts each sub-env's first episode, its B x M agents
+    as one group.
 
     The env applies an agent's action only where ``needs_subgoal`` was set; that option ends at the
     first row e >= t where the next ``needs_subgoal`` or ``done`` is set, and row e's ``next`` holds its
@@ -149,11 +160,18 @@ def decision_transitions(traj: TensorDictBase, group: str = GROUP) -> TensorDict
     marked ``done`` (terminated only if the episode terminated), so no window crosses two agents and a
     cut-off option bootstraps from its next observation. Options that never ended are dropped.
     """
-    g = traj.get(group)
+    g, nxt = traj.get(group), traj.get(("next", group))
+    alive = None
+    if traj.batch_dims == 2:  # [B, T] of `BatchedOptionsEnv`: sub-env b's agents are agents b * M + m
+        b, T, M = g.batch_size[:3]
+        alive = first_episode(traj).T.unsqueeze(-1).expand(T, b, M).reshape(T, b * M)
+        g = g.transpose(0, 1).reshape(T, b * M)
+        nxt = nxt.transpose(0, 1).reshape(T, b * M)
     T, M = g.batch_size[:2]
-    nxt = traj.get(("next", group))
     decide = g.get(("info", "needs_subgoal")).to(torch.bool)
     ends = nxt.get(("info", "needs_subgoal")).to(torch.bool) | nxt.get("done").squeeze(-1).to(torch.bool)
+    if alive is not None:
+        decide, ends = decide & alive, ends & alive
     rows = torch.arange(T).unsqueeze(-1).expand(T, M)
     end_at = torch.where(ends, rows, torch.full_like(rows, T))
     end_at = end_at.flip(0).cummin(0).values.flip(0)  # first end at or after each row
@@ -177,9 +195,21 @@ def decision_transitions(traj: TensorDictBase, group: str = GROUP) -> TensorDict
     return out
 
 
-def episode_metrics(batch: TensorDictBase, group: str = GROUP) -> dict[str, float]:
-    """Means of the paper's metrics over the episodes that ended in `batch` ({} if none did)."""
+def first_episode(traj: TensorDictBase) -> torch.Tensor:
+    """(B, T) bool: the rows of each sub-env's first episode in a [B, T] rollout (up to and including
+    its first done; `rollout(break_when_all_done=True)` repeats that row until every sub-env is done)."""
+    done = traj.get(("next", "done")).reshape(traj.batch_size).to(torch.int64)
+    return (done.cumsum(-1) - done) == 0
+
+
+def episode_metrics(
+    batch: TensorDictBase, group: str = GROUP, first: torch.Tensor | None = None
+) -> dict[str, float]:
+    """Means of the paper's metrics over the episodes that ended in `batch` ({} if none did); `first`
+    (a `first_episode` mask) counts only the rows it marks."""
     done = batch.get(("next", "done")).squeeze(-1)
+    if first is not None:
+        done = done & first
     if not bool(done.any()):
         return {}
     info = batch.get(("next", group, "info"))
@@ -364,8 +394,7 @@ def build_run(cfg: DictConfig, out_dir: str | Path | None) -> Run:
     env, collector = make_collector(cfg, models.actor, device, meta)
     options_env = upper_policy = egreedy = None
     if learn_upper:
-        low_level = sampling_low_level(cfg, models, device, eval_rule=True)  # moves as evaluated
-        options_env = make_options_env(env_kwargs(cfg, "options"), low_level=low_level, seed=int(cfg.seed))
+        options_env = make_upper_env(cfg, models, device)
         egreedy = make_egreedy(
             options_env.full_action_spec,
             epsilon=epsilon,
@@ -448,6 +477,13 @@ def sampling_low_level(cfg: DictConfig, models: Models, device: torch.device, ev
     """The actor as a low-level controller on stacked arrays, sampling (DAgger's driver, the options
     env's low level), with the observation marks its config asks for; with `eval_rule`, the logits
     as the evaluation samples them (`eval_temperature`, `eval_occupied_penalty`)."""
+    return sampling_policy(cfg, models, device, eval_rule).low_level
+
+
+def sampling_policy(
+    cfg: DictConfig, models: Models, device: torch.device, eval_rule: bool = False
+) -> HELSAPolicy:
+    """The `HELSAPolicy` whose low level `sampling_low_level` is."""
     m = cfg.model
     return HELSAPolicy(
         models.actor,
@@ -458,7 +494,18 @@ def sampling_low_level(cfg: DictConfig, models: Models, device: torch.device, ev
         temperature=float(cfg.eval_temperature) if eval_rule else 1.0,
         priority_marks=bool(m.priority_marks),
         intent_marks=bool(m.intent_marks),
-    ).low_level
+    )
+
+
+def make_upper_env(cfg: DictConfig, models: Models, device: torch.device) -> EnvBase:
+    """The options env of the upper phase, the actor below sampling as evaluated: one env, or with
+    ``algorithm.upper.num_envs`` = B > 1 one `BatchedOptionsEnv` (the actor moves its B x M agents in
+    one batch)."""
+    b, options, seed = int(cfg.algorithm.upper.num_envs), env_kwargs(cfg, "options"), int(cfg.seed)
+    policy = sampling_policy(cfg, models, device, eval_rule=True)  # moves as evaluated
+    if b == 1:
+        return make_options_env(options, low_level=policy.low_level, seed=seed)
+    return BatchedOptionsEnv(b, options, low_level=BatchedLowLevel(policy, b, seed), seed=seed)
 
 
 # -------------------------------------------------------------------------------- imitation phase
@@ -645,22 +692,36 @@ def upper_phase(run: Run, iteration: int, epsilon: float) -> None:
     run.options_env.set_seed(iteration_seed(int(cfg.seed), iteration, 1))
     upper_losses: list[float] = []
     margin_losses: list[float] = []
-    for _ in range(int(up.episodes_per_iteration)):
+    b = int(up.num_envs)
+    for _ in range(int(up.episodes_per_iteration) // b):  # b episodes per rollout
         tick = time.perf_counter()
         with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
             traj = run.options_env.rollout(
                 int(cfg.env.max_episode_steps),
                 run.upper_policy,
-                break_when_any_done=True,
                 auto_reset=True,
+                break_when_any_done=b == 1,
+                break_when_all_done=b > 1,  # [B, T]: each sub-env's first episode, then it rests
             )
         rows = decision_transitions(traj)
-        run.scalars["upper/episode_return"] = float(traj.get(("next", GROUP, "reward")).sum(0).mean())
-        counters["upper_episodes"] += 1
-        counters["upper_frames"] += int(traj.get(("next", GROUP, "info", "metrics_steps"))[-1, 0])
+        reward, steps = (
+            traj.get(("next", GROUP, "reward")),
+            traj.get(("next", GROUP, "info", "metrics_steps")),
+        )
+        first = None
+        if b > 1:  # [B, T]: each sub-env's first episode
+            first = first_episode(traj)
+            reward = reward * first[..., None, None]
+        run.scalars["upper/episode_return"] = float(reward.sum(-3).mean())
+        counters["upper_episodes"] += b
+        counters["upper_frames"] += int(steps[..., -1, 0].sum())  # the last row holds each episode's end
         counters["decisions"] += rows.numel()
         run.scalars.update(
-            {f"upper/episode_{k}": v for k, v in episode_metrics(traj).items() if k != "episodes"}
+            {
+                f"upper/episode_{k}": v
+                for k, v in episode_metrics(traj, first=first).items()
+                if k != "episodes"
+            }
         )
         run.rb.extend(rows)
         run.timing["upper_rollout_s"] += time.perf_counter() - tick

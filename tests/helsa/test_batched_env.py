@@ -1,5 +1,6 @@
-"""`BatchedMAPFEnv`, the direct TorchRL env over the batched core: specs, and leaf-for-leaf equality with
-TorchRL's stock `PettingZooWrapper` (B = 1) and with B single `make_primitive_env` envs."""
+"""`BatchedMAPFEnv` and `BatchedOptionsEnv`, the direct TorchRL envs over the batched cores: specs, and
+leaf-for-leaf equality with TorchRL's stock `PettingZooWrapper` (B = 1) and with B single envs; the
+batched learned low level and the upper phase's decision rows of a batched rollout."""
 
 from __future__ import annotations
 
@@ -10,14 +11,18 @@ from torchrl.envs.libs.pettingzoo import MarlGroupMapType
 from torchrl.envs.utils import check_env_specs
 
 import mapf_regions_env
-from helsa_torchrl.batched_env import BatchedMAPFEnv
+from helsa_torchrl.batched_env import BatchedMAPFEnv, BatchedOptionsEnv
+from helsa_torchrl.config import env_kwargs, load_config
 from helsa_torchrl.envs import (
     GROUP,
     MaskedRandomPolicy,
     PositionTransform,
     TorchRLInfoAdapter,
+    make_options_env,
     make_primitive_env,
 )
+from helsa_torchrl.models import BatchedLowLevel, HELSAPolicy, build_models
+from helsa_torchrl.train import decision_transitions, first_episode
 
 SMALL = {"map_size": 16, "num_agents": 3, "max_cycles": 15}
 
@@ -96,3 +101,89 @@ class Replay:
     def __call__(self, td):
         td.set((GROUP, "action"), next(self.actions))
         return td
+
+
+# ------------------------------------------------------------------------------ the options level
+def test_options_env_specs_and_one_episode_per_sub_env():
+    env = BatchedOptionsEnv(3, SMALL, seed=4)
+    check_env_specs(env)
+    td = env.rollout(40, MaskedRandomPolicy(seed=1), break_when_all_done=True)
+    done = td["next", "done"].squeeze(-1)  # the rows after a sub-env's end repeat its last one
+    first = done.int().argmax(1)
+    assert len(set(first.tolist())) > 1  # the sub-envs end on different steps: partial steps happen
+    assert done.any(1).all() and bool((done.int().cumsum(1) >= 1).eq(done).all())
+    for i in range(3):
+        rest = td[i, int(first[i]) :]
+        assert bool(
+            (
+                rest["next", GROUP, "info", "metrics_steps"]
+                == rest[0]["next", GROUP, "info", "metrics_steps"]
+            ).all()
+        )
+    steps = td["next", GROUP, "info", "duration"]
+    assert bool((steps >= 1).all()) and int(steps.max()) <= 15
+    with pytest.raises(ValueError, match="low_level: BatchedOptionsEnv"):
+        BatchedOptionsEnv(2, {**SMALL, "low_level": print})
+
+
+def test_options_batched_env_equals_b_single_envs_leaf_for_leaf():
+    b = 3
+    batched = BatchedOptionsEnv(b, SMALL)
+    batched.set_seed(7)
+    td = batched.rollout(30, MaskedRandomPolicy(seed=0), break_when_any_done=False)
+    assert int(td["next", "done"].sum()) >= b  # episodes end and the sub-envs restart in between
+    for i in range(b):
+        single = make_options_env(SMALL)
+        single.set_seed(7 + i)
+        replay = Replay(td[i][GROUP, "action"])
+        assert_same_leaves(single.rollout(30, replay, break_when_any_done=False), td[i])
+
+
+def _first_episode(td):
+    """Sub-env rows of a ``break_when_all_done`` rollout up to and including its first done."""
+    return td[: int(td["next", "done"].squeeze(-1).int().argmax()) + 1]
+
+
+def test_batched_low_level_drives_each_instance_as_its_own_helsa_policy_would():
+    """B instances under one `BatchedLowLevel` (one actor call over all agents, per-instance PIBT
+    marks) play, leaf for leaf, the episodes B single options envs play under their own greedy
+    `HELSAPolicy.low_level` with marks seeded seed + i."""
+    cfg = load_config(["+experiment=smoke", "model.priority_marks=true", "model.intent_marks=true"])
+    torch.manual_seed(0)
+    actor = build_models(cfg).actor
+    options = {**env_kwargs(cfg, "options"), "max_episode_steps": 40}
+
+    def policy(seed):
+        return HELSAPolicy(actor, meta_mode="goal", seed=seed, priority_marks=True, intent_marks=True)
+
+    b = 2
+    batched = BatchedOptionsEnv(b, options, low_level=BatchedLowLevel(policy(0), b, seed=5), seed=1)
+    td = batched.rollout(60, MaskedRandomPolicy(seed=0), break_when_all_done=True)
+    assert first_episode(td).sum(1).tolist() == [1, 2]  # sub-env 0 rests while sub-env 1 goes on
+    for i in range(b):
+        single = make_options_env(options, low_level=policy(5 + i).low_level, seed=1 + i)
+        want = _first_episode(td[i])
+        got = single.rollout(60, Replay(want[GROUP, "action"]), break_when_any_done=True)
+        assert_same_leaves(got, want)
+    with pytest.raises(ValueError, match="BatchedLowLevel runs without a shield"):
+        BatchedLowLevel(HELSAPolicy(actor, meta_mode="goal", shield="pibt"), b)
+
+
+def test_decision_rows_of_a_batched_rollout_are_each_sub_envs_first_episode_in_turn():
+    """`decision_transitions` of a [B, T] rollout = the rows of each sub-env's first episode played
+    alone, concatenated (sub-env b's agents are agents b * M + m); `first_episode` marks those rows."""
+    b = 3
+    td = BatchedOptionsEnv(b, SMALL, seed=11).rollout(
+        40, MaskedRandomPolicy(seed=2), break_when_all_done=True
+    )
+    first = first_episode(td)
+    assert first.sum(1).tolist() == [4, 9, 8]
+    singles = []
+    for i in range(b):
+        want = _first_episode(td[i])
+        assert int(first[i].sum()) == want.shape[0]
+        single = make_options_env(SMALL, seed=11 + i)
+        singles.append(
+            decision_transitions(single.rollout(40, Replay(want[GROUP, "action"]), break_when_any_done=True))
+        )
+    assert_same_leaves(torch.cat(singles), decision_transitions(td))

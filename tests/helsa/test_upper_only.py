@@ -59,6 +59,32 @@ def test_the_controller_loads_frozen_and_only_the_upper_level_learns(controller,
     assert (tmp_path / "logs" / "scalars" / "upper" / "episode_return.csv").is_file()
 
 
+def test_upper_phase_plays_num_envs_episodes_at_once(controller, tmp_path, one_torch_thread):
+    """`algorithm.upper.num_envs=2`: one `BatchedOptionsEnv` plays both episodes of an iteration (the
+    frozen actor moving both instances' agents in one batch); every decision of both is stored and
+    learned from, and the logged episode metrics are those of the two episodes."""
+    from helsa_torchrl.batched_env import BatchedOptionsEnv
+
+    path, _ = controller
+    two = ["algorithm.upper.num_envs=2", "algorithm.upper.episodes_per_iteration=2"]
+    cfg = load_config([*SMOKE, *UPPER, f"lower_checkpoint={path}", *two])
+    run = build_run(cfg, tmp_path)
+    assert isinstance(run.options_env, BatchedOptionsEnv) and run.options_env.batch_size == (2,)
+    upper_only_phase(run, time.perf_counter(), progress=False)
+    run.close()
+    counters, scalars = run.counters, run.scalars
+    assert counters["upper_episodes"] == 2 and counters["upper_updates"] > 0
+    assert counters["decisions"] == len(run.rb) >= 2 * cfg.env.num_agents  # each agent decides at least once
+    assert 2 <= counters["upper_frames"] <= 2 * cfg.env.max_episode_steps
+    assert 0.0 <= scalars["upper/episode_success"] <= 1.0 and torch.isfinite(
+        torch.tensor(scalars["upper/loss"])
+    )
+    three = [*SMOKE, *UPPER, f"lower_checkpoint={path}", "algorithm.upper.num_envs=3", two[1]]
+    with pytest.raises(ValueError, match="algorithm.upper.num_envs = 3.*must divide"):
+        train(load_config(three), out_dir=tmp_path / "bad", progress=False)
+    assert not (tmp_path / "bad").exists()
+
+
 @pytest.mark.parametrize(
     "overrides, words",
     [
