@@ -90,6 +90,36 @@ def test_refilled_noise_blocks_and_grown_tables_keep_the_single_envs_episodes():
     assert all(vec.core.cap[k] > first[k] for k in first)  # parts, edges and slots all grew mid-run
 
 
+def last_valid_direction(core, agents: np.ndarray) -> np.ndarray:
+    """A deterministic meta controller (often not the route's choice): the highest allowed direction."""
+    return np.where(core.valid_directions(agents)[:, 1:], np.arange(1, 5), 0).max(axis=1)
+
+
+def test_a_meta_controller_sets_every_sub_envs_subgoals_as_in_the_single_env():
+    """`BatchedCore(meta_controller=f)`: f picks the subgoals at the resets (on each instance's core)
+    and at every region change (on the batch, global agents), and sub-env i stays the single env
+    under the same f over whole episodes; a controller that is not callable fails."""
+    options = dict(map_size=20, num_agents=6, max_episode_steps=40, region_size=5)
+    calls = []
+
+    def meta(core, agents):
+        calls.append(isinstance(core, BatchedCore))
+        return last_valid_direction(core, agents)
+
+    vec = PrimitiveVectorEnv(num_envs=3, **options)
+    vec.core = BatchedCore(vec.config, 3, meta_controller=meta)
+    ends = run_side_by_side(vec, {**options, "meta_controller": meta}, seed=5, steps=100)
+    assert sum(ends.values()) >= 3 and any(calls) and not all(calls)  # both kinds of calls happened
+    route = PrimitiveVectorEnv(num_envs=3, **options)
+    a, _ = vec.reset(seed=5)
+    b, _ = route.reset(seed=5)
+    assert not np.array_equal(a["heuristic"], b["heuristic"])  # other subgoals than the route's
+    with pytest.raises(ValueError, match="meta_controller must be a callable"):
+        BatchedCore(vec.config, 2, meta_controller="route")
+    with pytest.raises(ValueError, match="meta_controller: with auto_subgoals=False"):
+        BatchedCore(vec.config, 2, auto_subgoals=False, meta_controller=meta)
+
+
 def test_make_vec_and_seeding():
     vec = gymnasium.make_vec(
         "mapf_regions_env/MAPF-v0",

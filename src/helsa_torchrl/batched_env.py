@@ -49,11 +49,16 @@ OBS_KEYS = ("agents", "heuristic", "obstacles")
 OPTIONS_OBS_KEYS = ("agents", "came_from", "heuristic", "off_map", "targets")
 
 
-def _env_options(env_options: Mapping[str, Any] | None, cls: str) -> tuple[dict[str, Any], int | None]:
-    """(`env_options` without ``max_cycles``, ``max_cycles``); a ValueError for what a batch cannot take."""
+def _env_options(
+    env_options: Mapping[str, Any] | None, cls: str, argument: str
+) -> tuple[dict[str, Any], int | None]:
+    """(`env_options` without ``max_cycles``, ``max_cycles``); a ValueError for what a batch cannot take
+    (`argument`: the controller `cls` takes as its own argument instead)."""
     options = dict(env_options or {})
     for name in ("instance", "meta_controller", "render_mode", "low_level"):
         if options.get(name) is not None:
+            if name == argument:
+                raise ValueError(f"{name}: pass it as {cls}({name}=...), not among the env options")
             raise ValueError(f"{name}: {cls} draws its own instances with the env's own rule")
         options.pop(name, None)
     return options, options.pop("max_cycles", None)
@@ -220,8 +225,10 @@ class BatchedMAPFEnv(_BatchedLevelEnv):
     """`num_envs` primitive-level MAPF instances stepped by one vectorised call (see the module doc).
 
     `env_options`: `mapf_regions_env.parallel_env` keywords (``map_size``, ``num_agents``, ``fov``,
-    ``max_cycles``, ...; no ``instance`` or ``meta_controller``). `metrics` / `position` as in
-    `make_primitive_env`.
+    ``max_cycles``, ...; no ``instance``). `meta_controller`: None (the env's region route) or one
+    for every sub-env (`BatchedCore`'s, e.g. `helsa_torchrl.models.LearnedMetaController` with its own
+    ``rng``); with a deterministic one, sub-env i plays the episodes of ``make_primitive_env`` with that
+    controller seeded s + i. `metrics` / `position` as in `make_primitive_env`.
     """
 
     def __init__(
@@ -232,10 +239,17 @@ class BatchedMAPFEnv(_BatchedLevelEnv):
         seed: int | None = None,
         metrics: bool = True,
         position: bool = True,
+        meta_controller: Any = None,
     ):
-        options, max_cycles = _env_options(env_options, "BatchedMAPFEnv")
+        options, max_cycles = _env_options(env_options, "BatchedMAPFEnv", "meta_controller")
+        if getattr(meta_controller, "rng", False) is None:
+            raise ValueError(
+                "meta_controller.rng: over B sub-envs a meta controller draws from its own rng, not from "
+                "each env's generator (give it rng=seed)"
+            )
         config = make_core(None, None, max_cycles, options).config
-        super().__init__(BatchedCore(config, num_envs), device, seed, metrics, position)
+        core = BatchedCore(config, num_envs, meta_controller=meta_controller)
+        super().__init__(core, device, seed, metrics, position)
 
     def _observation_spec(self) -> Composite:
         b, m, fov = self.core.num_envs, self.core.num_agents, self.core.fov
@@ -290,7 +304,7 @@ class BatchedOptionsEnv(_BatchedLevelEnv):
         metrics: bool = True,
         position: bool = True,
     ):
-        options, max_cycles = _env_options(env_options, "BatchedOptionsEnv")
+        options, max_cycles = _env_options(env_options, "BatchedOptionsEnv", "low_level")
         single = make_options_core(None, None, max_cycles, options)  # bad options raise here
         self.view = single.config.region_view
         core = BatchedOptionsCore(single.core.config, single.config, num_envs, low_level)

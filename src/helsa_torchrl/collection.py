@@ -3,13 +3,14 @@
 * ``num_envs = 1``, ``collector.backend = local``: the PettingZoo-based primitive env
   (`envs.make_primitive_env`; with ``num_workers > 1`` a `ParallelEnv` of them), which carries the
   learned meta controller when the upper level learns, so the collected episodes follow its subgoals.
-* ``num_envs = B > 1``: one `BatchedMAPFEnv` of B instances (batch [B]), stepped by one vectorised call,
-  so the actor and the critic see B x M agents per step. `BatchedCore` takes no meta controller: its
-  episodes follow the env's own region route (with ``meta_controller=learned`` the upper level still
-  learns on the options env, whose low level is the current actor, see `helsa_torchrl.train`).
+* ``num_envs = B > 1``, local: one `BatchedMAPFEnv` of B instances (batch [B]), stepped by one
+  vectorised call, so the actor and the critic see B x M agents per step; it carries the learned meta
+  controller too (one for the whole batch).
 * ``collector.backend = multiprocess`` / ``ray``: ``num_workers`` (at least 1) `MultiSyncCollector`
-  processes or `RayCollector` actors, each stepping a `BatchedMAPFEnv` of ``num_envs`` instances (the
-  env's own route too); the actor's weights go to the workers before every batch. Ray starts a local
+  processes or `RayCollector` actors, each stepping a `BatchedMAPFEnv` of ``num_envs`` instances. Their
+  episodes follow the env's own region route (the workers hold no copy of the Q network; the upper
+  level still learns on the options env, see `helsa_torchrl.train`); the actor's weights go to the
+  workers before every batch. Ray starts a local
   instance (``collector.ray_address = null``, ``collector.ray_num_cpus``, no dashboard) or joins the
   cluster at the address (``auto`` or ``host:port``); every worker needs one free Ray CPU.
 
@@ -47,7 +48,7 @@ def collector_workers(cfg: DictConfig) -> int:
 def learned_subgoals(cfg: DictConfig) -> bool:
     """Whether the collected episodes follow the learned upper level's subgoals (see the module doc)."""
     learned = bool(cfg.hierarchy) and cfg.meta_controller == "learned"
-    return learned and int(cfg.num_envs) == 1 and cfg.collector.backend == "local"
+    return learned and cfg.collector.backend == "local"
 
 
 def collector_frames(cfg: DictConfig) -> int:
@@ -60,7 +61,7 @@ def make_collector(
     cfg: DictConfig, policy: Any, device: torch.device, meta_controller: Any = None
 ) -> tuple[EnvBase | None, BaseCollector]:
     """The env stepped in this process (None for the remote backends) and the collector over it;
-    `meta_controller` goes into the PettingZoo-based env (only where `learned_subgoals` holds)."""
+    `meta_controller` goes into the local env (only where `learned_subgoals` holds)."""
     backend = cfg.collector.backend
     if backend not in COLLECTOR_BACKENDS:
         raise ValueError(f"collector.backend must be one of {list(COLLECTOR_BACKENDS)}, got {backend!r}")
@@ -75,7 +76,9 @@ def make_collector(
     local = dict(auto_register_policy_transforms=False)  # a feed-forward policy: no InitTracker needed
     if backend == "local":
         if int(cfg.num_envs) > 1:
-            env: EnvBase = BatchedMAPFEnv(int(cfg.num_envs), options, seed=seed)
+            env: EnvBase = BatchedMAPFEnv(
+                int(cfg.num_envs), options, seed=seed, meta_controller=meta_controller
+            )
         else:
             if meta_controller is not None:
                 options["meta_controller"] = meta_controller

@@ -228,7 +228,8 @@ class LearnedMetaController:
     value of `helsa_torchrl.schedules.LinearEpsilon` the trainer sets) a uniformly random allowed
     direction, drawn from `rng` (a Generator or a seed); ``rng=None`` draws from the env's own seeded
     generator ``core.np_random``, as the built-in ``shortest_route`` does, so that seeding the env (per
-    worker, per episode) seeds the exploration too. Picklable (it is built into env factories); in
+    worker, per episode) seeds the exploration too. Over a `BatchedCore` (`BatchedMAPFEnv`'s
+    ``meta_controller``) it needs its own `rng`. Picklable (it is built into env factories); in
     worker processes update it with `load_state_dict` / `set_epsilon` / `seed` (through TorchRL's
     dispatch, e.g. ``batched_env.core.meta_controller.load_state_dict(sd)``).
 
@@ -250,10 +251,14 @@ class LearnedMetaController:
         self.view = view
         self.record = record
         self.records: list[Decision] = []
-        self._observer: RegionObserver | None = None
+        self._observers: dict[int, RegionObserver] = {}  # per instance of a batch (-1: a single core)
 
     def __call__(self, core: Any, agents: np.ndarray) -> np.ndarray:
         agents = np.asarray(agents, dtype=np.int64)
+        if self.rng is None and not hasattr(core, "np_random"):
+            raise ValueError(
+                "rng: a LearnedMetaController over a BatchedCore draws from its own rng (rng=seed)"
+            )
         obs = self.observe(core, agents)
         mask = obs["action_mask"].astype(bool)
         greedy = masked_argmax(q_values(self.qnet, obs), torch.from_numpy(mask)).numpy()
@@ -269,15 +274,29 @@ class LearnedMetaController:
 
             actions[bad] = shortest_route(core, agents[bad])
         if self.record:
-            self.records.append(Decision(int(core.sim.t), agents.copy(), obs, actions.copy(), greedy))
+            t = int(core.sim.t) if hasattr(core, "sim") else -1  # a batch has a clock per instance
+            self.records.append(Decision(t, agents.copy(), obs, actions.copy(), greedy))
         return actions.astype(np.int64)
 
     def observe(self, core: Any, agents: np.ndarray) -> dict[str, np.ndarray]:
-        """The options-level observation of `agents` (rows of `options_observation` of ``core``)."""
-        if self._observer is None or self._observer.regions is not core.regions:
-            self._observer = RegionObserver(core.regions, self.view)
-        full = options_observation(core, self._observer)
-        return {key: value[agents] for key, value in full.items()}
+        """The options-level observation of `agents` (rows of `options_observation` of ``core``): a
+        `MAPFCore` and its agents, or a `BatchedCore` and ascending global agents (the rows of each
+        instance from its `instance_core`)."""
+        if not hasattr(core, "instance_core"):
+            return self._rows(core, -1, agents)
+        m = core.num_agents
+        inst = agents // m
+        parts = [
+            self._rows(core.instance_core(i), int(i), agents[inst == i] - i * m) for i in np.unique(inst)
+        ]
+        return {key: np.concatenate([part[key] for part in parts]) for key in parts[0]}
+
+    def _rows(self, core: Any, key: int, agents: np.ndarray) -> dict[str, np.ndarray]:
+        observer = self._observers.get(key)
+        if observer is None or observer.regions is not core.regions:
+            observer = self._observers[key] = RegionObserver(core.regions, self.view)
+        full = options_observation(core, observer)
+        return {name: value[agents] for name, value in full.items()}
 
     # -- updates (local, or in worker processes through TorchRL's batched-env dispatch) --
     def set_epsilon(self, epsilon: float) -> float:

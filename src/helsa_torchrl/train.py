@@ -15,9 +15,10 @@ source's git commit (`checkpoint_info`).
 (a) **Lower level, COMA** (III-B.3). A TorchRL collector plays ``frames_per_batch`` steps of the
     primitive env with the current actor (sampling), ``num_envs`` instances at once, in this process or
     on worker processes / Ray actors (``collector.backend``, `helsa_torchrl.collection`). With the
-    hierarchy, the env's meta controller is (``num_envs=1``, local backend; otherwise the env's route)
-    the learned one (`LearnedMetaController`: epsilon-greedy over the masked upper Q values, the same
-    epsilon as (b)), so the controller learns on the subgoals the upper level actually sets; with
+    hierarchy, the env's meta controller is (local backend; the remote workers follow the env's
+    route) the learned one (`LearnedMetaController`: epsilon-greedy over the masked upper Q values,
+    the same epsilon as (b); over ``num_envs`` > 1 it draws from its own rng, reseeded every
+    iteration), so the controller learns on the subgoals the upper level actually sets; with
     ``hierarchy=false`` the whole map is one region and every subgoal is the goal vertex; with
     ``meta_controller=shortest_route`` the env's own region route sets them. The batch then gives
     ``num_epochs`` passes of `COMALoss` updates (minibatches are time slices), RMSProp (lr 1e-3, alpha
@@ -386,11 +387,10 @@ def build_run(cfg: DictConfig, out_dir: str | Path | None) -> Run:
 
     # the primitive env (with the learned meta controller when it sets the collected episodes' subgoals)
     # and its collector (helsa_torchrl.collection: num_envs, collector.backend)
-    meta = (
-        LearnedMetaController(models.qnet, epsilon, rng=None, view=cfg.env.region_view)
-        if learned_subgoals(cfg)
-        else None
-    )
+    meta = None
+    if learned_subgoals(cfg):  # one env: the env's generator explores; B envs: its own, per iteration
+        rng = None if int(cfg.num_envs) == 1 else int(cfg.seed)
+        meta = LearnedMetaController(models.qnet, epsilon, rng=rng, view=cfg.env.region_view)
     env, collector = make_collector(cfg, models.actor, device, meta)
     options_env = upper_policy = egreedy = None
     if learn_upper:
@@ -609,6 +609,8 @@ def lower_phase(run: Run, iteration: int) -> TensorDictBase:
     """Collect ``frames_per_batch`` frames with the current actor, then COMA updates on time slices."""
     cfg, low, models = run.cfg, run.cfg.algorithm.lower, run.models
     run.collector.set_seed(iteration_seed(int(cfg.seed), iteration, 0))  # this iteration's episodes
+    if run.meta is not None and run.meta.rng is not None:  # over B envs: its exploration, likewise
+        run.meta.seed(iteration_seed(int(cfg.seed), iteration, 3))
     tick = time.perf_counter()
     batch = next(run.batches)
     collect_s = time.perf_counter() - tick

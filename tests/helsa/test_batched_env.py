@@ -4,6 +4,7 @@ batched learned low level and the upper phase's decision rows of a batched rollo
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 from torchrl.envs import Compose, DTypeCastTransform, PettingZooWrapper, TransformedEnv
@@ -21,8 +22,9 @@ from helsa_torchrl.envs import (
     make_options_env,
     make_primitive_env,
 )
-from helsa_torchrl.models import BatchedLowLevel, HELSAPolicy, build_models
+from helsa_torchrl.models import BatchedLowLevel, HELSAPolicy, LearnedMetaController, build_models
 from helsa_torchrl.train import decision_transitions, first_episode
+from mapf_regions_env.routing import shortest_route
 
 SMALL = {"map_size": 16, "num_agents": 3, "max_cycles": 15}
 
@@ -92,6 +94,46 @@ def test_batched_env_equals_b_single_envs_leaf_for_leaf():
         assert_same_leaves(single.rollout(35, replay, break_when_any_done=False), td[i])
 
 
+def test_batched_env_under_a_learned_meta_controller_equals_b_single_envs_under_it():
+    """`BatchedMAPFEnv(meta_controller=...)`: the greedy learned upper level picks every subgoal of
+    every sub-env (at the resets through each instance's core, then on the whole batch), and sub-env
+    i plays, leaf for leaf and across partial resets, the episodes of the single env under the same
+    controller seeded 4 + i. A controller without its own rng, or one that returns a forbidden
+    direction, fails with a ValueError."""
+    cfg = load_config(["+experiment=smoke"])
+    torch.manual_seed(0)
+    qnet = build_models(cfg).qnet
+    options = {**SMALL, "region_size": 4}  # 16 regions: subgoal decisions at most steps
+
+    def meta():
+        return LearnedMetaController(qnet, epsilon=0.0, rng=0, view=cfg.env.region_view)
+
+    b, batch_meta, calls = 3, meta(), []
+
+    def counted(core, agents):  # the batch's controller, counting the decisions made on the batch
+        calls.append(agents.size if hasattr(core, "instance_core") else 0)
+        return batch_meta(core, agents)
+
+    batched = BatchedMAPFEnv(b, options, meta_controller=counted)
+    batched.set_seed(4)
+    td = batched.rollout(35, MaskedRandomPolicy(seed=0), break_when_any_done=False)
+    assert int(td["next", "done"].sum()) >= b and sum(calls) > 0
+    for i in range(b):
+        single = make_primitive_env({**options, "meta_controller": meta()})
+        single.set_seed(4 + i)
+        replay = Replay(td[i][GROUP, "action"])
+        assert_same_leaves(single.rollout(35, replay, break_when_any_done=False), td[i])
+    with pytest.raises(ValueError, match="meta_controller.rng"):
+        BatchedMAPFEnv(b, options, meta_controller=LearnedMetaController(qnet, rng=None))
+
+    def bad(core, agents):  # the route at the resets, then a direction that does not exist
+        return np.full(agents.size, 9) if hasattr(core, "instance_core") else shortest_route(core, agents)
+
+    env = BatchedMAPFEnv(1, options, meta_controller=bad, seed=0)
+    with pytest.raises(ValueError, match="subgoal direction 9 for agent .* of env 0 in region"):
+        env.rollout(35, MaskedRandomPolicy(seed=0), break_when_any_done=False)
+
+
 class Replay:
     """A policy that writes recorded actions, one row per call."""
 
@@ -122,7 +164,7 @@ def test_options_env_specs_and_one_episode_per_sub_env():
         )
     steps = td["next", GROUP, "info", "duration"]
     assert bool((steps >= 1).all()) and int(steps.max()) <= 15
-    with pytest.raises(ValueError, match="low_level: BatchedOptionsEnv"):
+    with pytest.raises(ValueError, match=r"low_level: pass it as BatchedOptionsEnv\(low_level=\.\.\.\)"):
         BatchedOptionsEnv(2, {**SMALL, "low_level": print})
 
 

@@ -38,21 +38,31 @@ def test_batched_local_collection_needs_one_process():
 
 def test_frames_per_batch_rounds_to_the_envs_stepped_together():
     cfg = load_config(["+experiment=smoke", "algorithm.lower.frames_per_batch=100", "num_envs=3"])
-    assert collector_frames(cfg) == 102 and not learned_subgoals(cfg)  # BatchedMAPFEnv: the env's route
+    assert collector_frames(cfg) == 102 and learned_subgoals(cfg)  # BatchedMAPFEnv under the Q network
     cfg = load_config(["+experiment=smoke", "algorithm.lower.frames_per_batch=100", "num_envs=3",
                        "collector.backend=ray", "num_workers=2"])  # fmt: skip
-    assert collector_frames(cfg) == 102
+    assert collector_frames(cfg) == 102 and not learned_subgoals(cfg)  # the workers: the env's route
     assert learned_subgoals(load_config(["+experiment=smoke"]))
 
 
-def test_batched_collector_batch_is_envs_by_time(tmp_path):
-    cfg = load_config(["+experiment=smoke", *QUIET, "num_envs=4", "algorithm.lower.frames_per_batch=64"])
-    run = build_run(cfg, tmp_path)
-    try:
-        assert run.meta is None  # BatchedMAPFEnv steps its own subgoal route
-        batch = lower_phase(run, 0)
-    finally:
-        run.close()
+def test_batched_collector_batch_is_envs_by_time_under_the_learned_upper_level(tmp_path):
+    """`num_envs=4`: one `BatchedMAPFEnv` whose subgoals the learned meta controller sets (its own rng,
+    reseeded per iteration): the same first batch with the env's route instead has other subgoals."""
+    four = ["+experiment=smoke", *QUIET, "num_envs=4", "algorithm.lower.frames_per_batch=64"]
+    batches = {}
+    for rule in ("learned", "shortest_route"):
+        torch.manual_seed(0)
+        run = build_run(load_config([*four, f"meta_controller={rule}"]), tmp_path / rule)
+        try:
+            if rule == "learned":
+                assert run.env.core.meta_controller is run.meta and run.meta.rng is not None
+            else:
+                assert run.meta is None and run.env.core.meta_controller is None
+            batches[rule] = batch = lower_phase(run, 0)
+        finally:
+            run.close()
+    direction = (GROUP, "info", "subgoal_direction")
+    assert not torch.equal(batches["learned"].get(direction), batches["shortest_route"].get(direction))
     assert batch.batch_size == torch.Size([4, 16])
     assert batch.get((GROUP, "action")).shape == (4, 16, 4)  # B x T x M agents
     assert run.counters["frames"] == 64 and run.counters["lower_updates"] == 1

@@ -6,8 +6,11 @@ cells, agents and heuristic slots live at offsets b * H * W, b * M and b * S of 
 conflict resolution, the FoV gathers, the rewards and the subgoal rule run once over all agents: no
 move, claim or gather crosses instances. Each sub-instance is reset by its own `MAPFCore` (same
 instance, same regions, heuristics and subgoals, same generator), and then behaves exactly like the
-single env reset with that seed. Only the env's own subgoal rule is supported (no meta controller);
-with ``auto_subgoals=False`` (the options level, `batched_options`) the caller sets subgoals with
+single env reset with that seed. Subgoals come from the env's own region route or from a
+`meta_controller` ``f(core, agents) -> directions``, as on `MAPFCore`: at a reset each instance's own
+core calls it (``f(MAPFCore, local agents)``), later this batch does (``f(BatchedCore, global
+agents)``, whose `instance_core` gives the instance's core with the batch's region state). With
+``auto_subgoals=False`` (the options level, `batched_options`) the caller sets subgoals with
 `set_subgoals`, as on `MAPFCore`. Every heuristic map must fit the cache budget (they are all
 computed at reset).
 """
@@ -40,12 +43,18 @@ class BatchedCore:
         block_size: int = 1024,
         headroom: float = 0.25,
         auto_subgoals: bool = True,
+        meta_controller: Any = None,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+        if meta_controller is not None and not auto_subgoals:
+            raise ValueError("meta_controller: with auto_subgoals=False the caller sets the subgoals")
         self.num_envs = b = int(num_envs)
         self.auto_subgoals = auto_subgoals
-        self.cores = [MAPFCore(config, auto_subgoals=auto_subgoals) for _ in range(b)]
+        self.cores = [
+            MAPFCore(config, meta_controller=meta_controller, auto_subgoals=auto_subgoals) for _ in range(b)
+        ]
+        self.meta_controller = meta_controller  # (MAPFCore checked that it is callable)
         self.config = cfg = self.cores[0].config
         self.num_agents = m = cfg.num_agents
         self.height, self.width = h, w = cfg.map_size
@@ -342,7 +351,10 @@ class BatchedCore:
             self.region = region
             moved_on = np.flatnonzero(changed)
             self.part[moved_on] = self.cell_part[target[moved_on]]
-            self._route_subgoals(moved_on, frozen)
+            if self.meta_controller is None:
+                self._route_subgoals(moved_on, frozen)
+            elif self.auto_subgoals:
+                self._meta_subgoals(moved_on)
         if not self.auto_subgoals and (any_changed or np.count_nonzero(arrived)):
             self.needs_subgoal |= changed | (arrived & (self.sub_dir == 0))
         return rewards
@@ -434,6 +446,40 @@ class BatchedCore:
         d = np.asarray(directions, dtype=np.int64)
         edge = np.where(d > 0, self.choice_edge[g, self.part[g], np.maximum(d - 1, 0)], -1)
         self._set_subgoals(g, d, edge)
+
+    def _meta_subgoals(self, g: np.ndarray) -> None:
+        """`MAPFCore._meta_directions` + `set_subgoals` for global agents `g`: 0 in the goal part, else
+        the meta controller's directions, checked as `MAPFCore` checks a given controller's."""
+        d = np.zeros(g.size, dtype=np.int64)
+        away = np.flatnonzero(self.part[g] != self.goal_part[g])
+        if away.size:
+            chosen = np.asarray(self.meta_controller(self, g[away]))
+            if chosen.shape != away.shape or chosen.dtype.kind not in "iu":
+                raise ValueError(
+                    f"meta_controller must return {away.shape} integer directions, got {chosen.dtype} "
+                    f"{chosen.shape}"
+                )
+            ok = (chosen >= 0) & (chosen <= 4)
+            ok[ok] = self.valid_directions(g[away][ok])[np.arange(np.count_nonzero(ok)), chosen[ok]]
+            if not ok.all():
+                k = int(np.flatnonzero(~ok)[0])
+                i, agent = divmod(int(g[away][k]), self.num_agents)
+                valid = np.flatnonzero(self.valid_directions(g[away][k : k + 1])[0]).tolist()
+                raise ValueError(
+                    f"subgoal direction {int(chosen[k])} for agent {agent} of env {i} in region "
+                    f"{int(self.region[g[away][k]])} is not allowed (valid: {valid})"
+                )
+            d[away] = chosen
+        self.set_subgoals(g, d)
+
+    def instance_core(self, i: int) -> MAPFCore:
+        """Instance i's own core with this batch's region state copied in (``region``, ``part``,
+        ``sub_target``, ``came_from``: what `options.options_observation` and ``valid_directions``
+        read); its positions and clock stay those of its reset."""
+        core, a = self.cores[i], slice(i * self.num_agents, (i + 1) * self.num_agents)
+        core.region, core.part = self.region[a].copy(), self.part[a].copy()
+        core.sub_target, core.came_from = self.sub_target[a].copy(), self.came_from[a].copy()
+        return core
 
     def _route_subgoals(self, g: np.ndarray, frozen: np.ndarray | None) -> None:
         """`routing.route_choice` + `MAPFCore.set_subgoals` for global agents `g` (ascending)."""

@@ -168,13 +168,9 @@ class BatchedOptionsCore:
 
     def observe(self) -> dict[str, np.ndarray]:
         """(B, M, ...) options observations: `options_observation` of each instance (the one builder)."""
-        core, m = self.core, self.num_agents
         parts = []
-        for i, single in enumerate(core.cores):
-            a = slice(i * m, (i + 1) * m)
-            # the instance's own core mirrors the batched state the builder reads
-            single.region, single.part = core.region[a].copy(), core.part[a].copy()
-            single.sub_target, single.came_from = core.sub_target[a].copy(), core.came_from[a].copy()
+        for i in range(self.num_envs):
+            single = self.core.instance_core(i)
             observer = self._observers[i]
             if observer is None or observer.regions is not single.regions:
                 observer = self._observers[i] = RegionObserver(single.regions, self.config.region_view)
