@@ -96,9 +96,10 @@ def last_valid_direction(core, agents: np.ndarray) -> np.ndarray:
 
 
 def test_a_meta_controller_sets_every_sub_envs_subgoals_as_in_the_single_env():
-    """`BatchedCore(meta_controller=f)`: f picks the subgoals at the resets (on each instance's core)
-    and at every region change (on the batch, global agents), and sub-env i stays the single env
-    under the same f over whole episodes; a controller that is not callable fails."""
+    """``make_vec(..., meta_controller=f)`` (`BatchedCore(meta_controller=f)`): f picks the subgoals at
+    the resets (on each instance's core) and at every region change (on the batch, global agents),
+    and sub-env i stays the single env under the same f over whole episodes; a controller that is not
+    callable fails, and the options level takes none."""
     options = dict(map_size=20, num_agents=6, max_episode_steps=40, region_size=5)
     calls = []
 
@@ -106,8 +107,11 @@ def test_a_meta_controller_sets_every_sub_envs_subgoals_as_in_the_single_env():
         calls.append(isinstance(core, BatchedCore))
         return last_valid_direction(core, agents)
 
-    vec = PrimitiveVectorEnv(num_envs=3, **options)
-    vec.core = BatchedCore(vec.config, 3, meta_controller=meta)
+    vec = gymnasium.make_vec(
+        "mapf_regions_env/MAPF-v0", num_envs=3, vectorization_mode="vector_entry_point", meta_controller=meta,
+        **options,
+    )  # fmt: skip
+    assert vec.core.meta_controller is meta
     ends = run_side_by_side(vec, {**options, "meta_controller": meta}, seed=5, steps=100)
     assert sum(ends.values()) >= 3 and any(calls) and not all(calls)  # both kinds of calls happened
     route = PrimitiveVectorEnv(num_envs=3, **options)
@@ -118,6 +122,8 @@ def test_a_meta_controller_sets_every_sub_envs_subgoals_as_in_the_single_env():
         BatchedCore(vec.config, 2, meta_controller="route")
     with pytest.raises(ValueError, match="meta_controller: with auto_subgoals=False"):
         BatchedCore(vec.config, 2, auto_subgoals=False, meta_controller=meta)
+    with pytest.raises(ValueError, match="meta_controller: the options level's subgoals are its actions"):
+        OptionsVectorEnv(num_envs=2, meta_controller=meta, **options)
 
 
 def test_make_vec_and_seeding():

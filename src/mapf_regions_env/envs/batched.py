@@ -639,17 +639,18 @@ class BatchedVectorEnv(VectorEnv):
         return info
 
 
-def check_vector_options(options: dict[str, Any]) -> None:
-    """Drop the options a vector env does not take (ValueError for a given instance, meta controller or
-    render mode): it draws its own instances, with the env's own subgoal rule."""
+def check_vector_options(options: dict[str, Any], meta_controller: bool = False) -> Any:
+    """Drop the options a vector env does not take (ValueError for a given instance or render mode: it
+    draws its own instances) and return ``meta_controller`` (the primitive level's, `BatchedCore`'s;
+    the options level takes none, its subgoals are its actions)."""
     if options.pop("render_mode", None) is not None:
         raise ValueError("render_mode: the vector env does not render; render a single env")
-    for name in ("instance", "meta_controller"):
-        if options.get(name) is not None:
-            raise ValueError(
-                f"{name}: the vector env draws its own instances with the env's own subgoal rule"
-            )
-        options.pop(name, None)
+    if options.pop("instance", None) is not None:
+        raise ValueError("instance: the vector env draws its own instances")
+    meta = options.pop("meta_controller", None)
+    if meta is not None and not meta_controller:
+        raise ValueError("meta_controller: the options level's subgoals are its actions")
+    return meta
 
 
 class PrimitiveVectorEnv(BatchedVectorEnv):
@@ -658,15 +659,17 @@ class PrimitiveVectorEnv(BatchedVectorEnv):
     Autoreset: `AutoresetMode.NEXT_STEP` (gymnasium's default): the step after sub-env i terminated or
     truncated resets it (its actions are ignored) and returns its first observation, reward 0 and
     neither flag. `reset(seed=s)` seeds sub-env i with s + i; a sub-env's later resets draw the next
-    instances of its own generator, exactly as the single env's unseeded resets. Rewards are
+    instances of its own generator, exactly as the single env's unseeded resets. ``meta_controller``
+    sets every sub-env's subgoals (`BatchedCore`'s: on each instance's core at a reset, then on the
+    batch with global agents). Rewards are
     `rewards.team_reward` per sub-env; infos hold the (num_envs, M) per-agent arrays of the single env
     (each with its `_key` mask) and, where an episode ended this step, `metrics` of that episode.
     """
 
     def __init__(self, num_envs: int = 1, max_cycles: int | None = None, **options: Any):
-        check_vector_options(options)
+        meta = check_vector_options(options, meta_controller=True)
         config = make_core(None, None, max_cycles, options).config
-        self.core = BatchedCore(config, num_envs)
+        self.core = BatchedCore(config, num_envs, meta_controller=meta)
         self.num_envs = self.core.num_envs
         self.config = self.core.config
         m = self.core.num_agents
