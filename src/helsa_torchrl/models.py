@@ -272,7 +272,8 @@ class LearnedMetaController:
         if bad.any():  # no allowed direction at all (cannot happen on a connected map): the env's route
             from mapf_regions_env.routing import shortest_route
 
-            actions[bad] = shortest_route(core, agents[bad])
+            batch = hasattr(core, "instance_core")
+            actions[bad] = core.route_choice(agents[bad])[0] if batch else shortest_route(core, agents[bad])
         if self.record:
             t = int(core.sim.t) if hasattr(core, "sim") else -1  # a batch has a clock per instance
             self.records.append(Decision(t, agents.copy(), obs, actions.copy(), greedy))
