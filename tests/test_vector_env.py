@@ -29,20 +29,20 @@ def heading_policy(obs: dict, rng: np.random.Generator) -> np.ndarray:
     )
 
 
-def run_side_by_side(vec: PrimitiveVectorEnv, options: dict, seed: int, steps: int) -> dict[str, int]:
-    """Step `vec` and one single env per sub-env with the same actions; assert every output is equal."""
+def side_by_side(vec, singles: list, policy, info_keys: tuple, seed: int, steps: int) -> dict[str, int]:
+    """Step `vec` and `singles` (one single env per sub-env) with the actions `policy(obs, rng)`
+    draws; assert every output is equal. Counts the episode ends and the invalid subgoals."""
     b = vec.num_envs
-    singles = [PrimitiveJointEnv(**options) for _ in range(b)]
     obs, info = vec.reset(seed=seed)
     single_obs = [env.reset(seed=seed + i)[0] for i, env in enumerate(singles)]
     rng = np.random.default_rng(seed)
     pending = np.zeros(b, dtype=bool)
-    ends = {"terminated": 0, "truncated": 0}
+    ends = {"terminated": 0, "truncated": 0, "invalid": 0}
     for t in range(steps):
         for i in range(b):
             for key, value in single_obs[i].items():
                 assert np.array_equal(obs[key][i], value), (t, i, key)
-        actions = heading_policy(obs, rng)
+        actions = policy(obs, rng)
         obs, reward, term, trunc, info = vec.step(actions)
         for i, env in enumerate(singles):
             if pending[i]:  # NEXT_STEP: this step reset sub-env i, ignoring its actions
@@ -51,8 +51,9 @@ def run_side_by_side(vec: PrimitiveVectorEnv, options: dict, seed: int, steps: i
                 continue
             single_obs[i], r, te, tr, single_info = env.step(actions[i])
             assert (r, te, tr) == (reward[i], term[i], trunc[i]), (t, i)
-            for key in INFO_KEYS:
+            for key in info_keys:
                 assert np.array_equal(single_info[key], info[key][i]), (t, i, key)
+            ends["invalid"] += int(single_info.get("invalid_subgoal", np.zeros(1)).sum())
             if te or tr:
                 ends["terminated" if te else "truncated"] += 1
                 assert info["_metrics"][i]
@@ -60,6 +61,12 @@ def run_side_by_side(vec: PrimitiveVectorEnv, options: dict, seed: int, steps: i
                     np.testing.assert_equal(info["metrics"][key][i], value, err_msg=key)
         pending = term | trunc
     return ends
+
+
+def run_side_by_side(vec: PrimitiveVectorEnv, options: dict, seed: int, steps: int) -> dict[str, int]:
+    """`side_by_side` with single joint envs and `heading_policy`."""
+    singles = [PrimitiveJointEnv(**options) for _ in range(vec.num_envs)]
+    return side_by_side(vec, singles, heading_policy, INFO_KEYS, seed, steps)
 
 
 @pytest.mark.parametrize(
@@ -159,44 +166,21 @@ def test_make_vec_and_seeding():
 OPTION_INFO_KEYS = (*INFO_KEYS, "needs_subgoal", "duration", "invalid_subgoal")
 
 
+def route_subgoals(obs: dict, rng: np.random.Generator) -> np.ndarray:
+    """Mostly the route's subgoals, a fifth random (some of those forbidden, so the shortest-route
+    fallback runs)."""
+    mask = obs["action_mask"].astype(bool)
+    c = obs["heuristic"].shape[-1] // 2
+    route = mask.copy()
+    route[..., 1:] &= obs["heuristic"][..., c, c] == 1  # the env's route directions (and 0 at home)
+    allowed = np.where(route, rng.random(mask.shape), -1.0).argmax(-1)
+    return np.where(rng.random(allowed.shape) < 0.2, rng.integers(0, 5, allowed.shape), allowed)
+
+
 def run_options_side_by_side(vec: OptionsVectorEnv, options: dict, seed: int, steps: int) -> dict[str, int]:
-    """Step `vec` and one `OptionsJointEnv` per sub-env with the same subgoals (mostly the route's, a
-    fifth random, some of those forbidden, so the shortest-route fallback runs); assert every output
-    is equal."""
-    b = vec.num_envs
-    singles = [OptionsJointEnv(**options) for _ in range(b)]
-    obs, info = vec.reset(seed=seed)
-    single_obs = [env.reset(seed=seed + i)[0] for i, env in enumerate(singles)]
-    rng = np.random.default_rng(seed)
-    pending = np.zeros(b, dtype=bool)
-    ends = {"terminated": 0, "truncated": 0, "invalid": 0}
-    for t in range(steps):
-        for i in range(b):
-            for key, value in single_obs[i].items():
-                assert np.array_equal(obs[key][i], value), (t, i, key)
-        mask = obs["action_mask"].astype(bool)
-        c = obs["heuristic"].shape[-1] // 2
-        route = mask.copy()
-        route[..., 1:] &= obs["heuristic"][..., c, c] == 1  # the env's route directions (and 0 at home)
-        allowed = np.where(route, rng.random(mask.shape), -1.0).argmax(-1)
-        actions = np.where(rng.random(allowed.shape) < 0.2, rng.integers(0, 5, allowed.shape), allowed)
-        obs, reward, term, trunc, info = vec.step(actions)
-        for i, env in enumerate(singles):
-            if pending[i]:  # NEXT_STEP: this step reset sub-env i, ignoring its actions
-                single_obs[i] = env.reset()[0]
-                assert reward[i] == 0.0 and not term[i] and not trunc[i]
-                continue
-            single_obs[i], r, te, tr, single_info = env.step(actions[i])
-            assert (r, te, tr) == (reward[i], term[i], trunc[i]), (t, i)
-            for key in OPTION_INFO_KEYS:
-                assert np.array_equal(single_info[key], info[key][i]), (t, i, key)
-            ends["invalid"] += int(single_info["invalid_subgoal"].sum())
-            if te or tr:
-                ends["terminated" if te else "truncated"] += 1
-                for key, value in env.core.metrics().items():
-                    np.testing.assert_equal(info["metrics"][key][i], value, err_msg=key)
-        pending = term | trunc
-    return ends
+    """`side_by_side` with one `OptionsJointEnv` per sub-env and `route_subgoals`."""
+    singles = [OptionsJointEnv(**options) for _ in range(vec.num_envs)]
+    return side_by_side(vec, singles, route_subgoals, OPTION_INFO_KEYS, seed, steps)
 
 
 @pytest.mark.parametrize(

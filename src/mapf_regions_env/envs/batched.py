@@ -26,7 +26,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from ..config import EnvConfig
-from .core import MAPFCore
+from .core import MAPFCore, allowed_directions
 from .joint import joint_observation_space
 from .primitive import make_core
 
@@ -459,18 +459,22 @@ class BatchedCore:
                     f"meta_controller must return {away.shape} integer directions, got {chosen.dtype} "
                     f"{chosen.shape}"
                 )
-            ok = (chosen >= 0) & (chosen <= 4)
-            ok[ok] = self.valid_directions(g[away][ok])[np.arange(np.count_nonzero(ok)), chosen[ok]]
-            if not ok.all():
-                k = int(np.flatnonzero(~ok)[0])
-                i, agent = divmod(int(g[away][k]), self.num_agents)
-                valid = np.flatnonzero(self.valid_directions(g[away][k : k + 1])[0]).tolist()
-                raise ValueError(
-                    f"subgoal direction {int(chosen[k])} for agent {agent} of env {i} in region "
-                    f"{int(self.region[g[away][k]])} is not allowed (valid: {valid})"
-                )
+            self.check_directions(g[away], chosen)
             d[away] = chosen
         self.set_subgoals(g, d)
+
+    def check_directions(self, g: np.ndarray, d: np.ndarray) -> None:
+        """A ValueError naming the first of global agents `g` whose direction is not allowed (as
+        `MAPFCore`'s check, with the sub-env)."""
+        ok = allowed_directions(self, g, d)
+        if not ok.all():
+            k = int(np.flatnonzero(~ok)[0])
+            i, agent = divmod(int(g[k]), self.num_agents)
+            valid = np.flatnonzero(self.valid_directions(g[k : k + 1])[0]).tolist()
+            raise ValueError(
+                f"subgoal direction {int(d[k])} for agent {agent} of env {i} in region "
+                f"{int(self.region[g[k]])} is not allowed (valid: {valid})"
+            )
 
     def instance_core(self, i: int) -> MAPFCore:
         """Instance i's own core with this batch's region state copied in (``region``, ``part``,
@@ -597,6 +601,20 @@ class BatchedVectorEnv(VectorEnv):
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
     core: Any
 
+    def _set_spaces(self, single_observation_space: spaces.Dict) -> None:
+        """The batched spaces from one sub-env's (its actions: one move or subgoal per agent)."""
+        self.num_envs = self.core.num_envs
+        self.single_observation_space = single_observation_space
+        self.single_action_space = spaces.MultiDiscrete([5] * self.core.num_agents)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.render_mode = None
+        self._autoreset = np.zeros(self.num_envs, dtype=bool)
+
+    def _check_loaded(self) -> None:
+        if not self.core.loaded.all():
+            raise RuntimeError("call reset() before step()")
+
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
         if isinstance(seed, (list, tuple)):
             if len(seed) != self.num_envs:
@@ -670,20 +688,12 @@ class PrimitiveVectorEnv(BatchedVectorEnv):
         meta = check_vector_options(options, meta_controller=True)
         config = make_core(None, None, max_cycles, options).config
         self.core = BatchedCore(config, num_envs, meta_controller=meta)
-        self.num_envs = self.core.num_envs
         self.config = self.core.config
-        m = self.core.num_agents
-        self.single_observation_space = joint_observation_space(m, self.config.fov)
-        self.single_action_space = spaces.MultiDiscrete([5] * m)
-        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self.render_mode = None
-        self._autoreset = np.zeros(self.num_envs, dtype=bool)
+        self._set_spaces(joint_observation_space(self.core.num_agents, self.config.fov))
 
     def step(self, actions):
         core = self.core
-        if not core.loaded.all():
-            raise RuntimeError("call reset() before step()")
+        self._check_loaded()
         again = self._autoreset
         rewards = core.step(core.check_actions(actions), frozen=again if again.any() else None)
         return self._ended(rewards, again)

@@ -19,14 +19,13 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
-from gymnasium.vector.utils import batch_space
 
 from ..config import EnvConfig, OptionsConfig
 from ..controllers import GreedyController
 from ..observations import RegionObserver
 from ..rewards import extrinsic_reward, region_progress
 from .batched import BatchedCore, BatchedVectorEnv, check_vector_options
+from .core import allowed_directions
 from .options import make_options_core, options_observation, options_observation_space
 
 BatchedLowLevelFn = Callable[[dict[str, np.ndarray]], np.ndarray]
@@ -116,8 +115,7 @@ class BatchedOptionsCore:
         self.invalid[stepped] = False
         if deciding.size:
             if self.config.invalid_subgoal == "shortest_route":
-                ok = core.valid_directions(deciding)[np.arange(deciding.size), np.clip(chosen, 0, 4)]
-                ok &= (chosen >= 0) & (chosen <= 4)
+                ok = allowed_directions(core, deciding, chosen)
                 if not ok.all():
                     self.invalid[deciding[~ok]] = True
                     chosen = chosen.copy()
@@ -151,19 +149,8 @@ class BatchedOptionsCore:
     def _checked_choices(self, chosen: np.ndarray, deciding: np.ndarray) -> np.ndarray:
         """With ``invalid_subgoal="raise"``: a ValueError for the first forbidden direction, before any
         state changes (as `MAPFCore.set_subgoals`' check)."""
-        if self.config.invalid_subgoal != "raise" or not deciding.size:
-            return chosen
-        in_range = (chosen >= 0) & (chosen <= 4)
-        ok = in_range & self.core.valid_directions(deciding)[np.arange(deciding.size), np.clip(chosen, 0, 4)]
-        if not ok.all():
-            k = int(np.flatnonzero(~ok)[0])
-            g = int(deciding[k])
-            i, agent = divmod(g, self.num_agents)
-            valid = np.flatnonzero(self.core.valid_directions(deciding[k : k + 1])[0]).tolist()
-            raise ValueError(
-                f"subgoal direction {int(chosen[k])} for agent {agent} of env {i} in region "
-                f"{int(self.core.region[g])} is not allowed (valid: {valid})"
-            )
+        if self.config.invalid_subgoal == "raise" and deciding.size:
+            self.core.check_directions(deciding, chosen)
         return chosen
 
     def observe(self) -> dict[str, np.ndarray]:
@@ -208,20 +195,13 @@ class OptionsVectorEnv(BatchedVectorEnv):
         check_vector_options(options)
         single = make_options_core(None, None, max_cycles, options)  # bad options raise here
         self.core = BatchedOptionsCore(single.core.config, single.config, num_envs, low_level)
-        self.num_envs = self.core.num_envs
         self.config = self.core.core.config
-        m, view = self.core.num_agents, single.config.region_view
-        self.single_observation_space = options_observation_space(m, view, stacked=m)
-        self.single_action_space = spaces.MultiDiscrete([5] * m)
-        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self.render_mode = None
-        self._autoreset = np.zeros(self.num_envs, dtype=bool)
+        m = self.core.num_agents
+        self._set_spaces(options_observation_space(m, single.config.region_view, stacked=m))
 
     def step(self, actions):
         core = self.core
-        if not core.loaded.all():
-            raise RuntimeError("call reset() before step()")
+        self._check_loaded()
         a = np.asarray(actions)
         if a.shape != (self.num_envs, self.core.num_agents) or a.dtype.kind not in "iu":
             raise ValueError(

@@ -22,6 +22,14 @@ from ..simulator import Simulator, StepEvents
 MetaControllerFn = Callable[["MAPFCore", np.ndarray], np.ndarray]
 
 
+def allowed_directions(core, agents: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """(k,) bool: each direction is in 0..4 and allowed for its agent (``core.valid_directions``: a
+    `MAPFCore` and its agents, or a `BatchedCore` and global agents)."""
+    d = np.asarray(directions)
+    in_range = (d >= 0) & (d <= 4)
+    return in_range & core.valid_directions(agents)[np.arange(agents.size), np.clip(d, 0, 4)]
+
+
 class MAPFCore:
     """One MAPF episode at the primitive level, vectorised over agents.
 
@@ -181,9 +189,7 @@ class MAPFCore:
     def _check_directions(self, agents: np.ndarray, d: np.ndarray) -> None:
         if d.shape != agents.shape or (d.size and d.dtype.kind not in "iu"):
             raise ValueError(f"subgoal directions must be {agents.shape} integers, got {d.dtype} {d.shape}")
-        in_range = (d >= 0) & (d <= 4)
-        ok = in_range.copy()
-        ok[in_range] = self.valid_directions(agents[in_range])[np.arange(in_range.sum()), d[in_range]]
+        ok = allowed_directions(self, agents, d)
         if not ok.all():
             i = int(np.flatnonzero(~ok)[0])
             agent = int(agents[i])

@@ -38,7 +38,7 @@ from ..instances import Instance
 from ..observations import RegionObserver
 from ..rewards import extrinsic_reward, region_progress, team_reward
 from ..routing import shortest_route
-from .core import MAPFCore
+from .core import MAPFCore, allowed_directions
 from .facade import RENDER_MODES, CoreFacade, ParallelFacade, check_render_mode
 from .primitive import make_core
 
@@ -121,8 +121,7 @@ class OptionsCore:
         if deciding.size:
             chosen = np.asarray(actions)[deciding]
             if self.config.invalid_subgoal == "shortest_route":
-                ok = core.valid_directions(deciding)[np.arange(deciding.size), np.clip(chosen, 0, 4)]
-                ok &= (chosen >= 0) & (chosen <= 4)
+                ok = allowed_directions(core, deciding, chosen)
                 if not ok.all():
                     self.invalid[deciding[~ok]] = True
                     chosen = chosen.copy()
