@@ -2,14 +2,21 @@
 
 `generate_instance` follows the paper's Table I recipe: an exact obstacle count, unique starts,
 unique goals, and every goal in the same connected component as its start (so it is reachable).
+`family_instance` draws the same way on the benchmark map families of `maps` (`FAMILIES`).
 """
 
 from __future__ import annotations
 
+import inspect
+import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy import ndimage
+
+from . import maps
 
 # The paper's Table I: map side -> (agents, obstacles, max episode length). Robot density 0.005,
 # obstacle density 0.2.
@@ -168,25 +175,45 @@ def generate_instance(
     labels = connected_components(obstacles).ravel()
     free = np.flatnonzero(labels)
     starts = rng.choice(free, size=num_agents, replace=False)
-    # Goals: within each component, a random permutation of its cells hands out distinct goals.
-    free_labels = labels[free]
-    order = np.lexsort((rng.random(free.size), free_labels))  # cells grouped by label, shuffled within
-    cells_by_label = free[order]
-    label_start = np.searchsorted(free_labels[order], np.arange(labels.max() + 2))
-    start_labels = labels[starts]
-    # rank of each agent among the agents starting in its component
-    agent_order = np.argsort(start_labels, kind="stable")
-    sorted_labels = start_labels[agent_order]
-    first_of_label = np.searchsorted(sorted_labels, sorted_labels)
-    rank = np.empty(num_agents, dtype=np.int64)
-    rank[agent_order] = np.arange(num_agents) - first_of_label
-    goals = cells_by_label[label_start[start_labels] + rank]
+    goals = _goals_in_components(labels, starts, free, rng, w)
     return Instance(
         obstacles=obstacles,
         starts=np.stack(np.divmod(starts, w), axis=1),
         goals=np.stack(np.divmod(goals, w), axis=1),
         name=f"random-{h}x{w}-{num_agents}",
     )
+
+
+def _goals_in_components(
+    labels: np.ndarray, starts: np.ndarray, candidates: np.ndarray, rng: np.random.Generator, width: int
+) -> np.ndarray:
+    """Distinct goals (flat indices) from `candidates` (flat free cells), each in its start's component.
+
+    Within each component a random permutation of its candidate cells hands out the goals in agent
+    order. `labels` are the flat component labels; ValueError when a component has fewer candidates
+    than agents starting in it (`width` turns flat indices back into cells for the message).
+    """
+    cand_labels = labels[candidates]
+    order = np.lexsort((rng.random(candidates.size), cand_labels))  # grouped by label, shuffled within
+    cells_by_label = candidates[order]
+    label_start = np.searchsorted(cand_labels[order], np.arange(labels.max() + 2))
+    start_labels = labels[starts]
+    # rank of each agent among the agents starting in its component
+    agent_order = np.argsort(start_labels, kind="stable")
+    sorted_labels = start_labels[agent_order]
+    first_of_label = np.searchsorted(sorted_labels, sorted_labels)
+    rank = np.empty(len(starts), dtype=np.int64)
+    rank[agent_order] = np.arange(len(starts)) - first_of_label
+    capacity = np.diff(label_start)[start_labels]
+    short = np.flatnonzero(rank >= capacity)
+    if short.size:
+        i = int(short[0])
+        cell, agents = divmod(int(starts[i]), width), int((start_labels == start_labels[i]).sum())
+        raise ValueError(
+            f"the connected component of starts[{i}] = {cell} has {capacity[i]} goal cells "
+            f"for its {agents} agents"
+        )
+    return cells_by_label[label_start[start_labels] + rank]
 
 
 def plant_dead_end_swaps(
@@ -266,4 +293,126 @@ def plant_dead_end_swaps(
         starts=np.asarray(new_starts),
         goals=np.asarray(new_goals),
         name=f"{instance.name}+{pairs}swaps",
+    )
+
+
+# At most this share of a family instance's free cells (of its placement area) holds an agent.
+MAX_AGENT_DENSITY = 0.25
+
+
+def _city(
+    shape: tuple[int, int],
+    rng: np.random.Generator,
+    source: np.ndarray | str | os.PathLike[str] | None = None,
+    min_component: float = 0.5,
+    max_tries: int = 100,
+) -> np.ndarray:
+    """A crop of `source` (an obstacle array or a MovingAI `.map` path; the shipped den520d if None)."""
+    if source is None:
+        source = maps.shipped_map("den520d")
+    elif isinstance(source, (str, os.PathLike)):
+        from .movingai import read_map  # movingai imports this module
+
+        source = read_map(source)
+    return maps.city_crop(source, shape, rng, min_component=min_component, max_tries=max_tries)
+
+
+@dataclass(frozen=True)
+class Family:
+    """A benchmark map family: its map generator (called with the shape first, then `rng` where it
+    takes one, then the caller's options) and its protocol defaults."""
+
+    generator: Callable[..., np.ndarray | maps.WarehouseMap]
+    map_size: tuple[int, int]
+    num_agents: int
+    largest_component: bool = False
+
+    @property
+    def options(self) -> tuple[str, ...]:
+        """The option names the generator takes."""
+        return tuple(p for p in inspect.signature(self.generator).parameters if p not in ("shape", "rng"))
+
+    def draw(
+        self, shape: tuple[int, int], rng: np.random.Generator, options: dict[str, Any]
+    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """The map's obstacles and its start- and goal-cell masks (None where the family marks none)."""
+        extra = {"rng": rng} if "rng" in inspect.signature(self.generator).parameters else {}
+        result = self.generator(shape, **extra, **options)
+        if isinstance(result, maps.WarehouseMap):
+            return result.obstacles, result.start_cells, result.goal_cells
+        return result, None, None
+
+
+# POGEMA's benchmark sets (random, mazes, warehouse, cities) plus MovingAI-style rooms. Mazes default to
+# 21x21: their lattice fits odd sides, and POGEMA's generator turns a requested 20 into 21.
+FAMILIES: dict[str, Family] = {
+    "random": Family(maps.random_map, (20, 20), 32),
+    "maze": Family(maps.maze_map, (21, 21), 32),
+    "rooms": Family(maps.rooms_map, (32, 32), 64),
+    "warehouse": Family(maps.warehouse_map, (33, 46), 128),
+    "city": Family(_city, (64, 64), 128, largest_component=True),
+}
+
+
+def _placement_area(labels: np.ndarray, largest: bool) -> np.ndarray:
+    """Free cells agents may use: those of the largest component, or every free cell."""
+    if not largest or labels.max() == 0:
+        return labels > 0
+    return labels == 1 + int(np.argmax(np.bincount(labels.ravel())[1:]))
+
+
+def family_instance(
+    family: str,
+    map_size: int | tuple[int, int] | None = None,
+    num_agents: int | None = None,
+    seed: int | np.random.Generator | None = None,
+    *,
+    marked_cells: bool = True,
+    largest_component: bool | None = None,
+    max_agent_density: float = MAX_AGENT_DENSITY,
+    **options: Any,
+) -> Instance:
+    """Draw an instance on a map of `family` (a key of `FAMILIES`), seeded by `seed`.
+
+    Unique starts drawn uniformly, then unique goals in each start's connected component as in
+    `generate_instance`. `map_size` and `num_agents` default to the family's protocol values;
+    `options` go to its map generator. Where the family marks cells (the warehouse), starts and goals
+    use only those unless `marked_cells` is False. `largest_component` (default: the family's; True
+    for city crops) keeps agents in the largest component. At most `max_agent_density` of the usable
+    free cells hold agents.
+    """
+    if family not in FAMILIES:
+        raise ValueError(f"family must be one of {tuple(FAMILIES)}, got {family!r}")
+    spec = FAMILIES[family]
+    unknown = sorted(set(options) - set(spec.options))
+    if unknown:
+        raise ValueError(f"unknown options {unknown} for family {family!r}; it takes {list(spec.options)}")
+    h, w = as_shape(spec.map_size if map_size is None else map_size, "map_size")
+    num_agents = spec.num_agents if num_agents is None else num_agents
+    if isinstance(num_agents, bool) or not isinstance(num_agents, (int, np.integer)) or num_agents < 1:
+        raise ValueError(f"num_agents must be a positive int, got {num_agents!r}")
+    if not (isinstance(max_agent_density, (int, float)) and 0.0 < max_agent_density <= 1.0):
+        raise ValueError(f"max_agent_density must be in (0, 1], got {max_agent_density!r}")
+    rng = maps.as_rng(seed, "seed")
+    obstacles, start_mask, goal_mask = spec.draw((h, w), rng, options)
+    labels = connected_components(obstacles)
+    area = _placement_area(labels, spec.largest_component if largest_component is None else largest_component)
+    limit = int(max_agent_density * area.sum())
+    if num_agents > limit:
+        raise ValueError(
+            f"num_agents = {num_agents} exceeds max_agent_density = {max_agent_density} of the "
+            f"{int(area.sum())} usable free cells of this {family} map ({limit} agents)"
+        )
+    use_marks = marked_cells and start_mask is not None
+    start_cells = np.flatnonzero(area & start_mask if use_marks else area)
+    goal_cells = np.flatnonzero(area & goal_mask if use_marks else area)
+    if num_agents > start_cells.size:
+        raise ValueError(f"num_agents = {num_agents} exceeds the {start_cells.size} start cells of this map")
+    starts = rng.choice(start_cells, size=num_agents, replace=False)
+    goals = _goals_in_components(labels.ravel(), starts, goal_cells, rng, w)
+    return Instance(
+        obstacles=obstacles,
+        starts=np.stack(np.divmod(starts, w), axis=1),
+        goals=np.stack(np.divmod(goals, w), axis=1),
+        name=f"{family}-{h}x{w}-{num_agents}",
     )
