@@ -200,6 +200,11 @@ def test_callable_policy_factory_with_workers():
         (["--map-size", "50"], "--map-size needs --num-agents"),
         (["--instances", "/nonexistent/folder"], "is not a folder"),
         (["--scales", "40,80", "--cases", "1,2,3"], "3 counts for 2 scales"),
+        (["--suite", "dense", "--instances", "/tmp"], "give --suite or --instances, not both"),
+        (["--suite", "dense", "--cases", "0"], "cases must be a positive int, got 0"),
+        (["--policy", "lacam", "--time-limit", "0"], "--time-limit must be > 0, got 0.0"),
+        (["--reference", "/tmp/x.csv"], "--reference goes with --suite"),
+        (["--suite", "dense", "--reference", "/nonexistent.csv"], "is not a file"),
     ],
 )
 def test_bad_input(argv, message, tmp_path, capsys):
@@ -213,3 +218,101 @@ def test_custom_scale(tmp_path):
     main(["--map-size", "30", "--num-agents", "6", "--cases", "2", "--out", str(tmp_path), "--no-progress"])
     rows = read_rows(tmp_path / "results.csv")
     assert [r["scale"] for r in rows] == ["30x30/6", "30x30/6"] and float(rows[0]["steps"]) <= 192
+
+
+def test_dense_suite_cases_follow_the_protocol():
+    cases = evaluate.suite_cases("dense", 3, seed=10)
+    rows = [(c.scale, c.max_episode_steps) for c in cases[::3]]
+    assert rows == [
+        ("random-20x20/32", 128),
+        ("random-20x20/64", 128),
+        ("maze-21x21/32", 128),
+        ("maze-21x21/64", 128),
+        ("warehouse-33x46/128", 128),
+        ("warehouse-33x46/192", 128),
+        ("city-64x64/128", 256),
+        ("city-64x64/256", 256),
+    ]
+    assert [c.seed for c in cases[:3]] == [10, 11, 12] and len(cases) == 24
+    for case in cases[::3]:  # each case draws its family's instance, the same one every time
+        inst = case.instance()
+        assert inst.num_agents == case.num_agents and inst.shape == case.map_size
+        assert inst == case.instance()
+    with pytest.raises(ValueError, match="unknown suite 'sparse'"):
+        evaluate.suite_cases("sparse")
+
+
+def test_suite_summary_cites_the_published_figures(tmp_path):
+    rows = [
+        {
+            "policy": "pibt",
+            "scale": "maze-20x20/64",
+            "family": "maze",
+            "num_agents": 64,
+            "success": s,
+            "agents_on_goal": g,
+            "average_steps_ratio": 1.5,
+            "makespan_ratio": 1.2,
+            "collisions_agents": 0.0,
+            "collisions_obstacles": 0.0,
+            "wall_s": 0.5,
+        }
+        for s, g in ((1.0, 1.0), (0.0, 0.75))
+    ]
+    lines = evaluate.suite_summary_markdown(rows).splitlines()
+    reference = [{**r, "seed": k, "success": 1.0, "average_steps": 10.0} for k, r in enumerate(rows)]
+    for k, r in enumerate(rows):
+        r.update(seed=k, average_steps=12.0)
+    with_ref = evaluate.suite_summary_markdown(rows, reference).splitlines()
+    assert "| wall s | SoC / ref | published CSR" in with_ref[0]
+    assert "| 0.50 | 1.20 | 0.88 / 0.88" in with_ref[2]  # only case 0 is solved by both: 12 / 10
+    assert "published CSR (LaCAM / MAPF-GPT-DDG-2M / MAPF-GPT-85M / SCRIMP / DCC)" in lines[0]
+    assert lines[2] == (
+        "| maze-20x20/64 | pibt | 2 | 0.50 | 0.88 | 1.50 | 1.20 | 0.0 | 0.0 | 0.50 | "
+        "0.88 / 0.88 / 0.78 / 0.09 / 0.00 |"
+    )
+
+
+def test_lacam_through_the_harness_solves_what_pibt_does_not(tmp_path):
+    """A dense maze row: the centralised plan replayed through the env, so the metrics are the env's."""
+    cases = [c for c in evaluate.suite_cases("dense", 4, seed=0) if c.scale == "maze-21x21/64"]
+    lacam = evaluate.evaluate(cases, "lacam", progress=False)
+    pibt = evaluate.evaluate(cases, "pibt", {"region_size": "map"}, progress=False)
+    assert all(r["success"] == 1.0 and r["agents_on_goal"] == 1.0 for r in lacam)
+    assert all(r["collisions_agents"] == 0 and r["collisions_obstacles"] == 0 for r in lacam)
+    assert all(r["family"] == "maze" for r in lacam)
+    assert sum(r["success"] for r in lacam) > sum(r["success"] for r in pibt)
+    for r in lacam:
+        assert r["average_steps_lb"] <= r["average_steps"] and r["makespan"] <= 128
+
+
+def test_suite_from_the_command_line(tmp_path):
+    main(
+        [
+            "--suite",
+            "dense",
+            "--cases",
+            "1",
+            "--policy",
+            "pibt",
+            "--region-size",
+            "map",
+            "--out",
+            str(tmp_path),
+            "--no-progress",
+        ]
+    )
+    rows = read_rows(tmp_path / "results.csv")
+    assert [r["family"] for r in rows] == [
+        "random",
+        "random",
+        "maze",
+        "maze",
+        "warehouse",
+        "warehouse",
+        "city",
+        "city",
+    ]
+    summary = (tmp_path / "summary.md").read_text().splitlines()
+    assert len(summary) == 2 + 8 and summary[2].startswith("| random-20x20/32 | pibt | 1 |")
+    assert all(0.0 <= float(r["agents_on_goal"]) <= 1.0 for r in rows)

@@ -118,11 +118,22 @@ def test_movingai_round_trip(family, tmp_path):
 
 
 def test_agent_density_limit():
-    # random 20x20 at density 0.2: 320 free cells, a quarter of them is 80 agents
-    assert family_instance("random", 20, 80, seed=0).num_agents == 80
+    # random 20x20 at density 0.2, every free cell usable: 320 free cells, a quarter of them is 80 agents
+    assert family_instance("random", 20, 80, seed=0, largest_component=False).num_agents == 80
     with pytest.raises(ValueError, match=r"num_agents = 81 exceeds max_agent_density = 0.25 of the 320"):
-        family_instance("random", 20, 81, seed=0)
-    assert family_instance("random", 20, 160, seed=0, max_agent_density=0.5).num_agents == 160
+        family_instance("random", 20, 81, seed=0, largest_component=False)
+    kept = family_instance("random", 20, 160, seed=0, max_agent_density=0.5, largest_component=False)
+    assert kept.num_agents == 160
+
+
+def test_random_instances_keep_their_agents_in_the_largest_component():
+    """Seed 1's map has 3- and 5-cell pockets; agents drawn into them could not pass each other."""
+    inst = family_instance("random", 20, 64, seed=1)
+    labels = connected_components(inst.obstacles)
+    sizes = np.bincount(labels.ravel())[1:]
+    assert sorted(sizes)[:2] == [3, 5]
+    biggest = np.argmax(sizes) + 1
+    assert (labels[tuple(inst.starts.T)] == biggest).all() and (labels[tuple(inst.goals.T)] == biggest).all()
 
 
 def test_largest_component_limits_the_usable_cells():

@@ -10,6 +10,11 @@ must return an object with `meta` and `low_level` callables (see `Policy`). From
 also takes such a factory object itself (picklable for `workers` > 1, e.g.
 `functools.partial(load, path)`); its `name` attribute, if any, fills the CSV's `policy` column.
 
+`--suite dense` runs the field's dense benchmark protocol instead (`DENSE_SUITE`: random 20x20 and
+maze 21x21 maps, a warehouse, city crops, 32 cases per row at two agent counts each) and summarises CSR,
+ISR, AS/LB, MS/LB and CA per row beside the published figures. `lacam` is the complete reference
+planner: it plans each case centrally and the plan is replayed through the env.
+
 Every case is seeded on its own (`--seed` + case index), so 1 or N `--workers` give the same rows.
 """
 
@@ -25,6 +30,7 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from functools import partial
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -36,9 +42,9 @@ from .animation import EpisodeRecorder
 from .config import EnvConfig
 from .controllers import CongestionAwarePolicy, GreedyController, ShortestRoutePolicy
 from .envs.options import OptionsJointEnv
-from .instances import TABLE_I, generate_instance
+from .instances import TABLE_I, Instance, family_instance, generate_instance
 from .movingai import load_movingai, read_scen
-from .planners import PIBTController
+from .planners import LaCAMController, PIBTController
 from .simulator import METRIC_NAMES
 
 METRICS = METRIC_NAMES  # the CSV columns of every case's metrics
@@ -48,16 +54,30 @@ METRICS = METRIC_NAMES  # the CSV columns of every case's metrics
 class Policy:
     """The two controllers a hierarchical policy needs, on stacked observations. The harness hands
     `meta` the options observation plus ``needs_subgoal`` (M,) bool: the env reads only those
-    agents' directions, so a meta controller may leave the other entries at any valid value."""
+    agents' directions, so a meta controller may leave the other entries at any valid value.
+    `bind`, if given, receives each case's `Instance` before its episode (a centralised planner
+    plans from it; a decentralised policy needs none)."""
 
     meta: Callable[[dict[str, np.ndarray]], np.ndarray]
     low_level: Callable[[dict[str, np.ndarray]], np.ndarray]
+    bind: Callable[[Instance], None] | None = None
+
+
+LACAM_TIME_LIMIT = 60.0  # seconds of planning per case for `--policy lacam` (`--time-limit`)
+
+
+def lacam_policy(seed: int, time_limit: float = LACAM_TIME_LIMIT) -> Policy:
+    """LaCAM plans the whole case centrally (`bind`), the env replays the plan move by move; the
+    region route only fills the options level's decisions, which the plan does not read."""
+    low = LaCAMController(seed=seed, time_limit=time_limit)
+    return Policy(ShortestRoutePolicy(seed), low, bind=low.bind)
 
 
 BUILTIN_POLICIES: dict[str, Callable[[int], Policy]] = {
     "greedy": lambda seed: Policy(ShortestRoutePolicy(seed), GreedyController(seed)),
     "congestion": lambda seed: Policy(CongestionAwarePolicy(seed), GreedyController(seed)),
     "pibt": lambda seed: Policy(ShortestRoutePolicy(seed), PIBTController(seed)),
+    "lacam": lacam_policy,
 }
 
 WHOLE_MAP = "map"  # env_options["region_size"] = WHOLE_MAP: each case's map is one region (flat)
@@ -106,9 +126,9 @@ BENCHMARK_SCEN = re.compile(r"^(?P<map>.+)-(?:random|even)-\d+$")
 
 @dataclass(frozen=True)
 class Case:
-    """One evaluation episode: a generated Table I-style instance (seed) or a MovingAI file pair.
-    `scale` is the summary's group: `HxW/M` (map size and agents), or `<map>/M` for a MovingAI
-    benchmark map."""
+    """One evaluation episode: a generated Table I-style instance (seed), an instance of a map family
+    (`family`, seed) or a MovingAI file pair. `scale` is the summary's group: `HxW/M` (map size and
+    agents), `<family>-HxW/M` for a family, or `<map>/M` for a MovingAI benchmark map."""
 
     scale: str
     map_size: tuple[int, int]
@@ -117,10 +137,64 @@ class Case:
     seed: int
     map_path: str | None = None
     scen_path: str | None = None
+    family: str | None = None
 
     @property
     def name(self) -> str:
         return Path(self.scen_path).stem if self.scen_path else f"seed{self.seed}"
+
+    def instance(self) -> Instance:
+        """The case's instance, drawn or read the same way every time."""
+        if self.scen_path:
+            return load_movingai(self.map_path, self.scen_path, num_agents=self.num_agents)
+        if self.family:
+            return family_instance(self.family, self.map_size, self.num_agents, seed=self.seed)
+        return generate_instance(self.map_size, self.num_agents, seed=self.seed)
+
+
+@dataclass(frozen=True)
+class SuiteRow:
+    """One row of a benchmark suite: a map family at one size and agent count, and its step limit."""
+
+    family: str
+    map_size: tuple[int, int]
+    num_agents: int
+    max_episode_steps: int
+
+    @property
+    def scale(self) -> str:
+        h, w = self.map_size
+        return f"{self.family}-{h}x{w}/{self.num_agents}"
+
+
+# POGEMA's benchmark protocol (the sets MAPF-GPT, MAPF-GPT-DDG, SCRIMP and DCC publish on): the two
+# largest agent counts of each set, 128 steps (256 on the city crops), agents stay on their goals.
+# Mazes are 21x21: the maze lattice needs odd sides (POGEMA's generator also makes 21 of a 20).
+DENSE_SUITE = (
+    SuiteRow("random", (20, 20), 32, 128),
+    SuiteRow("random", (20, 20), 64, 128),
+    SuiteRow("maze", (21, 21), 32, 128),
+    SuiteRow("maze", (21, 21), 64, 128),
+    SuiteRow("warehouse", (33, 46), 128, 128),
+    SuiteRow("warehouse", (33, 46), 192, 128),
+    SuiteRow("city", (64, 64), 128, 256),
+    SuiteRow("city", (64, 64), 256, 256),
+)
+SUITES: dict[str, tuple[SuiteRow, ...]] = {"dense": DENSE_SUITE}
+SUITE_CASES = 32  # cases per suite row, as published
+
+
+def suite_cases(name: str, cases: int = SUITE_CASES, seed: int = 0) -> list[Case]:
+    """`cases` per row of the suite `name`, case k of every row seeded `seed` + k."""
+    if name not in SUITES:
+        raise ValueError(f"unknown suite {name!r}: use one of {sorted(SUITES)}")
+    if isinstance(cases, bool) or not isinstance(cases, int) or cases < 1:
+        raise ValueError(f"cases must be a positive int, got {cases!r}")
+    return [
+        Case(row.scale, row.map_size, row.num_agents, row.max_episode_steps, seed + k, family=row.family)
+        for row in SUITES[name]
+        for k in range(cases)
+    ]
 
 
 def table_i_cases(
@@ -176,16 +250,16 @@ def run_case(
 ) -> dict[str, Any]:
     """Run one episode; returns its CSV row."""
     start = time.perf_counter()
-    if case.scen_path:
-        instance = load_movingai(case.map_path, case.scen_path, num_agents=case.num_agents)
-    else:
-        instance = generate_instance(case.map_size, case.num_agents, seed=case.seed)
+    instance = case.instance()
     options = dict(env_options)
     if options.get("region_size") == WHOLE_MAP:
-        options["region_size"] = case.map_size
+        options["region_size"] = instance.shape
     if case.max_episode_steps is not None:
         options.setdefault("max_episode_steps", case.max_episode_steps)
     policy = load_policy(policy_spec)(seed=case.seed)
+    bind = getattr(policy, "bind", None)
+    if bind is not None:
+        bind(instance)
     env = OptionsJointEnv(instance=instance, low_level=policy.low_level, **options)
     obs, info = env.reset(seed=case.seed)
     recorder = None
@@ -205,7 +279,8 @@ def run_case(
     if recorder is not None:
         recorder.save(record)
     row = {"policy": policy_name(policy_spec), "scale": case.scale, "case": case.name, "seed": case.seed}
-    row.update(map_height=case.map_size[0], map_width=case.map_size[1], num_agents=case.num_agents)
+    row["family"] = case.family or ("movingai" if case.scen_path else "table_i")
+    row.update(map_height=instance.shape[0], map_width=instance.shape[1], num_agents=case.num_agents)
     row.update({k: metrics[k] for k in METRICS})
     row["wall_s"] = round(time.perf_counter() - start, 4)
     return row
@@ -303,6 +378,68 @@ def summary_markdown(rows: Sequence[dict[str, Any]]) -> str:
     return "\n".join(out) + "\n"
 
 
+def published_dense() -> dict[tuple[str, int], dict[str, str]]:
+    """The published CSR per (family, agents) of POGEMA's benchmark sets, method -> figure (shipped)."""
+    text = resources.files("mapf_regions_env").joinpath("data/published_dense.csv").read_text()
+    lines = [line for line in text.splitlines() if line and not line.startswith("#")]
+    out: dict[tuple[str, int], dict[str, str]] = {}
+    for r in csv.DictReader(io.StringIO("\n".join(lines))):
+        out.setdefault((r["set"], int(r["agents"])), {})[r["method"]] = r["CSR"]
+    return out
+
+
+PUBLISHED_METHODS = ("LaCAM", "MAPF-GPT-DDG-2M", "MAPF-GPT-85M", "SCRIMP", "DCC")
+
+
+def soc_ratios(rows: Sequence[dict[str, Any]], reference: Sequence[dict[str, Any]]) -> dict[str, float]:
+    """Per scale, the mean ratio of sum of costs (AS x M) to `reference`'s (another run's rows, e.g.
+    LaCAM's) over the cases both solved, matched by scale and seed; NaN where none is common."""
+    ref = {(r["scale"], int(r["seed"])): r for r in reference if float(r["success"]) == 1.0}
+    ratios: dict[str, list[float]] = {}
+    for r in rows:
+        other = ref.get((r["scale"], int(r["seed"])))
+        ratios.setdefault(r["scale"], [])
+        if other is not None and float(r["success"]) == 1.0 and float(other["average_steps"]) > 0:
+            ratios[r["scale"]].append(float(r["average_steps"]) / float(other["average_steps"]))
+    return {scale: float(np.mean(v)) if v else float("nan") for scale, v in ratios.items()}
+
+
+def suite_summary_markdown(
+    rows: Sequence[dict[str, Any]], reference: Sequence[dict[str, Any]] | None = None
+) -> str:
+    """One row of means per suite row in the field's terms: CSR (all agents on goal at the end), ISR
+    (share of agents on goal), AS/LB, MS/LB, CA, CO, beside the published CSR of the same set; with
+    `reference` rows (another run on the same cases), the sum-of-costs ratio to them (`soc_ratios`)."""
+    published = published_dense()
+    names = " / ".join(PUBLISHED_METHODS)
+    ratio = soc_ratios(rows, reference) if reference is not None else None
+    soc = " SoC / ref |" if ratio is not None else ""
+    head = "| row | model | cases | CSR | ISR | AS/LB | MS/LB | CA | CO | wall s |"
+    out = [
+        f"{head}{soc} published CSR ({names}) |",
+        "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if ratio is not None else "") + "---|",
+    ]
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for row in rows:
+        groups.setdefault(row["scale"], []).append(row)
+    for scale, group in groups.items():
+
+        def mean(key: str, g=group) -> float:
+            return float(np.nanmean([float(r[key]) for r in g]))
+
+        figures = published.get((group[0]["family"], int(group[0]["num_agents"])), {})
+        cited = " / ".join(figures.get(m, "-") for m in PUBLISHED_METHODS) if figures else ""
+        out.append(
+            f"| {scale} | {group[0]['policy']} | {len(group)} | {mean('success'):.2f} | "
+            f"{mean('agents_on_goal'):.2f} | {mean('average_steps_ratio'):.2f} | "
+            f"{mean('makespan_ratio'):.2f} | {mean('collisions_agents'):.1f} | "
+            f"{mean('collisions_obstacles'):.1f} | {mean('wall_s'):.2f} |"
+            + (f" {ratio[scale]:.2f} |" if ratio is not None else "")
+            + f" {cited} |"
+        )
+    return "\n".join(out) + "\n"
+
+
 def _int_list(text: str) -> list[int]:
     try:
         return [int(x) for x in text.split(",") if x]
@@ -331,11 +468,30 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         "--scales", type=_int_list, default=[40, 80, 160, 240, 320, 400], help="Table I map sides"
     )
     parser.add_argument(
-        "--cases", type=_int_list, default=[20], help="cases per scale (one value or one per scale)"
+        "--cases",
+        type=_int_list,
+        help=f"cases per scale (one count or one per scale; default 20) or per --suite row ({SUITE_CASES})",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the first case; case k uses seed + k")
     parser.add_argument(
         "--instances", type=Path, help="a folder of MovingAI .map/.scen files instead of Table I"
+    )
+    parser.add_argument(
+        "--suite",
+        choices=sorted(SUITES),
+        help=f"a named benchmark suite instead of Table I ({SUITE_CASES} cases per row unless --cases)",
+    )
+    parser.add_argument(
+        "--reference",
+        type=Path,
+        help="with --suite: another run's results.csv on the same cases (e.g. LaCAM's); the summary "
+        "adds the sum-of-costs ratio to it over the cases both solved",
+    )
+    parser.add_argument(
+        "--time-limit",
+        type=float,
+        default=LACAM_TIME_LIMIT,
+        help="seconds of planning per case for --policy lacam",
     )
     parser.add_argument("--map-size", type=int, help="a custom square scale (with --num-agents)")
     parser.add_argument("--num-agents", type=int, help="agents for --map-size, or the first k of each .scen")
@@ -356,7 +512,21 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
 
     try:
         load_policy(args.policy)
-        if args.instances is not None:
+        if not args.time_limit > 0:
+            raise ValueError(f"--time-limit must be > 0, got {args.time_limit}")
+        if args.suite is not None and args.instances is not None:
+            raise ValueError("give --suite or --instances, not both")
+        reference = None
+        if args.reference is not None:
+            if args.suite is None:
+                raise ValueError("--reference goes with --suite")
+            if not args.reference.is_file():
+                raise ValueError(f"--reference {str(args.reference)!r} is not a file")
+            with open(args.reference, newline="") as f:
+                reference = list(csv.DictReader(f))
+        if args.suite is not None:
+            cases = suite_cases(args.suite, args.cases[0] if args.cases else SUITE_CASES, args.seed)
+        elif args.instances is not None:
             cases = movingai_cases(args.instances, args.num_agents, args.seed)
         else:
             custom = None
@@ -367,16 +537,21 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
                 scales = [args.map_size]
             else:
                 scales = args.scales
-            counts = args.cases[0] if len(args.cases) == 1 else args.cases
+            given = args.cases or [20]
+            counts = given[0] if len(given) == 1 else given
             cases = table_i_cases(scales, counts, args.seed, custom)
     except ValueError as err:
         parser.error(str(err))
     options: dict[str, Any] = {"region_size": args.region_size, "fov": args.fov}
     if args.max_episode_steps is not None:
         options["max_episode_steps"] = args.max_episode_steps
+    policy: PolicySpec = args.policy
+    if args.policy == "lacam" and args.time_limit != LACAM_TIME_LIMIT:
+        policy = partial(lacam_policy, time_limit=args.time_limit)
+        policy.name = "lacam"  # type: ignore[attr-defined]
     rows = evaluate(
         cases,
-        args.policy,
+        policy,
         options,
         workers=args.workers,
         record=args.record,
@@ -385,7 +560,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         progress=not args.no_progress,
     )
     write_csv(rows, args.out / "results.csv")
-    table = summary_markdown(rows)
+    table = suite_summary_markdown(rows, reference) if args.suite else summary_markdown(rows)
     (args.out / "summary.md").write_text(table)
     print(table)
     print(f"rows: {args.out / 'results.csv'}", file=sys.stderr)

@@ -344,9 +344,11 @@ class Family:
 
 
 # POGEMA's benchmark sets (random, mazes, warehouse, cities) plus MovingAI-style rooms. Mazes default to
-# 21x21: their lattice fits odd sides, and POGEMA's generator turns a requested 20 into 21.
+# 21x21: their lattice fits odd sides, and POGEMA's generator turns a requested 20 into 21. Random maps
+# keep their agents in the largest component: a dense one puts agents into 2-5 cell pockets where they
+# cannot pass each other, instances no planner can solve.
 FAMILIES: dict[str, Family] = {
-    "random": Family(maps.random_map, (20, 20), 32),
+    "random": Family(maps.random_map, (20, 20), 32, largest_component=True),
     "maze": Family(maps.maze_map, (21, 21), 32),
     "rooms": Family(maps.rooms_map, (32, 32), 64),
     "warehouse": Family(maps.warehouse_map, (33, 46), 128),

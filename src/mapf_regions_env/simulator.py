@@ -22,6 +22,7 @@ from .regions import DELTAS
 # The keys of `Simulator.metrics()`, in order (the harness's CSV columns).
 METRIC_NAMES = (
     "success",
+    "agents_on_goal",
     "average_steps",
     "makespan",
     "collisions_agents",
@@ -182,6 +183,7 @@ class Simulator:
         """The paper's IV-A metrics now, plus the lower bounds and the ratios to them.
 
         success: 1.0 when every agent is on its goal (the episode terminated), else 0.0.
+        agents_on_goal: the share of agents on their goals now (POGEMA's ISR at an episode's end).
         average_steps / makespan: mean / max of `arrival_times()` (unfinished agents count the steps
         elapsed, i.e. the episode length at its end). Ratios are NaN when the bound is 0.
         average_moves: mean number of steps in which an agent changed cell (its path without waits).
@@ -192,6 +194,7 @@ class Simulator:
         avg_lb, ms_lb = float(lb.mean()), float(lb.max())
         return {
             "success": float(self.all_on_goal),
+            "agents_on_goal": self.num_on_goal / self.num_agents,
             "average_steps": avg,
             "makespan": ms,
             "collisions_agents": float(self.collisions_agents),

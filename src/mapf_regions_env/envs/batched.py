@@ -554,6 +554,7 @@ class BatchedCore:
             ms_ratio = np.where(ms_lb > 0, ms / ms_lb, np.nan)
         return {
             "success": (self.num_on_goal == m).astype(np.float64),
+            "agents_on_goal": self.num_on_goal / m,
             "average_steps": avg,
             "makespan": ms,
             "collisions_agents": self.collisions_agents.astype(np.float64),
