@@ -44,3 +44,23 @@ upper:                      # IQL meta controller over region subgoals, prioriti
   episodes_per_iteration: 1  # options-env episodes per iteration (not in the paper)
   num_envs: 1                # of those, played at once as one BatchedOptionsEnv (must divide them)
   total_episodes: 0          # upper-only runs (lower_checkpoint): options-env episodes; 0 = until max_train_time_s
+imitation:                  # warm start of the lower level by imitation + DAgger (not in the paper)
+  episodes: 0               # teacher-driven episodes; 0 = no imitation phase
+  expert: pibt              # the teacher: pibt | lacam | greedy
+  teacher_time_limit: 5.0   # seconds per LaCAM plan (expert = lacam); no plan: the state is not learned
+  epochs: 2.0
+  batch_size: 256           # frames per minibatch
+  slice_len: 16             # consecutive steps per slice (the critic's TD(lambda) horizon)
+  lr: 0.001
+  critic: true              # pretrain the COMA critic on the same slices
+  critic_every: 1
+  buffer_size: 100000       # frames, per agent count
+  dagger_rounds: 0
+  dagger_episodes: 50
+  dagger_epochs: 1.0
+  dagger_driver: sampled    # sampled | eval
+  dead_end_swaps: 0
+  mix: []                   # items {family, map_size (optional), num_agents}, round robin; []: the env's maps
+  kl_coef: 0.0
+  kl_decay_frames: 0
+  actor_lr_ramp_frames: 0

@@ -47,7 +47,8 @@ OPTIMIZERS = ("rmsprop", "adam")
 TARGET_UPDATES = ("soft", "hard")
 CRITIC_LOSSES = ("l2", "smooth_l1", "l1")
 ACTOR_LOSSES = ("sampled", "expected")
-EXPERTS = ("pibt", "greedy")
+EXPERTS = ("pibt", "lacam", "greedy")
+MARKING_EXPERTS = ("pibt", "lacam")  # teachers whose rows carry priority marks (PIBT's, or the policy's own)
 DAGGER_DRIVERS = ("sampled", "eval")  # how the actor drives the DAgger rounds
 COMM_MERGES = ("concat", "sum")
 META_CONTROLLERS = ("learned", "shortest_route")
@@ -157,14 +158,26 @@ class UpperLevelSchema:
 
 
 @dataclass
+class MixItemSchema:
+    """One family of the imitation mix: `family` (a key of `mapf_regions_env.instances.FAMILIES`),
+    `map_size` (a square side; None: the family's own size) and `num_agents` (required)."""
+
+    family: str = "random"
+    map_size: int | None = None
+    num_agents: int | None = None  # required: validate rejects null
+
+
+@dataclass
 class ImitationSchema:
     """Imitation warm start of the lower level and the COMA fine-tuning that follows (not in the paper).
 
-    `episodes` > 0 turns the phase on: that many episodes of the primitive env driven by the `expert`
-    controller (`pibt`, or the `greedy` baseline) fill a replay buffer; the actor learns them by
-    behaviour cloning (Adam, `lr`, `epochs` passes of `batch_size`-frame minibatches made of
-    `slice_len`-step slices) while the COMA critic learns TD(lambda) targets on the same slices
-    (every `critic_every`-th minibatch).
+    `episodes` > 0 turns the phase on: that many episodes of the primitive env driven by the teacher,
+    `expert` (the name checkpoints store): `pibt`, `lacam` (a LaCAM plan from the start state, and
+    under DAgger a fresh plan from every state off the plan, each within `teacher_time_limit` seconds;
+    states it finds no plan for are left out of BC and end their episode) or the `greedy` baseline,
+    fill a replay buffer; the actor learns them by behaviour cloning (Adam, `lr`, `epochs` passes of
+    `batch_size`-frame minibatches made of `slice_len`-step slices) while the COMA critic learns
+    TD(lambda) targets on the same slices (every `critic_every`-th minibatch).
     `dagger_rounds` rounds then let the actor (sampling) drive `dagger_episodes` episodes each, the
     expert labelling every state it visits, followed by `dagger_epochs` more passes over the buffer;
     `dagger_driver` = `eval` samples the driver's moves with the run's evaluation rule
@@ -172,25 +185,30 @@ class ImitationSchema:
     visits, `sampled` from the plain logits. `dead_end_swaps` = k > 0 plants k agent pairs that must
     swap out of a dead-end corridor into every imitation episode's map (its last 2k agents;
     `mapf_regions_env.instances.plant_dead_end_swaps`), a situation random maps seldom produce.
+    `mix` (items `{family, map_size, num_agents}`, `MixItemSchema`): imitation episode k draws its
+    map from the k-th item, round robin (`family_instance`), under the run's other env options;
+    empty: the env's own Table I-recipe maps. Rows of each agent count get their own replay buffer.
     Fine-tuning (the COMA loop): the actor's lr ramps from 0 over `actor_lr_ramp_frames` after
     `algorithm.lower.critic_warmup_frames`, and `kl_coef * KL(warm start || actor)` decays linearly
     to 0 over `kl_decay_frames` (0: no KL term).
     """
 
     episodes: int = 0  # expert episodes; 0 = no imitation phase
-    expert: str = "pibt"
+    expert: str = "pibt"  # the teacher: pibt | lacam | greedy
+    teacher_time_limit: float = 5.0  # seconds per LaCAM plan (expert = lacam)
     epochs: float = 2.0
     batch_size: int = 256  # frames (all agents of one step) per minibatch
     slice_len: int = 16  # consecutive steps per slice (the critic's TD(lambda) horizon)
     lr: float = 1e-3
     critic: bool = True  # pretrain the COMA critic on the same slices
     critic_every: int = 1  # a critic update on every k-th minibatch (the critic costs ~2x BC)
-    buffer_size: int = 100_000  # frames
+    buffer_size: int = 100_000  # frames, per agent count (one buffer each)
     dagger_rounds: int = 0
     dagger_episodes: int = 50
     dagger_epochs: float = 1.0
     dagger_driver: str = "sampled"  # sampled | eval: the driver's moves with the evaluation rule
     dead_end_swaps: int = 0  # pairs per imitation episode planted as dead-end swaps (plant_dead_end_swaps)
+    mix: list[MixItemSchema] = field(default_factory=list)  # family items, round robin; empty: the env's maps
     kl_coef: float = 0.0
     kl_decay_frames: int = 0
     actor_lr_ramp_frames: int = 0
@@ -528,6 +546,9 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
             imi.dead_end_swaps,
             f"needs 2 agents a pair, env.num_agents = {agents}",
         )
+    positive("algorithm.imitation.teacher_time_limit", imi.teacher_time_limit)
+    for i, item in enumerate(imi.mix):
+        errors += _mix_item_errors(item, f"algorithm.imitation.mix[{i}]", imi.dead_end_swaps)
     at_least("algorithm.imitation.dagger_rounds", imi.dagger_rounds, 0)
     at_least("algorithm.imitation.dagger_episodes", imi.dagger_episodes, 1)
     one_of("algorithm.imitation.dagger_driver", imi.dagger_driver, DAGGER_DRIVERS)
@@ -591,14 +612,42 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
         bad("model.attention", m.attention, "needs model.comm = true (Table III has no COMA+Attention)")
     if m.intent_marks and not m.priority_marks:
         bad("model.intent_marks", m.intent_marks, "needs model.priority_marks = true")
-    if m.priority_marks:  # the priorities are PIBT's; the TorchRL collector's env does not mark them
+    if m.priority_marks:  # PIBT's priorities or the policy's own; the TorchRL collector's env has none
         if cfg.total_frames > 0:
             bad("model.priority_marks", m.priority_marks, "needs total_frames = 0 (imitation only)")
-        if cfg.algorithm.imitation.episodes > 0 and cfg.algorithm.imitation.expert != "pibt":
-            bad("model.priority_marks", m.priority_marks, "needs algorithm.imitation.expert = 'pibt'")
+        if cfg.algorithm.imitation.episodes > 0 and cfg.algorithm.imitation.expert not in MARKING_EXPERTS:
+            rule = f"needs algorithm.imitation.expert in {list(MARKING_EXPERTS)}"
+            bad("model.priority_marks", m.priority_marks, rule)
 
     if errors:
         raise ValueError("invalid HELSA config:\n  " + "\n  ".join(errors))
+
+
+def _mix_item_errors(item: Any, path: str, dead_end_swaps: Any) -> list[str]:
+    """What is wrong with one `algorithm.imitation.mix` item, as `path.key = value (rule)` entries; a
+    valid-looking item is drawn once, so that a map too small for its agents fails here."""
+    from mapf_regions_env.instances import FAMILIES, family_instance
+
+    if not isinstance(item, (dict, DictConfig)):
+        return [f"{path} = {item!r} (must be a mapping {{family, map_size, num_agents}})"]
+    keys = {f.name for f in fields(MixItemSchema)}
+    errors = [f"{path}.{key} (unknown key; an item has {sorted(keys)})" for key in item if key not in keys]
+    family, size, agents = item.get("family"), item.get("map_size"), item.get("num_agents")
+    if family not in FAMILIES:
+        errors.append(f"{path}.family = {family!r} (must be one of {list(FAMILIES)})")
+    if size is not None and not (_is_int(size) and size >= 1):
+        errors.append(f"{path}.map_size = {size!r} (must be null or an int >= 1)")
+    if not (_is_int(agents) and agents >= 1):
+        errors.append(f"{path}.num_agents = {agents!r} (must be an int >= 1)")
+    elif _is_int(dead_end_swaps) and 2 * dead_end_swaps > agents:
+        rule = f"needs 2 agents a pair, {path}.num_agents = {agents}"
+        errors.append(f"algorithm.imitation.dead_end_swaps = {dead_end_swaps!r} ({rule})")
+    if not errors:
+        try:
+            family_instance(family, size, agents, seed=0)
+        except ValueError as err:
+            errors.append(f"{path} = {dict(item)!r} ({err})")
+    return errors
 
 
 def _unknown_keys(node: DictConfig, schema: type, prefix: str = "") -> list[str]:

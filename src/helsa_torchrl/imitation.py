@@ -1,54 +1,75 @@
-"""Imitation warm start of the lower level: expert rollouts into a TorchRL replay buffer, then behaviour
+"""Imitation warm start of the lower level: teacher rollouts into TorchRL replay buffers, then behaviour
 cloning of the COMA actor with the COMA critic learning the same rollouts (not in the paper).
 
-* :func:`make_expert` builds the labelling controller: PIBT (``mapf_regions_env.planners``) or the greedy
-  baseline. Both are decentralised low-level controllers ``obs -> (M,)`` moves on the stacked arrays
-  (the primitive triad, ``action_mask`` and ``position``), the same inputs the actor sees.
+* :func:`make_expert` builds the teacher (the config calls it the `expert`): PIBT
+  (``mapf_regions_env.planners``), LaCAM (`LaCAMController`: a centralised plan, replanned from any
+  state off the plan) or the greedy baseline. Each is a low-level controller ``obs -> (M,)`` moves on
+  the stacked arrays (the primitive triad, ``action_mask`` and ``position``); one with a ``bind``
+  method is bound to each episode's instance first.
 * :func:`collect_rollouts` plays episodes of the primitive env's core directly on its arrays (no
-  PettingZoo/TorchRL per-agent conversion): the expert drives, or, for DAgger, the actor drives
-  (sampling) while the expert labels every state it visits. Rows use the collector's keys (group
-  ``"agents"``), one row per step with every agent, plus ``("agents", "expert_action")`` and an
-  ``"episode"`` id for the `SliceSampler`.
+  PettingZoo/TorchRL per-agent conversion): the teacher drives, or, for DAgger, the actor drives
+  (sampling) while the teacher labels every state it visits. Rows use the collector's keys (group
+  ``"agents"``), one row per step with every agent, plus ``("agents", "expert_action")``,
+  ``("agents", "expert_valid")`` (False where the teacher found no plan: BC skips those) and an
+  ``"episode"`` id for the `SliceSampler`. With a `mix`, episode k is drawn from the k-th family item
+  (round robin, `family_instance`), so the rows come grouped by agent count M.
 * :func:`swap_instance` draws an episode's map with dead-end swaps planted (``dead_end_swaps``).
 * :func:`make_buffer` is a `TensorDictReplayBuffer` over a `LazyTensorStorage` sampling slices of
-  consecutive steps (the critic's TD(lambda) needs trajectories; BC reads the same rows).
+  consecutive steps (the critic's TD(lambda) needs trajectories; BC reads the same rows);
+  :class:`AgentCountBuffers` keeps one per agent count, since rows [T, M] of different M cannot share
+  a storage.
 * :func:`fit` runs the updates: `BCLoss` on the actor (Adam), `COMALoss`'s critic term on the critic.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 
 from mapf_regions_env.config import EnvConfig
 from mapf_regions_env.envs.primitive import make_core
-from mapf_regions_env.instances import Instance, generate_instance, plant_dead_end_swaps
+from mapf_regions_env.instances import Instance, family_instance, generate_instance, plant_dead_end_swaps
+from mapf_regions_env.planners import PriorityTracker, distance_preferences, rank_moves
 from mapf_regions_env.planners import priority_marks as mark
 
 from .modules.policy import GROUP, PRIMITIVE_OBS
 
-__all__ = ["collect_rollouts", "fit", "make_buffer", "make_expert", "swap_instance"]
+__all__ = [
+    "AgentCountBuffers",
+    "PolicyMarks",
+    "collect_rollouts",
+    "fit",
+    "make_buffer",
+    "make_expert",
+    "mix_instance",
+    "swap_instance",
+]
 
 Controller = Callable[[dict[str, np.ndarray]], np.ndarray]
 
 
-def make_expert(name: str, seed: int) -> Controller:
-    """The labelling controller `name` (``pibt`` or ``greedy``), seeded."""
+def make_expert(name: str, seed: int, time_limit: float = 5.0) -> Controller:
+    """The teacher `name` (``pibt``, ``lacam`` or ``greedy``), seeded; `time_limit`: seconds per
+    LaCAM plan."""
     if name == "pibt":
         from mapf_regions_env.planners import PIBTController
 
         return PIBTController(seed=seed)
+    if name == "lacam":
+        from mapf_regions_env.planners.central import LaCAMController
+
+        return LaCAMController(seed=seed, time_limit=time_limit)
     if name == "greedy":
         from mapf_regions_env.controllers import GreedyController
 
         return GreedyController(seed)
-    raise ValueError(f"expert must be 'pibt' or 'greedy', got {name!r}")
+    raise ValueError(f"expert must be 'pibt', 'lacam' or 'greedy', got {name!r}")
 
 
 def _group(obs: list[dict[str, np.ndarray]], pos: list[np.ndarray]) -> dict[str, Any]:
@@ -60,18 +81,73 @@ def _group(obs: list[dict[str, np.ndarray]], pos: list[np.ndarray]) -> dict[str,
     }
 
 
-def _label(
-    expert: Controller, obs: dict[str, np.ndarray], pos: np.ndarray, marks: tuple[bool, bool]
-) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """The expert's move at a state (from its raw observation) and the state as the rows keep it:
-    with `marks`, its agents channel marked with the expert's priorities (and intents)."""
+class PolicyMarks:
+    """The priorities (and intents) the agents channel is marked with where the teacher keeps none
+    (LaCAM): computed as `HELSAPolicy` computes its own when ``obs`` has no ``priority``, a
+    `PriorityTracker` over the visited states and each agent's first choice by its own heuristic, so
+    training rows and the evaluated policy see the same kind of marks."""
+
+    def __init__(self, seed: int | None, intent: bool):
+        self.rng = np.random.default_rng(seed)
+        self.tracker = PriorityTracker(self.rng)
+        self.intent = intent
+
+    def __call__(self, obs: dict[str, np.ndarray], pos: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        priority = self.tracker(np.asarray(pos), np.asarray(obs["heuristic"]))
+        if not self.intent:
+            return priority, None
+        prefs = distance_preferences(np.asarray(obs["heuristic"]), np.asarray(obs["agents"]))
+        return priority, rank_moves(prefs, np.asarray(obs["action_mask"]), self.rng)[:, 0]
+
+
+def _marks(
+    expert: Controller, own: PolicyMarks | None, obs: dict[str, np.ndarray], pos: np.ndarray
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """(priority, intent or None) at a state the teacher has just labelled: a PIBT teacher's own,
+    else `own`'s."""
+    if getattr(expert, "priority", None) is not None:
+        return expert.priority, expert.intent if own.intent else None
+    return own(obs, pos)
+
+
+def _teach(expert: Controller, obs: dict[str, np.ndarray], pos: np.ndarray) -> tuple[np.ndarray, bool]:
+    """The teacher's moves at a state and whether they come from a plan (a teacher with a ``failed``
+    counter, LaCAM, found none when the counter grew: the agents stay)."""
+    failed = getattr(expert, "failed", 0)
     label = np.asarray(expert({**obs, "position": pos}), dtype=np.int64)
-    if not marks[0]:
-        return label, obs
-    if getattr(expert, "priority", None) is None:
-        raise ValueError(f"priority_marks needs an expert that keeps priorities (PIBT), got {expert!r}")
-    intent = expert.intent if marks[1] else None
-    return label, {**obs, "agents": mark(obs["agents"], pos, expert.priority, intent)}
+    return label, getattr(expert, "failed", 0) == failed
+
+
+def mix_instance(item: Mapping[str, Any], seed: int, dead_end_swaps: int = 0) -> Instance:
+    """An instance of the mix `item` (``family``, optional ``map_size``, ``num_agents``) drawn from
+    `seed` by `family_instance`, with `dead_end_swaps` pairs planted (fewer where the map has fewer
+    dead-end corridors)."""
+    rng = np.random.default_rng(seed)
+    instance = family_instance(item["family"], item.get("map_size"), item["num_agents"], seed=rng)
+    return _plant(instance, dead_end_swaps, rng)
+
+
+def _episode_core(
+    env_options: Mapping[str, Any],
+    recipe: EnvConfig,
+    item: Mapping[str, Any] | None,
+    dead_end_swaps: int,
+    seed: int,
+    flat: bool,
+) -> Any:
+    """The core of one episode when it needs its own instance (a mix item, planted swaps), else None
+    (the env draws the map from the episode's seed by its own recipe). The env options stay the run's;
+    map size and agent count are the instance's, and with `flat` its whole map is one region."""
+    if item is None and not dead_end_swaps:
+        return None
+    if item is None:
+        instance = swap_instance(recipe, dead_end_swaps, seed)
+    else:
+        instance = mix_instance(item, seed, dead_end_swaps)
+    options = {**env_options, "map_size": None, "num_agents": None}
+    if flat:
+        options["region_size"] = max(instance.shape)
+    return make_core(instance, None, None, options)
 
 
 def collect_rollouts(
@@ -82,49 +158,68 @@ def collect_rollouts(
     first_episode: int = 0,
     priority_marks: tuple[bool, bool] = (False, False),
     dead_end_swaps: int = 0,
-) -> tuple[TensorDict, dict[str, float]]:
-    """One episode per seed: rows [N] (every step of every episode) and the driver's episode metrics.
+    mix: Sequence[Mapping[str, Any]] = (),
+    flat: bool = False,
+) -> tuple[dict[int, TensorDict], dict[str, float]]:
+    """One episode per seed: the rows {M: [N] (every step of every episode with M agents)} and the
+    driver's episode metrics.
 
-    `learner` None: the expert's moves are executed; otherwise the learner's (DAgger), while the
-    expert, called on every state of the trajectory (so it keeps its per-agent state), labels them.
-    Episodes are numbered from `first_episode` in the ``"episode"`` entry. `priority_marks`
-    (``model.priority_marks``, ``model.intent_marks``): the rows' agents channel marks the expert's
-    priorities (and intended moves; a `PIBTController`'s), which the learner gets as
-    ``obs["priority"]`` (and ``obs["intent"]``). `dead_end_swaps` = k > 0: every episode's map (drawn
-    from its seed by the env's recipe) gets k planted dead-end swaps (`swap_instance`).
+    `learner` None: the teacher's moves are executed; otherwise the learner's (DAgger), while the
+    teacher, called on every state of the trajectory (so it keeps its per-agent state or plan), labels
+    them. A teacher with a ``bind`` method is bound to each episode's instance after the reset. An
+    episode ends at the first state the teacher has no plan for (kept, with ``expert_valid`` False):
+    what follows would cost a plan's time limit a step and teach nothing. Episodes are numbered from
+    `first_episode` in the ``"episode"`` entry. `priority_marks` (``model.priority_marks``,
+    ``model.intent_marks``): the rows' agents channel marks priorities (and intended moves), a PIBT
+    teacher's or else `PolicyMarks`', which the learner gets as ``obs["priority"]`` (and
+    ``obs["intent"]``). `dead_end_swaps` = k > 0: every episode's map gets k planted dead-end swaps
+    (`swap_instance`). `mix` (items ``{family, map_size, num_agents}``): episode number e draws its
+    instance from item e % len(mix) and its seed (`mix_instance`); with `flat` (``hierarchy=false``)
+    each such map is one region. Empty: the env's own recipe.
+    The stats add ``teacher_failed_share`` (states without a plan) and ``teacher_failed_episodes``.
     """
+    recipe = EnvConfig(**env_options).resolve(None)
     core = make_core(None, None, None, dict(env_options))
-    parts, success, steps = [], [], []
+    parts: dict[int, list[TensorDict]] = {}
+    success, steps, failed_episodes = [], [], []
     for k, seed in enumerate(seeds):
-        if dead_end_swaps:
-            core = make_core(
-                swap_instance(core.config, dead_end_swaps, int(seed)), None, None, dict(env_options)
-            )
+        item = mix[(first_episode + k) % len(mix)] if mix else None
+        own_core = _episode_core(env_options, recipe, item, dead_end_swaps, int(seed), flat)
+        core = core if own_core is None else own_core
         expert = expert_factory(int(seed))
+        own = PolicyMarks(int(seed), priority_marks[1]) if priority_marks[0] else None
         obs = [core.reset(seed=int(seed))]
+        if hasattr(expert, "bind"):
+            expert.bind(core.instance)
         pos = [core.positions()]
-        labels, actions, rewards, collided = [], [], [], []
+        labels, valid, actions, rewards, collided = [], [], [], [], []
         while True:
             raw = obs[-1]
-            label, obs[-1] = _label(expert, raw, pos[-1], priority_marks)
+            label, planned = _teach(expert, raw, pos[-1])
             seen = {**raw, "position": pos[-1]}  # the learner marks them itself
-            if priority_marks[0]:
-                seen["priority"] = expert.priority
-            if priority_marks[1]:
-                seen["intent"] = expert.intent
+            if own is not None:
+                priority, intent = _marks(expert, own, raw, pos[-1])
+                obs[-1] = {**raw, "agents": mark(raw["agents"], pos[-1], priority, intent)}
+                seen["priority"] = priority
+                if priority_marks[1]:
+                    seen["intent"] = intent
             action = label if learner is None else np.asarray(learner(seen))
             labels.append(label)
+            valid.append(planned)
             actions.append(action.astype(np.int64))
             o, r = core.step(core.check_actions(action))
             obs.append(o)
             pos.append(core.positions())
             rewards.append(np.asarray(r, dtype=np.float32))
             collided.append(core.last_events.collided.copy())  # the move was undone (a conflict)
-            if core.terminated or core.truncated:
+            if core.terminated or core.truncated or not planned:
                 break
         terminated = bool(core.terminated)
         # the bootstrap action at a cut-off state (and the last state's marks)
-        final, obs[-1] = _label(expert, obs[-1], pos[-1], priority_marks)
+        final = _teach(expert, obs[-1], pos[-1])[0] if planned else np.zeros_like(labels[-1])
+        if own is not None:
+            priority, intent = _marks(expert, own, obs[-1], pos[-1])
+            obs[-1] = {**obs[-1], "agents": mark(obs[-1]["agents"], pos[-1], priority, intent)}
         if terminated:
             final = np.zeros_like(labels[-1])
         t, m = len(actions), core.num_agents
@@ -141,8 +236,12 @@ def collect_rollouts(
             info={"collided": torch.from_numpy(np.stack(collided))},
         )
         root = _group(obs[:-1], pos[:-1])
-        root.update(action=action, expert_action=torch.from_numpy(np.stack(labels)))
-        parts.append(
+        root.update(
+            action=action,
+            expert_action=torch.from_numpy(np.stack(labels)),
+            expert_valid=torch.tensor(valid)[:, None].expand(t, m).clone(),
+        )
+        parts.setdefault(m, []).append(
             TensorDict(
                 {
                     GROUP: TensorDict(root, [t, m]),
@@ -158,11 +257,16 @@ def collect_rollouts(
         )
         success.append(float(core.metrics()["success"]))
         steps.append(t)
-    rows = torch.cat(parts)
+        failed_episodes.append(not planned)
+    rows = {m: torch.cat(group) for m, group in parts.items()}
+    frames = sum(part.numel() for part in rows.values())
+    unplanned = sum(int((~part.get((GROUP, "expert_valid"))[:, 0]).sum()) for part in rows.values())
     stats = {
         "success": float(np.mean(success)),
         "episode_steps": float(np.mean(steps)),
-        "frames": rows.numel(),
+        "frames": frames,
+        "teacher_failed_share": unplanned / max(frames, 1),
+        "teacher_failed_episodes": float(np.mean(failed_episodes)),
     }
     return rows, stats
 
@@ -172,6 +276,11 @@ def swap_instance(config: EnvConfig, pairs: int, seed: int) -> Instance:
     fewer where the map has fewer dead-end corridors."""
     rng = np.random.default_rng(seed)
     instance = generate_instance(config.map_size, config.num_agents, config.obstacle_density, seed=rng)
+    return _plant(instance, pairs, rng)
+
+
+def _plant(instance: Instance, pairs: int, rng: np.random.Generator) -> Instance:
+    """`instance` with up to `pairs` dead-end swaps planted (as many as its dead-end corridors allow)."""
     for k in range(pairs, 0, -1):
         try:
             return plant_dead_end_swaps(instance, k, seed=rng)
@@ -190,8 +299,36 @@ def make_buffer(size: int, batch_size: int, slice_len: int) -> TensorDictReplayB
     )
 
 
+class AgentCountBuffers:
+    """One `make_buffer` buffer per agent count M, since rows [T, M] of different M cannot share a
+    storage: `extend` routes rows by their M and `sample` draws each minibatch from one buffer, chosen
+    with probability proportional to the frames it holds, so BC, the communication (neighbours of one
+    step) and the critic always see one shape. Each buffer holds up to `size` frames."""
+
+    def __init__(self, size: int, batch_size: int, slice_len: int):
+        self.size, self.batch_size, self.slice_len = size, batch_size, slice_len
+        self.buffers: dict[int, TensorDictReplayBuffer] = {}
+
+    def extend(self, rows: TensorDictBase) -> None:
+        """Add rows [N] (their group [N, M]) to the buffer of their agent count M."""
+        m = rows.get(GROUP).shape[1]
+        if m not in self.buffers:
+            self.buffers[m] = make_buffer(self.size, self.batch_size, self.slice_len)
+        self.buffers[m].extend(rows)
+
+    def sample(self) -> TensorDictBase:
+        buffers = list(self.buffers.values())
+        if len(buffers) == 1:  # no draw: one agent count samples as a plain buffer
+            return buffers[0].sample()
+        sizes = torch.tensor([len(rb) for rb in buffers], dtype=torch.float64)
+        return buffers[int(torch.multinomial(sizes, 1))].sample()
+
+    def __len__(self) -> int:
+        return sum(len(rb) for rb in self.buffers.values())
+
+
 def fit(
-    rb: TensorDictReplayBuffer,
+    rb: TensorDictReplayBuffer | AgentCountBuffers,
     updates: int,
     bc: nn.Module,
     bc_optimizer: torch.optim.Optimizer,

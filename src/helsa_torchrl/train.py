@@ -7,10 +7,11 @@ inference) and the evaluation. Every checkpoint records the command line that ma
 source's git commit (`checkpoint_info`).
 
 (0) **Imitation warm start** (``algorithm.imitation.episodes`` > 0; not in the paper, see
-    `helsa_torchrl.imitation`). Expert episodes (PIBT) of the primitive env, played on its arrays,
-    fill a TorchRL replay buffer; the actor learns them by behaviour cloning (`BCLoss`) while the
-    COMA critic learns TD(lambda) targets on the same slices; DAgger rounds let the actor drive while
-    the expert labels. The phase ends with ``imitation.pt`` (the imitation-only policy) and a frozen
+    `helsa_torchrl.imitation`). Teacher episodes (PIBT or LaCAM) of the primitive env, played on its
+    arrays (the env's maps, or a mix of map families), fill TorchRL replay buffers; the actor learns
+    them by behaviour cloning (`BCLoss`, states without a teacher's plan left out) while the COMA
+    critic learns TD(lambda) targets on the same slices; DAgger rounds let the actor drive while the
+    teacher labels. The phase ends with ``imitation.pt`` (the imitation-only policy) and a frozen
     copy of the actor for the fine-tuning's KL term; a resumed run after it does not repeat it.
 (a) **Lower level, COMA** (III-B.3). A TorchRL collector plays ``frames_per_batch`` steps of the
     primitive env with the current actor (sampling), ``num_envs`` instances at once, in this process or
@@ -96,7 +97,7 @@ from .checkpoint import command_line, export_policy, load_checkpoint, save_check
 from .collection import learned_subgoals, make_collector
 from .config import conf_dir, config_to_dict, env_kwargs, resolve_device, resolve_out_dir, validate
 from .envs import GROUP, make_options_env
-from .imitation import collect_rollouts, fit, make_buffer, make_expert
+from .imitation import AgentCountBuffers, collect_rollouts, fit, make_expert
 from .models import (
     BatchedLowLevel,
     HELSAPolicy,
@@ -510,17 +511,19 @@ def make_upper_env(cfg: DictConfig, models: Models, device: torch.device) -> Env
 
 # -------------------------------------------------------------------------------- imitation phase
 def imitation_phase(run: Run, progress: bool = True, deadline: float | None = None) -> None:
-    """Expert episodes -> replay buffer -> BC (actor) + TD (critic); then DAgger rounds (the actor
-    drives, sampling; the expert labels), none started after `deadline` (``time.perf_counter``).
-    Writes ``imitation.pt`` (the imitation-only policy)."""
+    """Teacher episodes -> replay buffers (one per agent count) -> BC (actor) + TD (critic); then
+    DAgger rounds (the actor drives, sampling; the teacher labels), none started after `deadline`
+    (``time.perf_counter``). Writes ``imitation.pt`` (the imitation-only policy)."""
     cfg, imi, models = run.cfg, run.cfg.algorithm.imitation, run.models
     seed = int(cfg.seed)
     env_options = env_kwargs(
         cfg
     )  # the env's own region route sets subgoals (the upper level is not trained yet)
-    expert = functools.partial(make_expert, str(imi.expert))
-    rb = make_buffer(int(imi.buffer_size), int(imi.batch_size), int(imi.slice_len))
+    expert = functools.partial(make_expert, str(imi.expert), time_limit=float(imi.teacher_time_limit))
+    mix = [dict(item) for item in imi.mix]  # {family, map_size, num_agents} items, round robin
+    rb = AgentCountBuffers(int(imi.buffer_size), int(imi.batch_size), int(imi.slice_len))
     bc = BCLoss(models.actor_logits)
+    bc.set_keys(mask=(GROUP, "expert_valid"))  # states the teacher found no plan for are not learned
     bc_opt = torch.optim.Adam(models.actor.parameters(), lr=float(imi.lr))
     marks = (bool(cfg.model.priority_marks), bool(cfg.model.intent_marks))
     learner = sampling_low_level(cfg, models, run.device, eval_rule=imi.dagger_driver == "eval")
@@ -543,10 +546,13 @@ def imitation_phase(run: Run, progress: bool = True, deadline: float | None = No
                 first_episode=episodes,
                 priority_marks=marks,
                 dead_end_swaps=int(imi.dead_end_swaps),
+                mix=mix,
+                flat=not cfg.hierarchy,
             )
         episodes += count
-        rb.extend(rows)
-        run.counters["imitation_frames"] += rows.numel()
+        for part in rows.values():
+            rb.extend(part)
+        run.counters["imitation_frames"] += stats["frames"]
         run.timing["imitation_collect_s"] += time.perf_counter() - tick
         tick = time.perf_counter()
         updates = max(1, round(epochs * len(rb) / int(imi.batch_size)))
@@ -567,19 +573,21 @@ def imitation_phase(run: Run, progress: bool = True, deadline: float | None = No
         run.counters["imitation_updates"] += updates
         run.timing["imitation_update_s"] += time.perf_counter() - tick
         name = "expert" if driver is None else f"dagger{k}"
-        driven = behaviour_scalars(rows)  # the driver's moves: stay share off the subgoal, conflicts
+        driven = behaviour_scalars(_agent_steps(rows))  # the driver's moves: stays off the subgoal, conflicts
         run.imitation = {
             "imitation/round": float(k),
-            "imitation/driver_success": stats["success"],  # the expert's (round 0) or the actor's SR
+            "imitation/driver_success": stats["success"],  # the teacher's (round 0) or the actor's SR
             "imitation/driver_stay_share": driven["lower/stay_share"],
             "imitation/driver_conflict_rate": driven["lower/conflict_rate"],
+            "imitation/teacher_failed_share": stats["teacher_failed_share"],  # states left out of BC
             "imitation/buffer": float(len(rb)),
             **{f"imitation/{key}": value for key, value in fitted.items()},
         }
         run.log(run.counters["imitation_updates"], run.imitation)
         if progress:
             print(
-                f"imitation {name}: {count} episodes (driver SR {stats['success']:.2f}), buffer {len(rb)}, "
+                f"imitation {name}: {count} episodes (driver SR {stats['success']:.2f}, no teacher plan "
+                f"{stats['teacher_failed_share']:.3f} of the states), buffer {len(rb)}, "
                 f"{updates} updates: BC loss {fitted['loss_bc']:.3f} accuracy {fitted['accuracy']:.3f}",
                 file=sys.stderr,
             )
@@ -587,6 +595,17 @@ def imitation_phase(run: Run, progress: bool = True, deadline: float | None = No
         run.reference.load_state_dict(models.actor_logits.state_dict())
     run.counters["imitation_done"] = 1
     run.save(run.out / IMITATION_CHECKPOINT_NAME)
+
+
+def _agent_steps(rows: dict[int, TensorDict]) -> TensorDictBase:
+    """The rows of one agent count as they are; of several, every agent-step as one [K, 1] batch of
+    the entries `behaviour_scalars` reads."""
+    if len(rows) == 1:
+        return next(iter(rows.values()))
+    keys = [(GROUP, "action"), (GROUP, "observation", "heuristic"), ("next", GROUP, "info", "collided")]
+    flat = [part.select(*keys).get(GROUP).reshape(-1, 1) for part in rows.values()]
+    nxt = [part.select(*keys).get(("next", GROUP)).reshape(-1, 1) for part in rows.values()]
+    return TensorDict({GROUP: torch.cat(flat), "next": {GROUP: torch.cat(nxt)}}, [sum(map(len, flat))])
 
 
 # ------------------------------------------------------------------------ lower phase: COMA

@@ -6,20 +6,33 @@ from __future__ import annotations
 
 import functools
 import math
+from dataclasses import fields
 
 import numpy as np
 import pytest
 import torch
+from omegaconf import OmegaConf
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from helsa_torchrl.config import env_kwargs, load_config, validate
-from helsa_torchrl.imitation import collect_rollouts, make_buffer, make_expert, swap_instance
+from helsa_torchrl import imitation
+from helsa_torchrl.config import ImitationSchema, conf_dir, env_kwargs, load_config, validate
+from helsa_torchrl.imitation import (
+    AgentCountBuffers,
+    collect_rollouts,
+    make_buffer,
+    make_expert,
+    mix_instance,
+    swap_instance,
+)
 from helsa_torchrl.models import HELSAPolicy, build_models, load_helsa_policy
 from helsa_torchrl.objectives import BCLoss, policy_kl
 from helsa_torchrl.train import sampling_low_level, train
 from mapf_regions_env.config import EnvConfig
+from mapf_regions_env.controllers import GreedyController
+from mapf_regions_env.envs.primitive import make_core
+from mapf_regions_env.instances import Instance
 from mapf_regions_env.planners import (
     PIBTController,
     PriorityTracker,
@@ -27,6 +40,15 @@ from mapf_regions_env.planners import (
     priority_marks,
     rank_moves,
 )
+from mapf_regions_env.planners.central import LaCAMController
+from mapf_regions_env.planners.lacam import LaCAMPlanner, plan_actions
+
+
+def _collect(*args, **kwargs) -> tuple[TensorDict, dict]:
+    """`collect_rollouts` on episodes of one agent count: (their rows, the stats)."""
+    rows, stats = collect_rollouts(*args, **kwargs)
+    assert len(rows) == 1, sorted(rows)
+    return next(iter(rows.values())), stats
 
 
 class FixedLogits(nn.Module):
@@ -92,8 +114,11 @@ def test_bad_imitation_config_names_the_field():
         ValueError, match=r"algorithm.imitation.batch_size = 20 \(must be a multiple of slice_len"
     ):
         validate(cfg)
-    with pytest.raises(ValueError, match="algorithm.imitation.expert = 'lacam'"):
-        validate(load_config(["+experiment=smoke", "algorithm.imitation.expert=lacam"]))
+    with pytest.raises(ValueError, match="algorithm.imitation.expert = 'astar'"):
+        validate(load_config(["+experiment=smoke", "algorithm.imitation.expert=astar"]))
+    validate(load_config(["+experiment=smoke", "algorithm.imitation.expert=lacam"]))
+    with pytest.raises(ValueError, match=r"algorithm.imitation.teacher_time_limit = 0.0 \(must be > 0"):
+        validate(load_config(["+experiment=smoke", "algorithm.imitation.teacher_time_limit=0"]))
     with pytest.raises(ValueError, match="algorithm.imitation.dagger_driver = 'greedy'"):
         validate(load_config(["+experiment=smoke", "algorithm.imitation.dagger_driver=greedy"]))
     with pytest.raises(ValueError, match="algorithm.imitation.dead_end_swaps = -1"):
@@ -104,14 +129,38 @@ def test_bad_imitation_config_names_the_field():
         )
 
 
+@pytest.mark.parametrize(
+    ("mix", "message"),
+    [
+        ("[{family:forest,num_agents:4}]", r"mix\[0\].family = 'forest' \(must be one of \['random'"),
+        ("[{family:random,num_agents:4},{family:maze,num_agents:0}]", r"mix\[1\].num_agents = 0 \(must be"),
+        ("[{family:maze}]", r"mix\[0\].num_agents = None \(must be an int >= 1"),
+        ("[{family:random,num_agents:4,map_size:-3}]", r"mix\[0\].map_size = -3 \(must be null or"),
+        ("[{family:random,num_agents:400}]", r"mix\[0\] = .*num_agents = 400 exceeds max_agent_density"),
+        ("[{family:random,num_agents:2}]", r"dead_end_swaps = 2 \(needs 2 agents a pair, .*mix\[0\]"),
+    ],
+)
+def test_bad_mix_items_name_the_field_and_value(mix, message):
+    overrides = ["+experiment=smoke", f"algorithm.imitation.mix={mix}"]
+    if "num_agents:2" in mix:
+        overrides.append("algorithm.imitation.dead_end_swaps=2")
+    with pytest.raises(ValueError, match=message):
+        validate(load_config(overrides))
+
+
+def test_a_mix_item_with_an_unknown_key_fails_to_compose():
+    with pytest.raises(ValueError, match="Key 'agents' not in 'MixItemSchema'"):
+        load_config(["+experiment=smoke", "algorithm.imitation.mix=[{family:random,agents:4}]"])
+
+
 def test_rollouts_with_planted_dead_end_swaps():
     """Each episode's map is its seed's own, with the last 2k agents planted as dead-end swaps (A starts
     where B's goal is), and PIBT's swap operation still solves them."""
     cfg = load_config(SMALL)
     options = env_kwargs(cfg)
     expert = functools.partial(make_expert, "pibt")
-    rows, stats = collect_rollouts(options, expert, [3, 4], dead_end_swaps=1)
-    plain, _ = collect_rollouts(options, expert, [3, 4])
+    rows, stats = _collect(options, expert, [3, 4], dead_end_swaps=1)
+    plain, _ = _collect(options, expert, [3, 4])
     pos = rows.get(("agents", "position"))
     first = rows.get("episode") == 0
     instance = swap_instance(EnvConfig(**options).resolve(None), 1, 3)
@@ -133,11 +182,12 @@ def test_dagger_driver_samples_with_the_evaluation_rule_when_asked():
 
 def test_expert_rollouts_have_the_collectors_layout():
     cfg = load_config(SMALL)
-    rows, stats = collect_rollouts(env_kwargs(cfg), functools.partial(make_expert, "pibt"), [3, 4])
+    rows, stats = _collect(env_kwargs(cfg), functools.partial(make_expert, "pibt"), [3, 4])
     m = cfg.env.num_agents
     assert rows.get(("agents", "observation", "heuristic")).shape[1:] == (m, 4, cfg.env.fov, cfg.env.fov)
     assert rows.get(("agents", "position")).shape[1:] == (m, 2)
     assert torch.equal(rows.get(("agents", "action")), rows.get(("agents", "expert_action")))  # expert drove
+    assert rows.get(("agents", "expert_valid")).all() and stats["teacher_failed_share"] == 0.0  # PIBT: always
     episode = rows.get("episode")
     assert set(episode.tolist()) == {0, 1}
     done = rows.get(("next", "done")).squeeze(-1)
@@ -240,8 +290,8 @@ def _numpy_obs(rows: TensorDict, t: int) -> dict:
 def test_priority_marked_rows_show_the_experts_priorities():
     cfg = load_config(SMALL)
     expert = functools.partial(make_expert, "pibt")
-    plain, _ = collect_rollouts(env_kwargs(cfg), expert, [3])
-    marked, _ = collect_rollouts(env_kwargs(cfg), expert, [3], priority_marks=(True, False))
+    plain, _ = _collect(env_kwargs(cfg), expert, [3])
+    marked, _ = _collect(env_kwargs(cfg), expert, [3], priority_marks=(True, False))
     key = ("agents", "observation", "agents")
     # the marks change what the learner sees, not what the expert does
     assert torch.equal(plain.get(("agents", "expert_action")), marked.get(("agents", "expert_action")))
@@ -259,7 +309,7 @@ def test_policy_marks_given_priorities_or_tracks_its_own():
     cfg = load_config([*SMALL, "model.priority_marks=true"])
     torch.manual_seed(0)
     actor = build_models(cfg).actor
-    plain, _ = collect_rollouts(env_kwargs(cfg), functools.partial(make_expert, "pibt"), [4])
+    plain, _ = _collect(env_kwargs(cfg), functools.partial(make_expert, "pibt"), [4])
     obs = _numpy_obs(plain, 0)
     prio = np.array([1.5, 3.25, 1.75, 2.0])
     marked = HELSAPolicy(actor, meta_mode="goal", greedy=True, priority_marks=True)
@@ -297,7 +347,7 @@ def test_intent_marked_dagger_rows_show_the_experts_intents():
     learner = HELSAPolicy(
         build_models(cfg).actor, meta_mode="goal", greedy=False, priority_marks=True, intent_marks=True
     ).low_level
-    rows, _ = collect_rollouts(env_kwargs(cfg), expert, [5], learner=learner, priority_marks=(True, True))
+    rows, _ = _collect(env_kwargs(cfg), expert, [5], learner=learner, priority_marks=(True, True))
     replay = PIBTController(seed=5)  # labels the learner's states as the expert did
     for t in range(rows.shape[0]):
         obs = _numpy_obs(rows, t)
@@ -334,3 +384,186 @@ def test_priority_marks_are_imitation_only():
             )
         )
     validate(load_config(["+experiment=quickstart", "model.priority_marks=true"]))
+
+
+# ------------------------------------------------------------------------------ LaCAM as the teacher
+LACAM = functools.partial(make_expert, "lacam", time_limit=10.0)
+DENSE = [{"family": "random", "num_agents": 32}]  # 20x20: a plan of ~35 steps fits 48
+
+
+def _core(instance, options):
+    return make_core(instance, None, None, {**options, "map_size": None, "num_agents": None})
+
+
+def test_lacam_labels_are_the_plan_from_the_start_state():
+    """The teacher drives: its labels are LaCAM's plan from the start (a `LaCAMPlanner` of the same
+    instance and seed), and replayed through the env they bring every agent home with no conflict."""
+    options = env_kwargs(load_config(SMALL))
+    rows, stats = _collect(options, LACAM, [7], mix=DENSE)
+    instance = mix_instance(DENSE[0], 7)
+    plan = LaCAMPlanner(instance.obstacles, instance.goals, seed=7).plan(instance.starts, time_limit=10.0)
+    labels = rows.get(("agents", "expert_action")).numpy()
+    np.testing.assert_array_equal(labels, plan_actions(plan.paths))
+    assert torch.equal(rows.get(("agents", "action")), rows.get(("agents", "expert_action")))
+    assert rows.get(("agents", "expert_valid")).all() and stats["teacher_failed_share"] == 0.0
+    core = _core(instance, options)
+    core.reset(seed=7)
+    np.testing.assert_array_equal(core.positions(), rows.get(("agents", "position"))[0].numpy())
+    for label in labels:
+        core.step(label)
+        assert not core.last_events.collided.any()
+    assert core.terminated and core.metrics()["success"] == 1.0 and stats["success"] == 1.0
+
+
+def test_dagger_relabels_the_learners_own_states_with_fresh_plans():
+    """The learner (a greedy controller) drives: the rows are its trajectory, and each label is the
+    teacher's move there, the first move of a fresh LaCAM plan from that configuration wherever the
+    learner has left the teacher's plan (nearly every state)."""
+    options = env_kwargs(load_config(SMALL))
+    rows, _ = _collect(options, LACAM, [8], learner=GreedyController(0), mix=DENSE)
+    instance = mix_instance(DENSE[0], 8)
+    pos = rows.get(("agents", "position")).numpy()
+    actions = rows.get(("agents", "action")).numpy()
+    labels = rows.get(("agents", "expert_action")).numpy()
+    # the learner's trajectory: its own moves on the rows' observations, replayed through the env
+    learner, core = GreedyController(0), _core(instance, options)
+    core.reset(seed=8)
+    for t in range(len(rows)):
+        np.testing.assert_array_equal(core.positions(), pos[t])
+        np.testing.assert_array_equal(actions[t], learner(_numpy_obs(rows, t)))
+        core.step(actions[t])
+    assert (actions != labels).any()  # the learner did not follow the teacher
+    # the labels: the teacher on the same states, planning afresh whenever they are off its plan
+    planner = LaCAMPlanner(instance.obstacles, instance.goals, seed=8)
+    teacher = LaCAMController(seed=8, time_limit=10.0)
+    teacher.bind(instance)
+    replanned = 0
+    for t in range(len(rows)):
+        plans = teacher.plans
+        np.testing.assert_array_equal(teacher({"position": pos[t]}), labels[t])
+        if teacher.plans > plans:
+            replanned += 1
+            fresh = planner.plan(pos[t], time_limit=10.0).paths
+            np.testing.assert_array_equal(labels[t], plan_actions(fresh[:2])[0])
+    assert replanned >= 0.8 * len(rows), (replanned, len(rows))
+
+
+def test_mix_draws_the_families_round_robin_into_one_buffer_per_agent_count():
+    options = env_kwargs(load_config(SMALL))
+    mix = [
+        {"family": "random", "num_agents": 8},
+        {"family": "maze", "num_agents": 6},
+        {"family": "warehouse", "num_agents": 10},
+    ]
+    seeds = [11, 12, 13, 14]
+    rows, stats = collect_rollouts(options, LACAM, seeds, first_episode=1, mix=mix)
+    assert sorted(rows) == [6, 8, 10] and stats["frames"] == sum(part.numel() for part in rows.values())
+    for k, seed in enumerate(seeds):  # episode e is drawn from item e % 3 with its own seed
+        item = mix[(1 + k) % 3]
+        part = rows[item["num_agents"]]
+        first = part.get(("agents", "position"))[part.get("episode") == 1 + k][0].numpy()
+        np.testing.assert_array_equal(first, mix_instance(item, seed).starts)
+    assert set(rows[6].get("episode").tolist()) == {1, 4}  # the maze came up twice
+    rb = AgentCountBuffers(1000, 16, 8)
+    for part in rows.values():
+        rb.extend(part)
+    assert len(rb) == stats["frames"] and sorted(rb.buffers) == [6, 8, 10]
+    torch.manual_seed(0)
+    drawn = {m: 0 for m in rb.buffers}
+    for _ in range(150):
+        sample = rb.sample()
+        m = sample.get("agents").shape[1]
+        assert sample.shape == (16,) and sample.get(("agents", "observation", "agents")).shape[1] == m
+        slices = sample.reshape(-1, 8)
+        assert (slices.get("episode") == slices.get("episode")[:, :1]).all()
+        drawn[m] += 1
+    for m, buffer in rb.buffers.items():  # each buffer in proportion to the frames it holds
+        assert drawn[m] / 150 == pytest.approx(len(buffer) / len(rb), abs=0.12), (m, drawn)
+
+
+def test_states_without_a_teacher_plan_are_masked_out_of_bc(monkeypatch):
+    """A maze item is replaced by a corridor where two agents must swap (no plan exists): that episode
+    ends on its first state, kept with expert_valid False, which BC then leaves out."""
+    corridor = Instance(
+        obstacles=np.ones((6, 6), dtype=bool) & ~np.isin(np.arange(36), [0, 1, 2, 3]).reshape(6, 6),
+        starts=np.array([[0, 0], [0, 1]]),
+        goals=np.array([[0, 1], [0, 0]]),
+    )
+    family = imitation.family_instance
+    monkeypatch.setattr(
+        imitation,
+        "family_instance",
+        lambda name, *args, **kwargs: corridor if name == "maze" else family(name, *args, **kwargs),
+    )
+    options = env_kwargs(load_config(SMALL))
+    mix = [{"family": "random", "num_agents": 2}, {"family": "maze", "num_agents": 2}]
+    rows, stats = _collect(options, LACAM, [3, 4], mix=mix)
+    valid = rows.get(("agents", "expert_valid"))
+    stuck = rows.get("episode") == 1
+    assert stuck.sum() == 1 and not valid[stuck].any() and valid[~stuck].all()
+    assert rows.get(("next", "done"))[stuck].all() and not rows.get(("next", "terminated"))[stuck].any()
+    assert stats["teacher_failed_share"] == pytest.approx(1 / len(rows))
+    assert stats["teacher_failed_episodes"] == 0.5
+    logits = TensorDictModule(
+        FixedLogits(torch.zeros(2, 5)), [("agents", "position")], [("agents", "logits")]
+    )
+    bc = BCLoss(logits)
+    bc.set_keys(mask=("agents", "expert_valid"))
+    assert bc(rows[stuck])["labelled"].item() == 0
+    assert bc(rows)["labelled"].item() == bc(rows[~stuck])["labelled"].item() > 0
+
+
+def test_lacam_rows_carry_the_marks_the_policy_computes_itself():
+    """With LaCAM (no priorities of its own) the rows' marks are a `PriorityTracker`'s and the agents'
+    own first choices, as `HELSAPolicy` marks observations that carry no priorities."""
+    cfg = load_config([*SMALL, "model.priority_marks=true", "model.intent_marks=true"])
+    rows, _ = _collect(env_kwargs(cfg), LACAM, [5], priority_marks=(True, True))
+    policy = HELSAPolicy(
+        build_models(cfg).actor, meta_mode="goal", priority_marks=True, intent_marks=True, seed=5
+    )
+    for t in range(len(rows)):
+        obs = _numpy_obs(rows, t)
+        presence = _presence(obs["position"], obs["agents"].shape[-1])  # the env's map, before the marks
+        np.testing.assert_array_equal(obs["agents"], policy._marked({**obs, "agents": presence})["agents"])
+    assert set(rows.get(("agents", "observation", "agents")).unique().tolist()) >= {1, 2}
+    validate(
+        load_config(
+            ["+experiment=quickstart", "model.priority_marks=true", "algorithm.imitation.expert=lacam"]
+        )
+    )
+
+
+def test_imitation_defaults_agree_between_the_schema_and_the_yaml():
+    yaml = OmegaConf.to_container(OmegaConf.load(conf_dir() / "algorithm" / "helsa.yaml"))["imitation"]
+    schema = {f.name: f.default for f in fields(ImitationSchema) if f.name != "mix"}
+    assert yaml == {**schema, "mix": []}
+    assert load_config([]).algorithm.imitation.teacher_time_limit == 5.0
+
+
+def test_lacam_imitation_on_a_family_mix_trains_and_writes_its_checkpoint(tmp_path):
+    """LaCAM labels on a two-family mix with a DAgger round, BC and the critic on per-agent-count
+    buffers (the smoke model: communication and attention on), end to end."""
+    mix = "[{family:random,num_agents:8},{family:maze,num_agents:6}]"
+    cfg = load_config(
+        [
+            *SMALL,
+            "total_frames=0",
+            "algorithm.imitation.expert=lacam",
+            f"algorithm.imitation.mix={mix}",
+            "algorithm.imitation.episodes=2",
+            "algorithm.imitation.dagger_rounds=1",
+            "algorithm.imitation.dagger_episodes=2",
+            "algorithm.imitation.epochs=0.2",
+            "algorithm.imitation.dagger_epochs=0.2",
+            "algorithm.imitation.batch_size=16",
+            "algorithm.imitation.slice_len=8",
+        ]
+    )
+    validate(cfg)
+    result = train(cfg, out_dir=tmp_path, progress=False)
+    assert result["counters"]["imitation_done"] == 1 and result["counters"]["imitation_updates"] >= 2
+    assert result["imitation"]["imitation/round"] == 1.0
+    assert 0.0 <= result["imitation"]["imitation/teacher_failed_share"] < 1.0
+    assert (tmp_path / "imitation.pt").is_file()
+    policy = load_helsa_policy(tmp_path / "imitation.pt")
+    assert policy.low_level is not None
