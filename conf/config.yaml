@@ -39,6 +39,7 @@ eval_temperature: 1.0        # eval_greedy=false: sampled moves from logits / te
 eval_occupied_penalty: 0.0   # >0: lowers the logits of moves into cells the agent sees occupied
 eval_no_return: false        # learned upper level: a choice back into the region left becomes the route's
 shield: null            # evaluate/reproduce: pibt resolves the learned moves into conflict-free ones
+suite: null             # evaluate: a benchmark suite (dense: POGEMA's protocol) instead of Table I
 instances: null         # evaluate/reproduce: a folder of MovingAI .map/.scen files instead of Table I
 instances_agents: null  # the first k agents of each .scen (null: all)
 out_dir: null  # null: the Hydra run folder below

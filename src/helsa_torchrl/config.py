@@ -291,6 +291,7 @@ class TrainConfig:
     eval_occupied_penalty: float = 0.0  # >0: moves into cells the agent sees occupied lose this much logit
     eval_no_return: bool = False  # learned upper level: a choice back into `came_from` -> the route's
     shield: str | None = None  # helsa_torchrl.evaluate: "pibt" resolves the actor's moves conflict-free
+    suite: str | None = None  # helsa_torchrl.evaluate: a harness benchmark suite (`dense`), not Table I
     instances: str | None = None  # helsa_torchrl.evaluate: a MovingAI .map/.scen folder, not Table I
     instances_agents: int | None = None  # the first k agents of each .scen (None: all of them)
     out_dir: str | None = None  # None = Hydra's run folder (see `resolve_out_dir`)
@@ -463,6 +464,12 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
             bad("instances", cfg.instances, "holds no MovingAI .scen files")
     if cfg.instances_agents is not None:
         at_least("instances_agents", cfg.instances_agents, 1)
+    if cfg.suite is not None:
+        from mapf_regions_env.evaluate import SUITES
+
+        one_of("suite", cfg.suite, tuple(SUITES))
+        if cfg.instances is not None:
+            bad("suite", cfg.suite, "goes without instances (each replaces Table I)")
     if cfg.eval_after_train and not cfg.eval_scales:
         bad("eval_scales", list(cfg.eval_scales), "must not be empty with eval_after_train")
 

@@ -10,6 +10,7 @@ training config (`conf/config.yaml`)::
     python -m helsa_torchrl.evaluate -m checkpoint=PATH env.region_size=6,8,10,12,14   # Fig. 5's study
     python -m helsa_torchrl.evaluate checkpoint=PATH shield=pibt                 # conflict-free moves
     python -m helsa_torchrl.evaluate checkpoint=PATH instances=DIR instances_agents=16   # MovingAI
+    python -m helsa_torchrl.evaluate checkpoint=PATH suite=dense eval_cases=32   # the dense benchmark
 
 `checkpoint=NAME` (no path separator or suffix) is a checkpoint shipped with the package
 (`helsa_torchrl.checkpoints`). Moves are decided by the checkpoint's own rule (its ``eval_greedy``,
@@ -26,6 +27,9 @@ Hydra run folder), and prints the table.
 `instances=DIR` replaces Table I by a folder of MovingAI `.map`/`.scen` files, one case per `.scen`
 (`mapf_regions_env.evaluate.movingai_cases`, as the harness's `--instances`), with its first
 `instances_agents` agents (all by default); `eval_scales` / `eval_cases` are then not used.
+`suite=dense` replaces Table I by the harness's dense suite (POGEMA's benchmark protocol,
+`mapf_regions_env.evaluate.DENSE_SUITE`: `eval_cases` per row, seeded `eval_seed + k`) and writes
+the suite's summary (CSR, ISR, the published figures beside each row).
 `shield=pibt` (off by default) runs the learned moves through the PIBT collision shield
 (`HELSAPolicy`); the policy column then ends in `:pibt-shielded`, so shielded and unshielded rows
 stand apart.
@@ -114,6 +118,7 @@ def evaluate_checkpoint(
     meta_controller: str | None = None,
     temperature: float = 1.0,
     no_return: bool = False,
+    suite: str | None = None,
 ) -> tuple[list[dict[str, Any]], str]:
     """Evaluate a checkpoint's `HELSAPolicy` on `cases` Table I cases per scale; returns (rows, table).
 
@@ -125,12 +130,17 @@ def evaluate_checkpoint(
     (``"shortest_route"`` / ``"learned"``) runs the checkpoint under the hierarchy with that upper
     level, also a flat one (its controller then follows the region route's subgoals). `instances` (a
     MovingAI folder) replaces `scales` / `cases` by one case per ``.scen`` with its first
-    `instances_agents` agents (all with None); case k is seeded `seed` + k.
+    `instances_agents` agents (all with None); case k is seeded `seed` + k. `suite` (``"dense"``)
+    replaces them by `cases` cases per row of that harness suite.
 
     `env_overrides` replace entries of the checkpoint's env config (e.g. ``{"region_size": 8}``). With
     `out_dir`, writes ``results.csv`` and ``summary.md`` there.
     """
     case_list = None
+    if suite is not None and instances is not None:
+        raise ValueError("give suite or instances, not both")
+    if suite is not None:
+        case_list = harness.suite_cases(suite, cases, seed)
     if instances is not None:  # the folder is read (and checked) before any work
         case_list = harness.movingai_cases(instances, instances_agents, seed)
     cfg, factory = checkpoint_policy(
@@ -149,7 +159,7 @@ def evaluate_checkpoint(
     rows: list[dict[str, Any]] = []
     for group, options in option_groups(cfg, case_list):
         rows += harness.evaluate(group, factory, options, workers=workers, progress=progress)
-    table = harness.summary_markdown(rows)
+    table = harness.suite_summary_markdown(rows) if suite else harness.summary_markdown(rows)
     if out_dir is not None:
         out = Path(out_dir)
         harness.write_csv(rows, out / "results.csv")
@@ -379,6 +389,7 @@ def main(cfg: DictConfig) -> None:
         shield=cfg.shield,
         instances=cfg.instances,
         instances_agents=cfg.instances_agents,
+        suite=cfg.suite,
         meta_controller=_meta_controller_from_command_line(),
         **_decoding(cfg),
     )

@@ -56,6 +56,16 @@ def test_instances_run_one_case_per_scen(checkpoint, instances):
     assert "| random-32-32-20/4 | helsa:smoke (ours) | 1 |" in table
 
 
+def test_suite_runs_the_dense_rows_with_the_suite_summary(checkpoint):
+    rows, table = evaluate_checkpoint(checkpoint, [40], 1, seed=3, suite="dense", progress=False)
+    assert [r["scale"] for r in rows][:3] == ["random-20x20/32", "random-20x20/64", "maze-21x21/32"]
+    assert len(rows) == 8 and all(r["seed"] == 3 and r["policy"] == "helsa:smoke" for r in rows)
+    assert table.startswith("| row | model | cases | CSR | ISR |")
+    assert "| warehouse-33x46/192 | helsa:smoke | 1 |" in table
+    with pytest.raises(ValueError, match="give suite or instances, not both"):
+        evaluate_checkpoint(checkpoint, [40], 1, suite="dense", instances="x", progress=False)
+
+
 @pytest.mark.parametrize(
     ("make", "message"),
     [
@@ -75,6 +85,7 @@ def test_config_checks_shield_and_instances(tmp_path):
         ([f"instances={tmp_path / 'missing'}"], "instances = .*missing' \\(is not a folder\\)"),
         ([f"instances={tmp_path}"], "instances = .* \\(holds no MovingAI .scen files\\)"),
         (["instances_agents=0"], "instances_agents = 0 \\(must be an int >= 1\\)"),
+        (["suite=sparse"], "suite = 'sparse' \\(must be one of \\['dense'\\]\\)"),
     ]
     for overrides, message in cases:
         with pytest.raises(ValueError, match=message):
