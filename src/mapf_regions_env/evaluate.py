@@ -27,7 +27,7 @@ import io
 import re
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from functools import partial
@@ -346,6 +346,17 @@ def paper_table() -> list[dict[str, str]]:
     return list(csv.DictReader(io.StringIO("\n".join(lines))))
 
 
+def _scale_groups(
+    rows: Sequence[dict[str, Any]],
+) -> Iterator[tuple[str, list[dict[str, Any]], Callable[[str], float]]]:
+    """(scale, its rows, the mean of a column over them) per scale, in the order scales first come."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for row in rows:
+        groups.setdefault(row["scale"], []).append(row)
+    for scale, group in groups.items():
+        yield scale, group, lambda key, g=group: float(np.nanmean([float(r[key]) for r in g]))
+
+
 def summary_markdown(rows: Sequence[dict[str, Any]]) -> str:
     """One row of means per scale (the cases' group: map size and agents, or a benchmark map's name
     and agents), with the paper's Table II rows beside a size group of the same map size and agents."""
@@ -354,14 +365,7 @@ def summary_markdown(rows: Sequence[dict[str, Any]]) -> str:
         "| scale | model | cases | SR | AS | MS | CA | CO | AS/LB | MS/LB | wall s |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    groups: dict[str, list[dict[str, Any]]] = {}
-    for row in rows:
-        groups.setdefault(row["scale"], []).append(row)
-    for scale, group in groups.items():
-
-        def mean(key: str, g=group) -> float:
-            return float(np.nanmean([float(r[key]) for r in g]))
-
+    for scale, group, mean in _scale_groups(rows):
         out.append(
             f"| {scale} | {group[0]['policy']} (ours) | {len(group)} | {mean('success'):.2f} | "
             f"{mean('average_steps'):.2f} | {mean('makespan'):.2f} | {mean('collisions_agents'):.2f} | "
@@ -419,14 +423,7 @@ def suite_summary_markdown(
         f"{head}{soc} published CSR ({names}) |",
         "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if ratio is not None else "") + "---|",
     ]
-    groups: dict[str, list[dict[str, Any]]] = {}
-    for row in rows:
-        groups.setdefault(row["scale"], []).append(row)
-    for scale, group in groups.items():
-
-        def mean(key: str, g=group) -> float:
-            return float(np.nanmean([float(r[key]) for r in g]))
-
+    for scale, group, mean in _scale_groups(rows):
         figures = published.get((group[0]["family"], int(group[0]["num_agents"])), {})
         cited = " / ".join(figures.get(m, "-") for m in PUBLISHED_METHODS) if figures else ""
         out.append(
