@@ -40,20 +40,27 @@ def plain_bfs(obstacles: np.ndarray, sources) -> np.ndarray:
     return dist
 
 
-def plain_channels(dist: np.ndarray, center, fov: int) -> np.ndarray:
-    """(4, l, l) heuristic channels around `center`: moving up/down/left/right lowers `dist`."""
+def plain_channels(dist: np.ndarray, center, fov: int, fence=None) -> np.ndarray:
+    """(4, l, l) heuristic channels around `center`: moving up/down/left/right lowers `dist`.
+
+    `fence` = (free, sources), (H, W) bools: a free cell where `dist` is infinite also points at each
+    neighbour in `sources` (the fence of `EnvConfig.leave_part_farther`)."""
     h, w = dist.shape
     r0, c0 = center[0] - fov // 2, center[1] - fov // 2
     out = np.zeros((4, fov, fov), dtype=np.uint8)
     for i in range(fov):
         for j in range(fov):
             r, c = r0 + i, c0 + j
-            if not (0 <= r < h and 0 <= c < w) or dist[r, c] == np.inf:
+            if not (0 <= r < h and 0 <= c < w):
                 continue
             for ch, (dr, dc) in enumerate(((-1, 0), (1, 0), (0, -1), (0, 1))):
                 nr, nc = r + dr, c + dc
-                if 0 <= nr < h and 0 <= nc < w and dist[nr, nc] < dist[r, c]:
-                    out[ch, i, j] = 1
+                if not (0 <= nr < h and 0 <= nc < w):
+                    continue
+                if dist[r, c] < np.inf:
+                    out[ch, i, j] = dist[nr, nc] < dist[r, c]
+                elif fence is not None:
+                    out[ch, i, j] = fence[0][r, c] and fence[1][nr, nc]
     return out
 
 

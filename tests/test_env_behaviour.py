@@ -53,12 +53,25 @@ def brute_domain(inst, regions, agent_cell, next_cell, goal, to_goal, goal_appro
 
 
 @pytest.mark.parametrize(
-    "fov, region, goal_approach",
-    [(11, 10, True), (5, 4, True), (7, (3, 8), True), (11, 10, False), (5, 4, False)],
+    "fov, region, goal_approach, fence",
+    [
+        (11, 10, True, True),
+        (5, 4, True, True),
+        (7, (3, 8), True, True),
+        (11, 10, False, True),
+        (5, 4, False, True),
+        (5, 4, True, False),
+        (7, (3, 8), False, False),
+    ],
 )
-def test_observations_match_brute_force_along_an_episode(fov, region, goal_approach):
+def test_observations_match_brute_force_along_an_episode(fov, region, goal_approach, fence):
     env = mapf_regions_env.parallel_env(
-        map_size=(24, 30), num_agents=10, fov=fov, region_size=region, goal_approach=goal_approach
+        map_size=(24, 30),
+        num_agents=10,
+        fov=fov,
+        region_size=region,
+        goal_approach=goal_approach,
+        leave_part_farther=fence,
     )
     obs, infos = env.reset(seed=11)
     core = env.core
@@ -95,7 +108,13 @@ def test_observations_match_brute_force_along_an_episode(fov, region, goal_appro
             for cell in domain:
                 blocked[cell] = False
             dist = plain_bfs(blocked, cells)
-            np.testing.assert_array_equal(o["heuristic"], plain_channels(dist, (r, c), fov))
+            # the fence: free cells just outside the domain point at it, but not at a border crossed
+            sources = ~blocked
+            if not to_goal:
+                for cell in cells:
+                    sources[cell] = False
+            walls = (~inst.obstacles, sources) if fence else None
+            np.testing.assert_array_equal(o["heuristic"], plain_channels(dist, (r, c), fov, walls))
             mask = [1] + [
                 int(0 <= r + dr < h and 0 <= c + dc < w and not inst.obstacles[r + dr, c + dc])
                 for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1))
@@ -103,6 +122,40 @@ def test_observations_match_brute_force_along_an_episode(fov, region, goal_appro
             assert o["action_mask"].tolist() == mask
             assert env.observation_space(name).contains(o)
         obs, _, _, _, infos = env.step({a: int(rng.integers(5)) for a in env.agents})
+
+
+def test_the_fence_changes_only_cells_outside_the_domains():
+    """`leave_part_farther` adds channels only on cells outside a map's domain: a flat map (one
+    region, every domain a whole component) sees the same observations either way, and under regions
+    the greedy controller (it reads the channels of its own cell, always inside its domain) and the
+    shortest-route upper level play the same episode, step for step, with the fence on or off."""
+    from mapf_regions_env.controllers import GreedyController, ShortestRoutePolicy
+    from mapf_regions_env.envs.options import OptionsJointEnv
+
+    inst = mapf_regions_env.generate_instance(24, 12, seed=4)
+    flat = [PrimitiveJointEnv(instance=inst, region_size=24, leave_part_farther=f) for f in (False, True)]
+    obs = [env.reset(seed=1)[0] for env in flat]
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        for key in obs[0]:
+            np.testing.assert_array_equal(obs[0][key], obs[1][key])
+        actions = rng.integers(0, 5, inst.num_agents)
+        obs = [env.step(actions)[0] for env in flat]
+
+    inst = mapf_regions_env.generate_instance(40, 8, seed=5)
+    played = []
+    for fence in (False, True):
+        env = OptionsJointEnv(instance=inst, low_level=GreedyController(3), leave_part_farther=fence)
+        meta = ShortestRoutePolicy(3)
+        obs, info = env.reset(seed=3)
+        positions, done = [env.core.positions()], False
+        while not done:
+            obs, _, terminated, truncated, info = env.step(meta(obs))
+            positions.append(env.core.positions())
+            done = terminated or truncated
+        played.append((np.stack(positions), env.metrics()))
+    np.testing.assert_array_equal(played[0][0], played[1][0])
+    assert played[0][1] == played[1][1] and played[1][1]["success"] == 1.0
 
 
 def test_one_region_map_heads_straight_for_the_goals():

@@ -292,6 +292,44 @@ def test_agents_stalled_in_a_dead_end_get_out():
     assert trapped[False] >= 6 and trapped[True] == 0
 
 
+AISLE = """
+@@@@@@@@@@
+@@@@@@@@@@
+@@@@@@@@@@
+@@@@@@@@@@
+@@@.@@@@@@
+..........
+@@@@.@@@@@
+..........
+"""
+
+
+def test_a_blocked_agent_waits_instead_of_stepping_into_a_pocket_off_its_route():
+    """A warehouse aisle along a region border (5x5 regions) with a one-cell alcove of the region
+    above. A heads right along the aisle, and B, coming up from the row below, wants the same next
+    cell (its goal). When B has the higher priority A must not take that cell. Stepping up into the
+    alcove leaves A's part for a region off its route: without the fence it showed no channel either
+    way, so PIBT ranked it like waiting and A stepped in at random (9 of 20 seeds); with the fence
+    (`leave_part_farther=True`) it is one step away, as on the flat map, and A waits."""
+    inst = make_instance(AISLE, [(5, 3), (6, 4)], [(5, 8), (5, 4)])
+    into_alcove, solved = {}, {}
+    for name, region, fence in (("before", 5, False), ("fence", 5, True), ("flat", inst.shape, True)):
+        into_alcove[name] = solved[name] = 0
+        for seed in range(20):
+            config = EnvConfig(region_size=region, max_episode_steps=30, leave_part_farther=fence)
+            core = MAPFCore(config, inst)
+            obs = core.reset(seed)
+            prefs = distance_preferences(obs["heuristic"])[0]  # stay, up (the alcove), down, left, right
+            assert prefs.tolist() == ([0, 0, 0, -1, 1] if name == "before" else [0, -1, 0, -1, 1])
+            ctl = PIBTController(seed)
+            into_alcove[name] += ctl({**obs, "position": core.positions()})[0] == 1
+            while not (core.terminated or core.truncated):
+                obs, _ = core.step(ctl({**obs, "position": core.positions()}))
+            solved[name] += core.terminated
+    assert into_alcove == {"before": 9, "fence": 0, "flat": 0}
+    assert solved == {"before": 20, "fence": 20, "flat": 20}
+
+
 DEAD_END = """
 @@@@@@@
 @@@.@@@

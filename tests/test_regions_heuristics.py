@@ -100,11 +100,12 @@ def test_a_wall_splits_a_region_into_parts_and_maps_stay_inside_the_part():
         ((12, 80), 0.2, (6, 70), 5, True),  # regions wider than a word: scipy's BFS per domain
     ],
 )
-def test_every_subgoal_matches_plain_bfs(shape, density, region, fov, reach):
+@pytest.mark.parametrize("fence", [False, True])
+def test_every_subgoal_matches_plain_bfs(shape, density, region, fov, reach, fence):
     inst = generate_instance(shape, num_agents=5, obstacle_density=density, seed=sum(shape))
     reg = Regions(inst.obstacles, region, inst.components)
     reach = max(reg.region_shape) if reach else 0
-    cache = HeuristicCache(inst.obstacles, inst.components, reg, fov=fov, reach=reach)
+    cache = HeuristicCache(inst.obstacles, inst.components, reg, fov=fov, reach=reach, fence=fence)
     free = np.flatnonzero(~inst.obstacles.ravel())
     keys = np.concatenate([np.arange(reg.num_edges), cache.goal_key(free[::37])])
     slots = cache.slots(keys)
@@ -113,14 +114,19 @@ def test_every_subgoal_matches_plain_bfs(shape, density, region, fov, reach):
     h, w = shape
     for key, slot in zip(keys, slots):
         _, cells = cache.goal_sets(np.array([key]))
-        dist = plain_bfs(inst.obstacles | ~cache.domain(key), [divmod(int(c), w) for c in cells])
+        domain = cache.domain(key)
+        dist = plain_bfs(inst.obstacles | ~domain, [divmod(int(c), w) for c in cells])
+        sources = domain.copy()
+        if key < cache.goal_key_base:  # a part edge's border cells are no fence source
+            sources.ravel()[cells] = False
+        walls = (~inst.obstacles, sources) if fence else None
         origin_region = cache.origin_region(np.array([key]))[0]
         r0, c0 = reg.origin[origin_region]
         eh, ew = reg.extent[origin_region]
         for _ in range(3):  # a few agent cells in the origin region
             r, c = r0 + rng.integers(eh), c0 + rng.integers(ew)
             block = view[slot, r - r0 + reach, c - c0 + reach]
-            assert np.array_equal(block, plain_channels(dist, (r, c), fov)), (key, r, c)
+            assert np.array_equal(block, plain_channels(dist, (r, c), fov, walls)), (key, r, c)
     assert cache.stats["computed"] == keys.size
 
 

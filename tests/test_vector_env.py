@@ -75,6 +75,7 @@ def run_side_by_side(vec: PrimitiveVectorEnv, options: dict, seed: int, steps: i
         dict(map_size=16, num_agents=4, max_episode_steps=30),
         dict(map_size=20, num_agents=6, max_episode_steps=40, reward_mode="individual", progress_reward=0.1),
         dict(map_size=18, num_agents=5, max_episode_steps=30, goal_approach=False, subgoal_reward_once=False),
+        dict(map_size=20, num_agents=6, max_episode_steps=40, region_size=5, leave_part_farther=True),
     ],
 )
 def test_sub_envs_equal_single_envs_over_whole_episodes(options):
@@ -188,6 +189,7 @@ def run_options_side_by_side(vec: OptionsVectorEnv, options: dict, seed: int, st
     [
         dict(map_size=20, num_agents=4, max_episode_steps=40, region_size=5),
         dict(map_size=24, num_agents=6, max_episode_steps=60, region_size=6, region_progress_reward=0.5),
+        dict(map_size=20, num_agents=4, max_episode_steps=40, region_size=5, leave_part_farther=True),
     ],
 )
 def test_options_sub_envs_equal_single_envs_over_whole_episodes(options):

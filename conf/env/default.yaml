@@ -18,6 +18,7 @@ subgoal_reward: 5.0
 collision_penalty: -5.0
 subgoal_reward_once: true
 goal_approach: true
+leave_part_farther: false   # true: heuristic channels point back into the part from just outside it (docs/env.md)
 progress_reward: 0.0          # not in the paper: opt-in dense shaping (docs/env.md); 0 = the paper's rewards
 heuristic_margin: 10
 heuristic_cache_mb: 256.0

@@ -27,6 +27,12 @@ class EnvConfig:
         at the goal vertex, measured over the goal part and the parts next to it (the option still ends
         on entering that region). False gives the literal reading: channels toward the border until
         the agent is inside its goal part, then toward the goal inside that part.
+    leave_part_farther: the heuristic channels count the cells just outside each map's domain (the
+        agent's part, or the goal part and its neighbours) as infinitely far, so they point back into
+        it and stepping out of the part, other than across the subgoal's border, reads as a step away
+        from the subgoal, as every step away does on a flat map. False (default: the layer the shipped
+        checkpoints were trained under) leaves those cells blank: such a step shows no channel either
+        way, so PIBT ranks it like waiting and a blocked agent may wander into regions off its route.
     progress_reward: reward shaping, not in the paper (0 = off, the paper's rewards): +value for a
         move along one of the agent's heuristic channels (one step closer to its subgoal), -value for
         any other move, 0 for staying or being sent back by a collision. That is the potential-based
@@ -48,6 +54,7 @@ class EnvConfig:
     collision_penalty: float = -5.0
     subgoal_reward_once: bool = True
     goal_approach: bool = True
+    leave_part_farther: bool = False
     progress_reward: float = 0.0
     heuristic_margin: int = 10
     heuristic_cache_mb: float = 256.0

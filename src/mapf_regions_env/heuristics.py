@@ -8,11 +8,18 @@ A subgoal is identified by an integer key:
 - `num_edges + cell`: the goal vertex `cell` (flat index), measured inside the goal's part, or with
   `reach` > 0 (see `EnvConfig.goal_approach`) inside the goal part and the parts next to it.
 
+With `fence` (see `EnvConfig.leave_part_farther`) the distance is infinite outside the domain: a free
+cell just outside it, next to a domain cell, points back at that cell, so stepping out of the domain
+reads as a step away from the subgoal, as any step away does on a flat map (without it such a step
+has no channel either way and a controller cannot tell it from waiting). The goal set of a part edge
+(the border cells of the next region) is no fence source: the agent only crosses it, and the cells
+past it stay blank, so a one-cell crossing never looks like a lone target (a goal vertex).
+
 Each map is stored over its origin region grown by the FoV radius plus `reach` (one slot shape for
-all keys, zeros outside the domain). Most maps come from one bit-parallel BFS batched over many keys
-in windows = the domain's bounding box grown by one cell (one 64-bit word per window row); domains
-wider than a word (large regions, flat mode) use scipy's BFS. Every result is exact: the domain lies
-inside its window.
+all keys, zeros outside the domain and its fence). Most maps come from one bit-parallel BFS batched
+over many keys in windows = the domain's bounding box grown by one cell (one 64-bit word per window
+row); domains wider than a word (large regions, flat mode) use scipy's BFS. Every result is exact:
+the domain and its fence lie inside its window.
 """
 
 from __future__ import annotations
@@ -60,8 +67,10 @@ class HeuristicCache:
         margin: int = 0,
         reach: int = 0,
         max_bytes: int = 256 * 2**20,
+        fence: bool = False,
     ):
         self.obstacles = obstacles
+        self.fence = fence
         self.components = components
         self.regions = regions
         self.radius = fov // 2
@@ -223,9 +232,10 @@ class HeuristicCache:
                     out[k, o + lo : o + hi_r, o + lo : o + hi_c] = ch[lo:hi_r, lo:hi_c]
         return out
 
-    def _windows(self, keys: np.ndarray, ext: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Window top-lefts (K, 2), the domain (K, hw, ww) bool, and the goal set (owner, row, col) in
-        window coordinates, for windows = origin region grown by `ext`."""
+    def _windows(self, keys: np.ndarray, ext: int) -> tuple[np.ndarray, ...]:
+        """Window top-lefts (K, 2), the domain (K, hw, ww) bool, the goal set (owner, row, col) in window
+        coordinates, and the fence (K, hw, ww, 4) bool (None without `fence`), for windows = origin
+        region grown by `ext`."""
         h, w = self.obstacles.shape
         hr, wr = self.regions.region_shape
         hw, ww = hr + 2 * ext, wr + 2 * ext
@@ -240,7 +250,31 @@ class HeuristicCache:
         gr, gc = np.divmod(cells, w)
         gr, gc = gr - top[owner, 0], gc - top[owner, 1]
         inside[owner, gr, gc] = True
-        return top, inside, owner, np.stack([gr, gc])
+        return top, inside, owner, np.stack([gr, gc]), self._fence(keys, inside, parts >= 0, owner, gr, gc)
+
+    def _fence(
+        self,
+        keys: np.ndarray,
+        inside: np.ndarray,
+        free: np.ndarray,
+        owner: np.ndarray,
+        gr: np.ndarray,
+        gc: np.ndarray,
+    ) -> np.ndarray | None:
+        """(K, hw, ww, 4) bool: channel d is set on a free cell outside the domain whose neighbour in
+        direction d is a domain cell other than a part edge's goal set (module docstring)."""
+        if not self.fence:
+            return None
+        fence = np.zeros((*inside.shape, 4), dtype=bool)
+        source = inside.copy()
+        crossing = keys[owner] < self.goal_key_base  # the goal sets of part edges
+        source[owner[crossing], gr[crossing], gc[crossing]] = False
+        outside = free & ~inside
+        fence[:, 1:, :, 0] = outside[:, 1:] & source[:, :-1]  # the cell above is a source
+        fence[:, :-1, :, 1] = outside[:, :-1] & source[:, 1:]  # below
+        fence[:, :, 1:, 2] = outside[:, :, 1:] & source[:, :, :-1]  # left
+        fence[:, :, :-1, 3] = outside[:, :, :-1] & source[:, :, 1:]  # right
+        return fence
 
     def _window_channels(self, keys: np.ndarray, ext: int) -> np.ndarray:
         """Bit-parallel BFS inside each key's domain, all windows at once: (K, hw, ww, 4) channels.
@@ -249,7 +283,7 @@ class HeuristicCache:
         a handful of word operations. A cell reached at level t whose neighbour was in level t - 1
         gets that direction's channel bit (in an unweighted grid that is exactly "the distance drops").
         """
-        _, inside, owner, (gr, gc) = self._windows(keys, ext)
+        _, inside, owner, (gr, gc), fence = self._windows(keys, ext)
         hw, ww = inside.shape[1:]
         free = _pack(inside)  # (K, hw)
         front = np.zeros_like(free)
@@ -270,7 +304,10 @@ class HeuristicCache:
             right |= new & s_right
             unseen &= ~new
             front = new
-        return np.stack([_unpack(x, ww) for x in (up, down, left, right)], axis=-1)
+        out = np.stack([_unpack(x, ww) for x in (up, down, left, right)], axis=-1)
+        if fence is not None:
+            out |= fence
+        return out
 
     def _bfs_channels(self, keys: np.ndarray, ext: int):
         """scipy BFS inside each key's domain, one key at a time: yields (hw, ww, 4) channels."""
@@ -284,9 +321,9 @@ class HeuristicCache:
             owner, cells = self.goal_sets(keys)
             gr, gc = np.divmod(cells, w)
             src_all = (gr + ext) * ww + gc + ext
-            inside = None
+            inside = fence = None  # (no fence: no free cell outside a component touches it)
         else:
-            _, inside, owner, (gr, gc) = self._windows(keys, ext)
+            _, inside, owner, (gr, gc), fence = self._windows(keys, ext)
             src_all = gr * ww + gc
         padded = np.full((1, hw + 2, ww + 2), INF, dtype=np.int32)
         for k in range(keys.size):
@@ -296,7 +333,10 @@ class HeuristicCache:
             if inside is not None:
                 rank[~inside[k].ravel()] = INF
             padded[0, 1:-1, 1:-1] = rank.reshape(hw, ww)
-            yield channels(padded, 1, (hw, ww))[0]
+            ch = channels(padded, 1, (hw, ww))[0]
+            if fence is not None:
+                ch |= fence[k]
+            yield ch
 
     def _window_graph(self, top: np.ndarray, shape: tuple[int, int]) -> sparse.csr_matrix:
         """The grid graph of free cells in the window at `top` (cells off the map blocked), cached."""

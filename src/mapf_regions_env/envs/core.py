@@ -78,6 +78,7 @@ class MAPFCore:
                 cfg.fov,
                 reach=max(self.regions.region_shape) if approach else 0,
                 max_bytes=int(cfg.heuristic_cache_mb * 2**20),
+                fence=cfg.leave_part_farther,
             )
             self.observer = FovObserver(instance.obstacles, self.cache, cfg.fov, self.sim.blocked)
             self.routes = RegionRoutes(self.regions, self.sim.goal)
