@@ -316,3 +316,17 @@ def test_suite_from_the_command_line(tmp_path):
     summary = (tmp_path / "summary.md").read_text().splitlines()
     assert len(summary) == 2 + 8 and summary[2].startswith("| random-20x20/32 | pibt | 1 |")
     assert all(0.0 <= float(r["agents_on_goal"]) <= 1.0 for r in rows)
+
+
+def test_leave_part_farther_from_the_command_line(tmp_path):
+    """The flag reaches the env: the rows equal the harness's with the option set, and differ from
+    the default's (on these cases the fence changes PIBT's moves)."""
+    argv = ["--map-size", "20", "--num-agents", "40", "--cases", "2", "--policy", "pibt", "--no-progress"]
+    main([*argv, "--out", str(tmp_path / "off")])
+    main([*argv, "--leave-part-farther", "--out", str(tmp_path / "on")])
+    cases = evaluate.table_i_cases([20], 2, seed=0, custom=(20, 40, None))
+    want = evaluate.evaluate(cases, "pibt", {"leave_part_farther": True}, progress=False)
+    got = read_rows(tmp_path / "on" / "results.csv")
+    assert [float(r["average_steps"]) for r in got] == [r["average_steps"] for r in want]
+    off = read_rows(tmp_path / "off" / "results.csv")
+    assert [r["average_steps"] for r in off] != [r["average_steps"] for r in got]

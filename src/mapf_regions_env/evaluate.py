@@ -500,6 +500,11 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         help=f"region side (an int >= 1), or {WHOLE_MAP!r}: the whole map is one region (flat)",
     )
     parser.add_argument("--fov", type=int, default=EnvConfig.fov)
+    parser.add_argument(
+        "--leave-part-farther",
+        action="store_true",
+        help="heuristic channels point back into the agent's part from just outside it (docs/env.md)",
+    )
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--record", type=int, default=0, help="record the first N cases as animations")
     parser.add_argument("--record-format", choices=["gif", "mp4"], default="gif")
@@ -540,6 +545,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     except ValueError as err:
         parser.error(str(err))
     options: dict[str, Any] = {"region_size": args.region_size, "fov": args.fov}
+    if args.leave_part_farther:
+        options["leave_part_farther"] = True
     if args.max_episode_steps is not None:
         options["max_episode_steps"] = args.max_episode_steps
     policy: PolicySpec = args.policy
