@@ -17,6 +17,7 @@ import numpy as np
 from scipy import ndimage
 
 from . import maps
+from .maps import as_shape
 
 # The paper's Table I: map side -> (agents, obstacles, max episode length). Robot density 0.005,
 # obstacle density 0.2.
@@ -30,21 +31,6 @@ TABLE_I: dict[int, tuple[int, int, int]] = {
 }
 
 _FOUR_CONNECTED = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], dtype=bool)
-
-
-def as_shape(value: int | tuple[int, int] | list[int], name: str) -> tuple[int, int]:
-    """Read `value` as a (height, width) pair of positive ints; an int means a square."""
-    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
-        pair = (int(value), int(value))
-    elif isinstance(value, (tuple, list)) and len(value) == 2:
-        pair = (int(value[0]), int(value[1]))
-        if pair != tuple(value):
-            raise ValueError(f"{name} must hold integers, got {value!r}")
-    else:
-        raise ValueError(f"{name} must be an int or a (height, width) pair, got {value!r}")
-    if min(pair) < 1:
-        raise ValueError(f"{name} must be at least 1, got {value!r}")
-    return pair
 
 
 def connected_components(obstacles: np.ndarray) -> np.ndarray:

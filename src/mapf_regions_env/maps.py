@@ -49,14 +49,19 @@ def as_rng(rng: Seed, name: str = "rng") -> np.random.Generator:
     return np.random.default_rng(rng)
 
 
-def _shape(value: int | tuple[int, int], name: str) -> tuple[int, int]:
+def as_shape(value: int | tuple[int, int] | list[int], name: str) -> tuple[int, int]:
     """Read `value` as a (height, width) pair of positive ints; an int means a square."""
-    pair = (value, value) if not isinstance(value, (tuple, list)) else tuple(value)
-    if len(pair) != 2 or not all(
-        isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1 for v in pair
-    ):
-        raise ValueError(f"{name} must be a positive int or a (height, width) pair of them, got {value!r}")
-    return int(pair[0]), int(pair[1])
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+        pair = (int(value), int(value))
+    elif isinstance(value, (tuple, list)) and len(value) == 2:
+        pair = (int(value[0]), int(value[1]))
+        if pair != tuple(value):
+            raise ValueError(f"{name} must hold integers, got {value!r}")
+    else:
+        raise ValueError(f"{name} must be an int or a (height, width) pair, got {value!r}")
+    if min(pair) < 1:
+        raise ValueError(f"{name} must be at least 1, got {value!r}")
+    return pair
 
 
 def _int_at_least(value: int, low: int, name: str) -> int:
@@ -87,7 +92,7 @@ def random_map(shape: int | tuple[int, int], density: float = 0.2, rng: Seed = N
 
     Draws the cells as `generate_instance` does, so the same generator state gives the same map.
     """
-    h, w = _shape(shape, "shape")
+    h, w = as_shape(shape, "shape")
     density = _fraction(density, "density", upper_open=True)
     rng = as_rng(rng)
     obstacles = np.zeros(h * w, dtype=bool)
@@ -148,7 +153,7 @@ def maze_map(
     direction with weight `go_straight`. The free space is connected. Rows and columns beyond the
     largest lattice-fitting extent are left free along the bottom and right edges.
     """
-    h, w = _shape(shape, "shape")
+    h, w = as_shape(shape, "shape")
     pitch = _int_at_least(corridor_width, 1, "corridor_width") + 1
     if min(h, w) < corridor_width:
         raise ValueError(f"shape {shape!r} is smaller than corridor_width {corridor_width}")
@@ -189,7 +194,7 @@ def rooms_map(
     Doors lie on a random spanning tree of the rooms (so the free space is connected) and on each other
     shared wall with probability `extra_doors`. The last row and column of rooms take any leftover cells.
     """
-    h, w = _shape(shape, "shape")
+    h, w = as_shape(shape, "shape")
     room_size = _int_at_least(room_size, 1, "room_size")
     door_width = _int_at_least(door_width, 1, "door_width")
     if door_width > room_size:
@@ -259,7 +264,7 @@ def warehouse_map(
     are goal cells; station cells in the band rows are start cells. As many bands and shelves as fit;
     rows and columns left over are free, unmarked, along the bottom and right edges.
     """
-    h, w = _shape(shape, "shape")
+    h, w = as_shape(shape, "shape")
     shelf_length = _int_at_least(shelf_length, 1, "shelf_length")
     station_columns = _int_at_least(station_columns, 1, "station_columns")
     bands = (h - 1) // 4
@@ -291,7 +296,7 @@ def city_crop(
     if source.ndim != 2 or not (source.dtype == bool or np.isin(source, (0, 1)).all()):
         raise ValueError(f"source must be a 2-D bool (or 0/1) array, got {source.dtype} {source.shape}")
     source = source.astype(bool, copy=False)
-    h, w = _shape(size, "size")
+    h, w = as_shape(size, "size")
     if h > source.shape[0] or w > source.shape[1]:
         raise ValueError(f"size {size!r} exceeds the {source.shape[0]}x{source.shape[1]} source map")
     min_component = _fraction(min_component, "min_component")
