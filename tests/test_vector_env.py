@@ -84,13 +84,12 @@ def test_sub_envs_equal_single_envs_over_whole_episodes(options):
     assert ends["terminated"] >= 2 and ends["truncated"] >= 2  # both kinds of ends, autoreset after each
 
 
-def test_refilled_noise_blocks_and_grown_tables_keep_the_single_envs_episodes():
-    """A tiny block of drawn-ahead doubles runs out inside episodes, and padded tables without
-    headroom grow when a sub-env resets to a larger instance: the episodes stay the single env's."""
+def test_grown_tables_keep_the_single_envs_episodes():
+    """Padded tables without headroom grow when a sub-env resets to a larger instance: the episodes
+    stay the single env's (route tie-breaks included, each drawn from the sub-env's own generator)."""
     options = dict(map_size=20, num_agents=8, max_episode_steps=30)
     vec = PrimitiveVectorEnv(num_envs=3, **options)
-    vec.core = BatchedCore(vec.config, 3, block_size=8, headroom=0.0)
-    assert vec.core._block.shape[1] == 32  # at least 4 doubles per agent
+    vec.core = BatchedCore(vec.config, 3, headroom=0.0)
     vec.reset(seed=3)
     first = dict(vec.core.cap)
     ends = run_side_by_side(vec, options, seed=3, steps=130)

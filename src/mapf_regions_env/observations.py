@@ -1,8 +1,9 @@
 """Field-of-view observations <A, O, H> for all agents at once (paper II-B.1).
 
-Two padded uint8 maps (obstacles, with cells off the map read as obstacles; and agents) are gathered
-with one fancy index each over a sliding-window view, which copies every agent's l x l block; the
-heuristic block comes the same way from the agent's subgoal slot in the `HeuristicCache`.
+One padded uint8 grid per instance (obstacles, with cells off the map read as obstacles, and agents
+marked apart) is gathered with one fancy index over a sliding-window view, which copies every agent's
+l x l block; the heuristic block comes the same way from the agent's subgoal map. `fov_observation`
+is that gather for both cores (one instance, or B instances' agents at once).
 """
 
 from __future__ import annotations
@@ -13,34 +14,37 @@ from numpy.lib.stride_tricks import sliding_window_view
 from .heuristics import HeuristicCache
 from .regions import UNREACHABLE, RegionRoutes, Regions
 
+OBSTACLE, AGENT = 1, 2  # the marks of `FovObserver.grid` (0: a free cell)
+
 
 class FovObserver:
-    """Builds the stacked (M, ...) observation arrays of the primitive level."""
+    """Builds the stacked (M, ...) observation arrays of the primitive level of one instance."""
 
     def __init__(self, obstacles: np.ndarray, cache: HeuristicCache, fov: int, blocked: np.ndarray):
         self.fov = fov
         self.radius = r = fov // 2
         self.cache = cache
         h, w = obstacles.shape
-        self._obstacle_view = sliding_window_view(
-            np.pad(obstacles.astype(np.uint8), r, constant_values=1), (fov, fov)
-        )
-        self.agent_grid = np.zeros((h + 2 * r, w + 2 * r), dtype=np.uint8)
-        self._agent_view = sliding_window_view(self.agent_grid, (fov, fov))
+        self.grid = padded_grid(obstacles, r)[None]  # (1, H + 2r, W + 2r), as `fov_observation` reads it
+        self._grid_view = sliding_window_view(self.grid, (fov, fov), axis=(1, 2))
+        self._static = self.grid.copy()
         rows, cols = np.divmod(np.arange(h * w), w)
-        self._grid_index = (rows + r) * (w + 2 * r) + cols + r  # map cell -> agent_grid flat index
+        self._grid_index = (rows + r) * (w + 2 * r) + cols + r  # map cell -> grid flat index
         self.mask_table = (~blocked.reshape(h * w, 5)).astype(np.int8)  # stay is always valid
+        self._inst = np.zeros(0, dtype=np.int64)
 
     def place(self, cells: np.ndarray) -> None:
         """Mark the agents on `cells` (at reset)."""
-        self.agent_grid[:] = 0
-        self.agent_grid.ravel()[self._grid_index[cells]] = 1
+        self.grid[:] = self._static
+        self.grid.ravel()[self._grid_index[cells]] = AGENT
+        if self._inst.size != cells.size:
+            self._inst = np.zeros(cells.size, dtype=np.int64)
 
     def move(self, old: np.ndarray, new: np.ndarray) -> None:
         """Move the agent marks from `old` to `new` cells (clears first, so rotations are safe)."""
-        flat = self.agent_grid.ravel()
+        flat = self.grid.ravel()
         flat[self._grid_index[old]] = 0
-        flat[self._grid_index[new]] = 1
+        flat[self._grid_index[new]] = AGENT
 
     def observe(
         self, row: np.ndarray, col: np.ndarray, cells: np.ndarray, slots: np.ndarray, offset: np.ndarray
@@ -50,15 +54,42 @@ class FovObserver:
         `slots` index each agent's heuristic map in the cache; `offset` (M, 2) added to the agent's
         cell gives its FoV block's top-left inside that map.
         """
-        agents = self._agent_view[row, col]  # a block's top-left in padded coords is the agent's cell
-        agents[:, self.radius, self.radius] = 0  # "other agents": the centre is the observer itself
-        heuristic = self.cache.window_view(self.fov)[slots, row + offset[:, 0], col + offset[:, 1]]
-        return {
-            "agents": agents,
-            "obstacles": self._obstacle_view[row, col],
-            "heuristic": heuristic,
-            "action_mask": self.mask_table[cells],
-        }
+        heuristic = self.cache.window_view(self.fov)
+        obs = fov_observation(self._grid_view, heuristic, self._inst, row, col, slots, offset, self.radius)
+        obs["action_mask"] = self.mask_table[cells]
+        return obs
+
+
+def padded_grid(obstacles: np.ndarray, radius: int) -> np.ndarray:
+    """The map padded by `radius` with `OBSTACLE` marks on obstacles and off the map, uint8."""
+    return np.pad(obstacles.astype(np.uint8) * OBSTACLE, radius, constant_values=OBSTACLE)
+
+
+def fov_observation(
+    grid_view: np.ndarray,
+    heuristic_view: np.ndarray,
+    inst: np.ndarray,
+    row: np.ndarray,
+    col: np.ndarray,
+    slots: np.ndarray,
+    offset: np.ndarray,
+    radius: int,
+) -> dict[str, np.ndarray]:
+    """The <A, O, H> blocks of N agents: agents / obstacles (N, l, l) and heuristic (N, 4, l, l).
+
+    grid_view: the l x l windows over (B, H + 2r, W + 2r) grids of `padded_grid` marks plus `AGENT`
+    (a block's top-left in padded coordinates is the agent's cell); heuristic_view: the l x l windows
+    over the heuristic maps; inst / slots: each agent's grid and map; offset (N, 2): added to the
+    agent's cell, its block's top-left inside its map.
+    """
+    cells = grid_view[inst, row, col]
+    agents = cells >> 1
+    agents[:, radius, radius] = 0  # "other agents": the centre is the observer itself
+    return {
+        "agents": agents,
+        "obstacles": cells & OBSTACLE,
+        "heuristic": heuristic_view[slots, row + offset[:, 0], col + offset[:, 1]],
+    }
 
 
 class RegionObserver:

@@ -16,15 +16,24 @@ from .regions import RegionRoutes
 
 
 class IntrinsicReward:
-    """The primitive level's per-agent rewards; holds the "paid once" bookkeeping of an episode."""
+    """The primitive level's per-agent rewards of B instances (B * M agents, instance b's at
+    [b * M, (b + 1) * M)); holds the "paid once" bookkeeping of their episodes."""
 
     def __init__(self, config: EnvConfig):
         self.config = config
+        self.paid_region = np.zeros((0, 0), dtype=bool)
+        self.paid_goal = np.zeros(0, dtype=bool)
 
-    def reset(self, num_agents: int, num_regions: int) -> None:
-        if self.config.subgoal_reward_once:
-            self._paid_region = np.zeros((num_agents, num_regions), dtype=bool)
-            self._paid_goal = np.zeros(num_agents, dtype=bool)
+    def reset(self, num_agents: int, num_regions: int, agents: np.ndarray | slice | None = None) -> None:
+        """Nothing paid yet for `agents` (default all) of `num_agents` with `num_regions` regions."""
+        if not self.config.subgoal_reward_once:
+            return
+        if agents is None or self.paid_region.shape != (num_agents, num_regions):
+            self.paid_region = np.zeros((num_agents, num_regions), dtype=bool)
+            self.paid_goal = np.zeros(num_agents, dtype=bool)
+        else:
+            self.paid_region[agents] = False
+            self.paid_goal[agents] = False
 
     def __call__(
         self,
@@ -34,49 +43,48 @@ class IntrinsicReward:
         channels: np.ndarray | None,
         actions: np.ndarray,
         moved: np.ndarray | None,
-        hit: bool,
+        hit: np.ndarray,
         collided: np.ndarray,
         on_goal: np.ndarray,
-        num_on_goal: int,
+        num_on_goal: np.ndarray,
     ) -> np.ndarray:
-        """(M,) rewards of one primitive step.
+        """(B, M) rewards of one primitive step, from (B * M,) agent arrays and (B,) `hit` (any
+        collision in the instance) and `num_on_goal`.
 
         entered: agents that entered their subgoal region this step, `region` their region now;
         arrived: agents that arrived on their goal vertex (None for neither, the common step);
-        channels: with `progress_reward`, the (M, 4) heuristic channels at each agent's cell before
+        channels: with `progress_reward`, the (B * M, 4) heuristic channels at each agent's cell before
         the move (a move is closer to the subgoal where its channel is set); actions: the moves;
-        moved: who changed cell; hit: any collision; collided: who collided.
+        moved: who changed cell; collided: who collided.
         """
         cfg = self.config
+        b = num_on_goal.size
+        m = on_goal.size // b
         bonus = None
         if entered is not None:
             if cfg.subgoal_reward_once:
                 ids = np.flatnonzero(entered)
-                entered[ids] = ~self._paid_region[ids, region[ids]]
-                self._paid_region[ids, region[ids]] = True
-                paid = arrived & ~self._paid_goal
-                self._paid_goal |= arrived
+                entered[ids] = ~self.paid_region[ids, region[ids]]
+                self.paid_region[ids, region[ids]] = True
+                paid = arrived & ~self.paid_goal
+                self.paid_goal |= arrived
                 arrived = paid
             bonus = cfg.subgoal_reward * (entered.astype(np.float64) + arrived)
         if cfg.progress_reward:
             closer = channels[np.arange(actions.size), np.maximum(actions - 1, 0)] > 0
             progress = cfg.progress_reward * np.where(moved, np.where(closer, 1.0, -1.0), 0.0)
             bonus = progress if bonus is None else bonus + progress
-        m = on_goal.size
         if cfg.reward_mode == "team":
-            if hit:
-                value = cfg.collision_penalty
-            else:
-                value = cfg.step_penalty * (m - num_on_goal) / m
-                if bonus is not None:
-                    value += bonus.sum() / m
-            return np.full(m, value)
+            value = cfg.step_penalty * (m - num_on_goal) / m
+            if bonus is not None:
+                value = value + bonus.reshape(b, m).sum(axis=1) / m
+            value = np.where(hit, cfg.collision_penalty, value)
+            return np.repeat(value[:, None], m, axis=1)
         rewards = cfg.step_penalty * ~on_goal
         if bonus is not None:
-            rewards += bonus
-        if hit:
-            rewards[collided] = cfg.collision_penalty
-        return rewards
+            rewards = rewards + bonus
+        rewards[collided] = cfg.collision_penalty
+        return rewards.reshape(b, m)
 
 
 def extrinsic_reward(config: OptionsConfig, arrived: np.ndarray) -> np.ndarray:

@@ -75,6 +75,8 @@ class Simulator:
         self.next_cell = nxt.ravel()
         self.blocked = blocked.ravel()
         self._claim = np.empty(h * w, dtype=np.int64)  # scratch for vertex-conflict detection
+        self._mark = np.zeros(h * w, dtype=bool)
+        self._inst = np.zeros(self.num_agents, dtype=np.int64)  # one instance: every agent's is 0
         self._none = np.zeros(self.num_agents, dtype=bool)
         self._none.setflags(write=False)
         self.reset()
@@ -100,32 +102,12 @@ class Simulator:
     def step(self, actions: np.ndarray) -> StepEvents:
         """Apply one joint action (M,) in {0..4}; resolve collisions; advance time by one."""
         pos = self.pos
-        move = pos * 5 + actions
-        target = self.next_cell[move]
-        hit_obstacle = self.blocked[move]
-        moved = target != pos
-        hit_agent = self._none  # replaced by a fresh array only when an agent conflict happens
-        ca = 0
-        # Edge conflicts: i moves onto j's cell while j moves onto i's.
-        other = self.occ[target]
-        swap = moved & (other >= 0)
-        if np.count_nonzero(swap):
-            swap[swap] = target[other[swap]] == pos[swap]
-            n_swap = np.count_nonzero(swap)
-            if n_swap:
-                ca += n_swap // 2
-                target[swap] = pos[swap]
-                hit_agent = swap
-                moved &= ~swap
-        # Vertex conflicts, undone round after round until none is left. The claim array detects
-        # them in O(M): with repeated indices the last write wins, so losers read another id.
-        claim = self._claim
+        target, moved, hit_obstacle, hit_agent, ca = resolve_moves(
+            pos, actions, self.next_cell, self.blocked, self.occ, self._claim, self._mark, self._inst, 1, 0
+        )
+        if hit_agent is None:
+            hit_agent = self._none
         ids = self._ids
-        claim[target] = ids
-        if np.count_nonzero(claim[target] != ids):
-            hit_agent = hit_agent.copy()
-            ca += self._undo_vertex_conflicts(target, pos, hit_agent)
-            moved = target != pos
         self.occ[pos] = -1
         self.occ[target] = ids
         self.moves += moved
@@ -138,28 +120,10 @@ class Simulator:
         self.on_goal = on_goal
         self.num_on_goal = int(np.count_nonzero(on_goal))
         co = int(np.count_nonzero(hit_obstacle))
+        ca = int(ca[0])
         self.collisions_agents += ca
         self.collisions_obstacles += co
         return StepEvents(moved, hit_obstacle, hit_agent, arrived, ca, co)
-
-    def _undo_vertex_conflicts(self, target: np.ndarray, pos: np.ndarray, hit_agent: np.ndarray) -> int:
-        """Send every mover on a shared cell back, repeatedly; returns the CA pairs found."""
-        ca = 0
-        while True:
-            order = np.argsort(target, kind="stable")
-            st = target[order]
-            dup = st[1:] == st[:-1]
-            if not dup.any():
-                return ca
-            in_group = np.zeros(self.num_agents, dtype=bool)
-            in_group[1:] |= dup
-            in_group[:-1] |= dup
-            _, counts = np.unique(st[in_group], return_counts=True)
-            ca += int((counts * (counts - 1) // 2).sum())
-            members = order[in_group]
-            movers = members[target[members] != pos[members]]
-            target[movers] = pos[movers]
-            hit_agent[movers] = True
 
     @property
     def all_on_goal(self) -> bool:
@@ -180,29 +144,136 @@ class Simulator:
         return self._lower_bounds
 
     def metrics(self) -> dict[str, float]:
-        """The paper's IV-A metrics now, plus the lower bounds and the ratios to them.
+        """The paper's IV-A metrics now, plus the lower bounds and the ratios to them (see
+        `episode_metrics`)."""
+        table = episode_metrics(
+            self.on_goal,
+            self.arrival,
+            np.array([self.t]),
+            self.lower_bounds(),
+            self.moves,
+            np.array([self.collisions_agents]),
+            np.array([self.collisions_obstacles]),
+        )
+        return {key: float(value[0]) for key, value in table.items()}
 
-        success: 1.0 when every agent is on its goal (the episode terminated), else 0.0.
-        agents_on_goal: the share of agents on their goals now (POGEMA's ISR at an episode's end).
-        average_steps / makespan: mean / max of `arrival_times()` (unfinished agents count the steps
-        elapsed, i.e. the episode length at its end). Ratios are NaN when the bound is 0.
-        average_moves: mean number of steps in which an agent changed cell (its path without waits).
-        """
-        arrival = self.arrival_times()
-        lb = self.lower_bounds()
-        avg, ms = float(arrival.mean()), float(arrival.max())
-        avg_lb, ms_lb = float(lb.mean()), float(lb.max())
-        return {
-            "success": float(self.all_on_goal),
-            "agents_on_goal": self.num_on_goal / self.num_agents,
-            "average_steps": avg,
-            "makespan": ms,
-            "collisions_agents": float(self.collisions_agents),
-            "collisions_obstacles": float(self.collisions_obstacles),
-            "average_steps_lb": avg_lb,
-            "makespan_lb": ms_lb,
-            "average_steps_ratio": avg / avg_lb if avg_lb > 0 else float("nan"),
-            "makespan_ratio": ms / ms_lb if ms_lb > 0 else float("nan"),
-            "average_moves": float(self.moves.mean()),
-            "steps": float(self.t),
-        }
+
+def resolve_moves(
+    pos: np.ndarray,
+    actions: np.ndarray,
+    next_cell: np.ndarray,
+    blocked: np.ndarray,
+    occ: np.ndarray,
+    claim: np.ndarray,
+    mark: np.ndarray,
+    inst: np.ndarray,
+    num_envs: int,
+    cells_per_env: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+    """The collision rules (module doc) for agents of `num_envs` instances in one flat cell space.
+
+    pos: (N,) cells; actions: (N,) in 0..4; next_cell / blocked: the transition table (`Simulator`);
+    occ: the agent id on each cell (-1 free); claim (cells,) and mark (cells,) bool, all False: scratch;
+    inst: (N,) each agent's instance, whose cells are [inst * cells_per_env, (inst + 1) * ...).
+    Returns (target, moved, hit_obstacle, hit_agent or None when no agent conflict, CA pairs (B,)).
+    """
+    move = pos * 5 + actions
+    target = np.asarray(next_cell[move], dtype=np.int64)
+    hit_obstacle = blocked[move]
+    moved = target != pos
+    hit_agent = None
+    ca = np.zeros(num_envs, dtype=np.int64)
+    # Edge conflicts: i moves onto j's cell while j moves onto i's.
+    other = occ[target]
+    swap = moved & (other >= 0)
+    if np.count_nonzero(swap):
+        swap[swap] = target[other[swap]] == pos[swap]
+        if np.count_nonzero(swap):
+            ca += np.bincount(inst[swap], minlength=num_envs) // 2
+            target[swap] = pos[swap]
+            hit_agent = swap
+            moved &= ~swap
+    # Vertex conflicts: with repeated indices the last write wins, so the others read another id.
+    ids = np.arange(pos.size, dtype=claim.dtype)
+    claim[target] = ids
+    if np.count_nonzero(claim[target] != ids):
+        hit_agent = np.zeros(pos.size, dtype=bool) if hit_agent is None else hit_agent.copy()
+        ca += _undo_vertex_conflicts(target, pos, hit_agent, claim, mark, ids, num_envs, cells_per_env)
+        moved = target != pos
+    return target, moved, hit_obstacle, hit_agent, ca
+
+
+def _undo_vertex_conflicts(
+    target: np.ndarray,
+    pos: np.ndarray,
+    hit_agent: np.ndarray,
+    claim: np.ndarray,
+    mark: np.ndarray,
+    ids: np.ndarray,
+    num_envs: int,
+    cells_per_env: int,
+) -> np.ndarray:
+    """Send every mover on a shared cell back, round after round; returns the CA pairs per instance."""
+    ca = np.zeros(num_envs, dtype=np.int64)
+    while True:  # claim[target] holds the last writer: a cell with 2+ agents has a loser
+        shared = target[claim[target] != ids]
+        if not shared.size:
+            return ca
+        mark[shared] = True
+        members = np.flatnonzero(mark[target])
+        mark[shared] = False
+        cells, counts = np.unique(target[members], return_counts=True)
+        pairs = counts * (counts - 1) // 2
+        if num_envs == 1:
+            ca[0] += int(pairs.sum())
+        else:
+            ca += np.bincount(cells // cells_per_env, weights=pairs, minlength=num_envs).astype(np.int64)
+        movers = members[target[members] != pos[members]]
+        target[movers] = pos[movers]
+        hit_agent[movers] = True
+        claim[target] = ids
+
+
+def episode_metrics(
+    on_goal: np.ndarray,
+    arrival: np.ndarray,
+    t: np.ndarray,
+    lower_bound: np.ndarray,
+    moves: np.ndarray,
+    collisions_agents: np.ndarray,
+    collisions_obstacles: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """`METRIC_NAMES` of B instances, each a (B,) float64 array, from (B * M,) agent arrays and (B,) clocks
+    and counts (instance b's agents at [b * M, (b + 1) * M)).
+
+    success: 1.0 when every agent is on its goal (the episode terminated), else 0.0.
+    agents_on_goal: the share of agents on their goals now (POGEMA's ISR at an episode's end).
+    average_steps / makespan: mean / max over agents of the step after which each stayed on its goal
+    (unfinished agents count the steps elapsed, i.e. the episode length at its end). Ratios to the
+    lower bounds are NaN when the bound is 0. average_moves: mean number of steps in which an agent
+    changed cell (its path without waits).
+    """
+    b = t.size
+    m = on_goal.size // b
+    arrival = np.where(on_goal, arrival, np.repeat(t, m)).reshape(b, m)
+    lb = np.asarray(lower_bound, dtype=np.float64).reshape(b, m)
+    avg, ms = arrival.mean(axis=1), arrival.max(axis=1).astype(np.float64)
+    avg_lb, ms_lb = lb.mean(axis=1), lb.max(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        avg_ratio = np.where(avg_lb > 0, avg / avg_lb, np.nan)
+        ms_ratio = np.where(ms_lb > 0, ms / ms_lb, np.nan)
+    num_on_goal = np.count_nonzero(on_goal.reshape(b, m), axis=1)
+    return {
+        "success": (num_on_goal == m).astype(np.float64),
+        "agents_on_goal": num_on_goal / m,
+        "average_steps": avg,
+        "makespan": ms,
+        "collisions_agents": np.asarray(collisions_agents, dtype=np.float64),
+        "collisions_obstacles": np.asarray(collisions_obstacles, dtype=np.float64),
+        "average_steps_lb": avg_lb,
+        "makespan_lb": ms_lb,
+        "average_steps_ratio": avg_ratio,
+        "makespan_ratio": ms_ratio,
+        "average_moves": moves.reshape(b, m).mean(axis=1),
+        "steps": np.asarray(t, dtype=np.float64),
+    }

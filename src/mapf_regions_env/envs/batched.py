@@ -4,9 +4,11 @@ Every instance has the same map side and agent count but its own map, agents and
 cells, agents and heuristic slots live at offsets b * H * W, b * M and b * S of flat index spaces
 (parts and edges are per-instance ids into tables padded to the largest instance), so the simulator's
 conflict resolution, the FoV gathers, the rewards and the subgoal rule run once over all agents: no
-move, claim or gather crosses instances. Each sub-instance is reset by its own `MAPFCore` (same
-instance, same regions, heuristics and subgoals, same generator), and then behaves exactly like the
-single env reset with that seed. Subgoals come from the env's own region route or from a
+move, claim or gather crosses instances; they are the single env's own functions
+(`simulator.resolve_moves` and `episode_metrics`, `rewards.IntrinsicReward`,
+`observations.fov_observation`, `core.subgoal_maps`). Each sub-instance is reset by its own `MAPFCore`
+(same instance, same regions, heuristics and subgoals, same generator), and then behaves exactly like
+the single env reset with that seed. Subgoals come from the env's own region route or from a
 `meta_controller` ``f(core, agents) -> directions``, as on `MAPFCore`: at a reset each instance's own
 core calls it (``f(MAPFCore, local agents)``), later this batch does (``f(BatchedCore, global
 agents)``, whose `instance_core` gives the instance's core with the batch's region state). With
@@ -26,7 +28,10 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from ..config import EnvConfig
-from .core import MAPFCore, allowed_directions
+from ..observations import AGENT, fov_observation, padded_grid
+from ..rewards import IntrinsicReward
+from ..simulator import episode_metrics, resolve_moves
+from .core import MAPFCore, allowed_directions, subgoal_maps
 from .joint import joint_observation_space
 from .primitive import make_core
 
@@ -40,7 +45,6 @@ class BatchedCore:
         self,
         config: EnvConfig,
         num_envs: int,
-        block_size: int = 1024,
         headroom: float = 0.25,
         auto_subgoals: bool = True,
         meta_controller: Any = None,
@@ -112,16 +116,12 @@ class BatchedCore:
             ("collided", bool),
             ("arrived", bool),  # stepped onto its goal in the last step
             ("needs_subgoal", bool),  # auto_subgoals=False: its option ended, it waits for set_subgoals
-            ("paid_goal", bool),
         ):
             setattr(self, name, np.zeros(n, dtype=dtype))
         self.goal_origin = np.zeros((n, 2), dtype=np.int64)
         self.heuristic_offset = np.zeros((n, 2), dtype=np.int64)
         self.rewards = np.zeros((b, m), dtype=np.float64)
-        self.paid_region = np.zeros((n, 1), dtype=bool)
-        self._block = np.zeros((b, max(block_size, 4 * m)))
-        self._block_state: list[dict | None] = [None] * b
-        self._used = np.zeros(b, dtype=np.int64)
+        self.reward = IntrinsicReward(cfg)
 
     # ------------------------------------------------------------------ reset
     def reset(self, seed: int | None = None, envs: np.ndarray | None = None) -> None:
@@ -129,12 +129,7 @@ class BatchedCore:
         each with the next instance of its own generator (as the single env's unseeded reset)."""
         which = np.arange(self.num_envs) if envs is None else np.flatnonzero(envs)
         for i in which:
-            if seed is None:
-                self._sync_generator(int(i))
-            else:
-                self._block_state[i] = None
             self.cores[i].reset(None if seed is None else int(seed) + int(i))
-            self._draw_block(int(i))
         self._fit_capacity(which)
         for i in which:
             self._load_tables(int(i))
@@ -234,14 +229,9 @@ class BatchedCore:
         self.slot[a] = core.slots + i * s
         self.heuristic_offset[a] = core.heuristic_offset
         self.rewards[i] = 0.0
-        if self.config.subgoal_reward_once:
-            nr = core.regions.num_regions
-            if self.paid_region.shape[1] != nr:
-                self.paid_region = np.zeros((self.num_agents * self.num_envs, nr), dtype=bool)
-            self.paid_region[a] = core.reward._paid_region
-            self.paid_goal[a] = core.reward._paid_goal
-        self.grid[i] = np.pad(core.instance.obstacles.astype(np.uint8), self.radius, constant_values=1)
-        self.grid.reshape(-1)[self._grid_index[self.pos[a]]] = 2
+        self.reward.reset(self.num_agents * self.num_envs, core.regions.num_regions, a)
+        self.grid[i] = padded_grid(core.instance.obstacles, self.radius)
+        self.grid.reshape(-1)[self._grid_index[self.pos[a]]] = AGENT
         self._regions = core.regions  # the region grid is the same for every instance of one map side
         self._cell_region[i * hw : (i + 1) * hw] = core.regions.cell_region_flat
 
@@ -265,34 +255,19 @@ class BatchedCore:
         if cfg.progress_reward:
             centre = self.heuristic_offset + self.radius
             channels = self.store[self.slot, self.row + centre[:, 0], self.col + centre[:, 1]]
-        # --- the simulator's collision rules (simulator.Simulator.step), counts per instance
-        move = pos * 5 + a
-        target = self.next_cell[move].astype(np.int64)
-        hit_obstacle = self.blocked[move]
-        moved = target != pos
-        hit_agent = np.zeros(pos.size, dtype=bool)
-        ca = np.zeros(b, dtype=np.int64)
-        other = self.occ[target]
-        swap = moved & (other >= 0)
-        if np.count_nonzero(swap):
-            swap[swap] = target[other[swap]] == pos[swap]
-            if np.count_nonzero(swap):
-                ca += np.bincount(self.inst[swap], minlength=b) // 2
-                target[swap] = pos[swap]
-                hit_agent = swap
-                moved &= ~swap
-        claim, ids = self._claim, self._ids32
-        claim[target] = ids
-        if np.count_nonzero(claim[target] != ids):
-            hit_agent = hit_agent.copy()
-            ca += self._undo_vertex_conflicts(target, pos, hit_agent)
-            moved = target != pos
+        # --- the simulator's collision rules, counts per instance
+        target, moved, hit_obstacle, hit_agent, ca = resolve_moves(
+            pos, a, self.next_cell, self.blocked, self.occ, self._claim, self._mark, self.inst, b, self.hw
+        )
+        if hit_agent is None:
+            hit_agent = np.zeros(pos.size, dtype=bool)
+        ids = self._ids32
         self.occ[pos] = -1
         self.occ[target] = ids
         self.moves += moved
         flat = self.grid.reshape(-1)
         flat[self._grid_index[pos]] = 0
-        flat[self._grid_index[target]] = 2
+        flat[self._grid_index[target]] = AGENT
         self.pos = target
         self.row, self.col = self._cell_row[target], self._cell_col[target]
         self.t += 1 if resting is None else active
@@ -310,38 +285,23 @@ class BatchedCore:
         else:
             self.collided = np.where(resting, self.collided, collided)
             self.arrived = np.where(resting, self.arrived, arrived)
-        # --- the intrinsic reward (rewards.IntrinsicReward), per instance
+        # --- the intrinsic reward, per instance
         region = self._cell_region[target].astype(np.int64)
         changed = region != self.region
         any_changed = np.count_nonzero(changed) > 0
-        bonus = None
-        if any_changed or np.count_nonzero(arrived):
-            entered = changed & (region == self.sub_target)
-            paid_arrival = arrived
-            if cfg.subgoal_reward_once:
-                e = np.flatnonzero(entered)
-                entered[e] = ~self.paid_region[e, region[e]]
-                self.paid_region[e, region[e]] = True
-                paid_arrival = arrived & ~self.paid_goal
-                self.paid_goal |= arrived
-            bonus = cfg.subgoal_reward * (entered.astype(np.float64) + paid_arrival)
-        if cfg.progress_reward:
-            closer = channels[self.ids, np.maximum(a - 1, 0)] > 0
-            progress = cfg.progress_reward * np.where(moved, np.where(closer, 1.0, -1.0), 0.0)
-            bonus = progress if bonus is None else bonus + progress
-        hit = (ca + co) > 0
-        if cfg.reward_mode == "team":
-            value = cfg.step_penalty * (m - self.num_on_goal) / m
-            if bonus is not None:
-                value = value + bonus.reshape(b, m).sum(axis=1) / m
-            value = np.where(hit, cfg.collision_penalty, value)
-            rewards = np.repeat(value[:, None], m, axis=1)
-        else:
-            rewards = cfg.step_penalty * ~on_goal
-            if bonus is not None:
-                rewards = rewards + bonus
-            rewards[collided] = cfg.collision_penalty
-            rewards = rewards.reshape(b, m)
+        events = any_changed or np.count_nonzero(arrived) > 0
+        rewards = self.reward(
+            changed & (region == self.sub_target) if events else None,
+            region,
+            arrived if events else None,
+            channels,
+            a,
+            moved,
+            (ca + co) > 0,
+            collided,
+            on_goal,
+            self.num_on_goal,
+        )
         if resting is not None:
             rewards = np.where(active[:, None], rewards, 0.0)
         self.rewards = rewards
@@ -359,64 +319,17 @@ class BatchedCore:
             self.needs_subgoal |= changed | (arrived & (self.sub_dir == 0))
         return rewards
 
-    def _undo_vertex_conflicts(
-        self, target: np.ndarray, pos: np.ndarray, hit_agent: np.ndarray
-    ) -> np.ndarray:
-        """`Simulator._undo_vertex_conflicts` over all instances at once; CA pairs per instance."""
-        ca = np.zeros(self.num_envs, dtype=np.int64)
-        claim, ids, mark = self._claim, self._ids32, self._mark
-        while True:  # claim[target] holds the last writer: a cell with 2+ agents has a loser
-            shared = target[claim[target] != ids]
-            if not shared.size:
-                return ca
-            mark[shared] = True
-            members = np.flatnonzero(mark[target])
-            mark[shared] = False
-            cells, counts = np.unique(target[members], return_counts=True)
-            pairs = counts * (counts - 1) // 2
-            ca += np.bincount(cells // self.hw, weights=pairs, minlength=self.num_envs).astype(np.int64)
-            movers = members[target[members] != pos[members]]
-            target[movers] = pos[movers]
-            hit_agent[movers] = True
-            claim[target] = ids
-
-    # ---------------------------------------------------------- random draws
-    # The single env breaks route ties with `rng.random((k, 4))` of its own generator (PCG64). Here each
-    # instance reads those doubles from a block drawn ahead; before the generator is used again (the
-    # next reset draws the next instance) it is put back where the single env's would be: the state
-    # before the block, advanced by the doubles used (one 64-bit draw each).
-    def _draw_block(self, i: int) -> None:
-        rng = self.cores[i].np_random
-        self._block_state[i] = rng.bit_generator.state
-        self._block[i] = rng.random(self._block.shape[1])
-        self._used[i] = 0
-
-    def _sync_generator(self, i: int) -> None:
-        start = self._block_state[i]
-        if start is None:
-            return
-        bits = self.cores[i].np_random.bit_generator
-        bits.state = start
-        bits.advance(int(self._used[i]))
-        state = bits.state
-        state["has_uint32"], state["uinteger"] = start["has_uint32"], start["uinteger"]
-        bits.state = state
-        self._block_state[i] = None
-
     def _noise(self, inst: np.ndarray, frozen: np.ndarray | None) -> np.ndarray:
-        """(k, 4) uniform doubles for agents of instances `inst` (ascending), in each one's draw order."""
-        per = np.bincount(inst, minlength=self.num_envs)
-        count = per * 4
-        if frozen is not None:
-            count[frozen] = 0
-        size = self._block.shape[1]
-        for i in np.flatnonzero(self._used + count > size):  # rare: a fresh block
-            self._sync_generator(int(i))
-            self._draw_block(int(i))
-        rank = np.arange(inst.size) - (np.cumsum(per) - per)[inst]
-        idx = np.minimum(self._used[inst][:, None] + 4 * rank[:, None] + np.arange(4), size - 1)
-        self._used += count
-        return self._block[inst[:, None], idx]
+        """(k, 4) route tie-break doubles for agents of instances `inst` (ascending): each instance's
+        from its own generator, one ``random((k_i, 4))`` per step as `routing.route_choice` draws them;
+        zeros for `frozen` instances (about to be reset, they draw nothing)."""
+        out = np.zeros((inst.size, 4))
+        starts = np.flatnonzero(np.r_[True, inst[1:] != inst[:-1]])
+        for start, end in zip(starts, [*starts[1:], inst.size]):
+            i = inst[start]
+            if frozen is None or not frozen[i]:
+                out[start:end] = self.cores[i].np_random.random((end - start, 4))
+        return out
 
     def route_choice(self, g: np.ndarray, frozen: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """`routing.route_choice` for global agents `g` (ascending), 0 (no edge) in the goal part, as
@@ -493,33 +406,40 @@ class BatchedCore:
         inst, part = self.inst[g], self.part[g]
         region = self.region[g]
         next_part = np.where(d == 0, part, self.edge_dst[inst, edge])
+        gm, offset = subgoal_maps(
+            self.config,
+            self._regions,
+            d,
+            region,
+            next_part,
+            self.goal_part[g],
+            self.goal_origin[g],
+            self.cores[0].cache.reach,
+        )
         self.sub_dir[g] = d
         self.sub_target[g] = self._regions.neighbor[region, d]
         self.sub_part[g] = next_part
         self.needs_subgoal[g] = False
-        if self.config.goal_approach:
-            gm = next_part == self.goal_part[g]
-        else:
-            gm = d == 0
         self.slot[g] = np.where(gm, self.goal_slot[g], self.edge_slot[inst, edge] + inst * self.cap["slots"])
-        anchor = np.where(gm[:, None], self.goal_origin[g], self._regions.origin[region])
-        self.heuristic_offset[g] = self.cores[0].cache.reach - anchor
+        self.heuristic_offset[g] = offset
 
     # ---------------------------------------------------------------- reading
     def observe(self) -> dict[str, np.ndarray]:
         """(B, M, ...) observations, as `FovObserver.observe` per instance."""
-        b, m, r, fov = self.num_envs, self.num_agents, self.radius, self.fov
-        row, col, off = self.row, self.col, self.heuristic_offset
-        cells = self._grid_view[self.inst, row, col].reshape(b, m, fov, fov)
-        agents = cells >> 1
-        agents[:, :, r, r] = 0  # "other agents": the centre is the observer itself
-        heuristic = self._store_view[self.slot, row + off[:, 0], col + off[:, 1]]
-        return {
-            "agents": agents,
-            "obstacles": cells & 1,
-            "heuristic": heuristic.reshape(b, m, 4, fov, fov),
-            "action_mask": self.mask_table[self.pos].reshape(b, m, 5),
-        }
+        b, m, fov = self.num_envs, self.num_agents, self.fov
+        obs = fov_observation(
+            self._grid_view,
+            self._store_view,
+            self.inst,
+            self.row,
+            self.col,
+            self.slot,
+            self.heuristic_offset,
+            self.radius,
+        )
+        obs["action_mask"] = self.mask_table[self.pos]
+        shapes = {"heuristic": (b, m, 4, fov, fov), "action_mask": (b, m, 5)}
+        return {key: value.reshape(shapes.get(key, (b, m, fov, fov))) for key, value in obs.items()}
 
     @property
     def terminated(self) -> np.ndarray:
@@ -544,28 +464,15 @@ class BatchedCore:
 
     def metrics(self) -> dict[str, np.ndarray]:
         """`Simulator.metrics` of every instance, each a (B,) float64 array."""
-        b, m = self.num_envs, self.num_agents
-        arrival = np.where(self.on_goal, self.arrival, self.t[self.inst]).reshape(b, m)
-        lb = self.lower_bound.reshape(b, m)
-        avg, ms = arrival.mean(axis=1), arrival.max(axis=1).astype(np.float64)
-        avg_lb, ms_lb = lb.mean(axis=1), lb.max(axis=1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            avg_ratio = np.where(avg_lb > 0, avg / avg_lb, np.nan)
-            ms_ratio = np.where(ms_lb > 0, ms / ms_lb, np.nan)
-        return {
-            "success": (self.num_on_goal == m).astype(np.float64),
-            "agents_on_goal": self.num_on_goal / m,
-            "average_steps": avg,
-            "makespan": ms,
-            "collisions_agents": self.collisions_agents.astype(np.float64),
-            "collisions_obstacles": self.collisions_obstacles.astype(np.float64),
-            "average_steps_lb": avg_lb,
-            "makespan_lb": ms_lb,
-            "average_steps_ratio": avg_ratio,
-            "makespan_ratio": ms_ratio,
-            "average_moves": self.moves.reshape(b, m).mean(axis=1),
-            "steps": self.t.astype(np.float64),
-        }
+        return episode_metrics(
+            self.on_goal,
+            self.arrival,
+            self.t,
+            self.lower_bound,
+            self.moves,
+            self.collisions_agents,
+            self.collisions_obstacles,
+        )
 
     def agent_info(self) -> dict[str, np.ndarray]:
         """`MAPFCore.agent_info` of every instance, each (B, M)."""

@@ -30,6 +30,25 @@ def allowed_directions(core, agents: np.ndarray, directions: np.ndarray) -> np.n
     return in_range & core.valid_directions(agents)[np.arange(agents.size), np.clip(d, 0, 4)]
 
 
+def subgoal_maps(
+    config: EnvConfig,
+    regions: Regions,
+    d: np.ndarray,
+    region: np.ndarray,
+    next_part: np.ndarray,
+    goal_part: np.ndarray,
+    goal_origin: np.ndarray,
+    reach: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which heuristic map new subgoals (directions `d` from `region`, next part `next_part`) read, for
+    either core: (k,) True for the goal vertex's (in the goal part and, with ``goal_approach``, when the
+    next part is the goal part), else the crossings' of the part edge taken; and the (k, 2) offset from
+    an agent's cell to its FoV block in that map (which is centred on the goal's or the agent's region)."""
+    gm = next_part == goal_part if config.goal_approach else d == 0
+    anchor = np.where(gm[:, None], goal_origin, regions.origin[region])
+    return gm, reach - anchor
+
+
 class MAPFCore:
     """One MAPF episode at the primitive level, vectorised over agents.
 
@@ -171,20 +190,23 @@ class MAPFCore:
             next_part = np.where(d == 0, part, self.regions.edge_dst[edge])  # (edge -1 only where d == 0)
         else:
             next_part = part
+        gm, offset = subgoal_maps(
+            self.config,
+            self.regions,
+            d,
+            region,
+            next_part,
+            self.routes.goal_part[agents],
+            self.goal_origin[agents],
+            self.cache.reach,
+        )
         self.sub_dir[agents] = d
         self.sub_target[agents] = self.regions.neighbor[region, d]  # (neighbor[r, 0] is r)
         self.sub_part[agents] = next_part
         self.needs_subgoal[agents] = False
-        # Heuristic maps: the goal vertex's in the goal part (and, with goal_approach, when the next
-        # part is the goal part), otherwise the crossings' of part edge (part -> next part).
-        if self.config.goal_approach:
-            gm = next_part == self.routes.goal_part[agents]
-        else:
-            gm = d == 0
         keys = np.where(gm, self.cache.goal_key(self.sim.goal[agents]), edge)
         self.keys[agents] = keys
-        anchor = np.where(gm[:, None], self.goal_origin[agents], self.regions.origin[region])
-        self.heuristic_offset[agents] = self.cache.reach - anchor
+        self.heuristic_offset[agents] = offset
         self.slots[agents] = self.cache.slots(keys, in_use=lambda: self.keys)
 
     def _check_directions(self, agents: np.ndarray, d: np.ndarray) -> None:
@@ -226,11 +248,11 @@ class MAPFCore:
             channels,
             actions,
             sim.pos != old if cfg.progress_reward else None,
-            ev.collisions_agents + ev.collisions_obstacles > 0,
+            np.array([ev.collisions_agents + ev.collisions_obstacles > 0]),
             ev.collided,
             sim.on_goal,
-            sim.num_on_goal,
-        )
+            np.array([sim.num_on_goal]),
+        )[0]
         self.rewards = rewards
         self.last_events = ev
 
