@@ -132,6 +132,16 @@ def test_a_meta_controller_sets_every_sub_envs_subgoals_as_in_the_single_env():
     with pytest.raises(ValueError, match="meta_controller: the options level's subgoals are its actions"):
         OptionsVectorEnv(num_envs=2, meta_controller=meta, **options)
 
+    def floats_on_the_batch(core, agents):  # valid at the resets, floats once the batch asks
+        d = last_valid_direction(core, agents)
+        return d.astype(np.float64) if isinstance(core, BatchedCore) else d
+
+    bad = PrimitiveVectorEnv(num_envs=2, meta_controller=floats_on_the_batch, **options)
+    bad.reset(seed=5)
+    with pytest.raises(ValueError, match=r"meta_controller directions must be \(\d+,\) integers, got float"):
+        for _ in range(40):
+            bad.step(bad.action_space.sample())
+
 
 def test_make_vec_and_seeding():
     vec = gymnasium.make_vec(
@@ -217,3 +227,30 @@ def test_options_vector_env_checks_its_input():
     assert np.array_equal(strict.core.core.pos, before) and strict.core.core.t.tolist() == [0, 0]
     with pytest.raises(ValueError, match="low_level must be a callable"):
         OptionsVectorEnv(num_envs=2, low_level=3)
+
+
+def test_every_view_of_both_levels_checks_its_actions_with_one_rule():
+    """`core.check_actions` is the one check of the joint views and vector envs of both levels: the
+    shape, an integer dtype, then the first move outside [0, 5) with its agent (and env)."""
+    options = dict(map_size=20, num_agents=3, region_size=5)
+    views = [
+        (PrimitiveJointEnv(**options), "agent 2"),
+        (OptionsJointEnv(**options), "agent 2"),
+        (PrimitiveVectorEnv(num_envs=2, **options), "agent 2 of env 1"),
+        (OptionsVectorEnv(num_envs=2, **options), "agent 2 of env 1"),
+    ]
+    for env, name in views:
+        env.reset(seed=0)
+        shape = env.action_space.shape
+        with pytest.raises(ValueError, match=rf"actions must have shape \({shape[0]},"):
+            env.step(np.zeros(shape + (1,), dtype=np.int64))
+        with pytest.raises(ValueError, match=r"actions must be integers in \[0, 5\), got dtype float64"):
+            env.step(np.zeros(shape))
+        bad = np.zeros(shape, dtype=np.int64)
+        bad.reshape(-1)[-1] = 5
+        with pytest.raises(ValueError, match=rf"action 5 for {name} is outside the action space \[0, 5\)"):
+            env.step(bad)
+        clock = env.core.core.t if isinstance(env, OptionsVectorEnv) else getattr(env.core, "sim", env.core).t
+        assert np.all(clock == 0)  # refused before any state changed
+        obs, *_ = env.step(np.zeros(shape, dtype=np.int64))
+        assert env.observation_space.contains(obs)

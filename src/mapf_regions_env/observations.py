@@ -41,10 +41,8 @@ class FovObserver:
             self._inst = np.zeros(cells.size, dtype=np.int64)
 
     def move(self, old: np.ndarray, new: np.ndarray) -> None:
-        """Move the agent marks from `old` to `new` cells (clears first, so rotations are safe)."""
-        flat = self.grid.ravel()
-        flat[self._grid_index[old]] = 0
-        flat[self._grid_index[new]] = AGENT
+        """Move the agent marks from `old` to `new` cells (`move_marks`)."""
+        move_marks(self.grid.reshape(-1), self._grid_index, old, new)
 
     def observe(
         self, row: np.ndarray, col: np.ndarray, cells: np.ndarray, slots: np.ndarray, offset: np.ndarray
@@ -63,6 +61,21 @@ class FovObserver:
 def padded_grid(obstacles: np.ndarray, radius: int) -> np.ndarray:
     """The map padded by `radius` with `OBSTACLE` marks on obstacles and off the map, uint8."""
     return np.pad(obstacles.astype(np.uint8) * OBSTACLE, radius, constant_values=OBSTACLE)
+
+
+def centre_channels(
+    store: np.ndarray, slots: np.ndarray, row: np.ndarray, col: np.ndarray, offset: np.ndarray, radius: int
+) -> np.ndarray:
+    """(N, 4) heuristic channels at each agent's own cell, the centre of its FoV block (`store`: the
+    (S, h, w, 4) maps, `slots` / `offset` as in `fov_observation`)."""
+    return store[slots, row + (offset[:, 0] + radius), col + (offset[:, 1] + radius)]
+
+
+def move_marks(flat_grid: np.ndarray, grid_index: np.ndarray, old: np.ndarray, new: np.ndarray) -> None:
+    """Move the `AGENT` marks of a flat grid view from `old` to `new` cells (`grid_index`: cell -> grid
+    index); clears first, so rotations are safe."""
+    flat_grid[grid_index[old]] = 0
+    flat_grid[grid_index[new]] = AGENT
 
 
 def fov_observation(

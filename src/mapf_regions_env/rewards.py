@@ -43,13 +43,14 @@ class IntrinsicReward:
         channels: np.ndarray | None,
         actions: np.ndarray,
         moved: np.ndarray | None,
-        hit: np.ndarray,
+        hit: np.ndarray | bool,
         collided: np.ndarray,
         on_goal: np.ndarray,
-        num_on_goal: np.ndarray,
+        num_on_goal: np.ndarray | int,
     ) -> np.ndarray:
         """(B, M) rewards of one primitive step, from (B * M,) agent arrays and (B,) `hit` (any
-        collision in the instance) and `num_on_goal`.
+        collision in the instance) and `num_on_goal`; for one instance a plain bool and int give (M,)
+        rewards (scalar arithmetic, the single env's cheap path).
 
         entered: agents that entered their subgoal region this step, `region` their region now;
         arrived: agents that arrived on their goal vertex (None for neither, the common step);
@@ -58,7 +59,8 @@ class IntrinsicReward:
         moved: who changed cell; collided: who collided.
         """
         cfg = self.config
-        b = num_on_goal.size
+        one = isinstance(num_on_goal, (int, np.integer))
+        b = 1 if one else num_on_goal.size
         m = on_goal.size // b
         bonus = None
         if entered is not None:
@@ -75,6 +77,11 @@ class IntrinsicReward:
             progress = cfg.progress_reward * np.where(moved, np.where(closer, 1.0, -1.0), 0.0)
             bonus = progress if bonus is None else bonus + progress
         if cfg.reward_mode == "team":
+            if one:
+                if hit:
+                    return np.full(m, cfg.collision_penalty)
+                value = cfg.step_penalty * (m - num_on_goal) / m
+                return np.full(m, value if bonus is None else value + bonus.sum() / m)
             value = cfg.step_penalty * (m - num_on_goal) / m
             if bonus is not None:
                 value = value + bonus.reshape(b, m).sum(axis=1) / m
@@ -83,8 +90,9 @@ class IntrinsicReward:
         rewards = cfg.step_penalty * ~on_goal
         if bonus is not None:
             rewards = rewards + bonus
-        rewards[collided] = cfg.collision_penalty
-        return rewards.reshape(b, m)
+        if np.any(hit):
+            rewards[collided] = cfg.collision_penalty
+        return rewards if one else rewards.reshape(b, m)
 
 
 def extrinsic_reward(config: OptionsConfig, arrived: np.ndarray) -> np.ndarray:

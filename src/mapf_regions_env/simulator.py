@@ -38,14 +38,14 @@ METRIC_NAMES = (
 
 @dataclass
 class StepEvents:
-    """What happened in one primitive step (arrays are (M,), in agent order)."""
+    """What happened in one primitive step (arrays are (M,), or (B * M,) for B instances, in agent order)."""
 
     moved: np.ndarray  # the agent changed cell
     hit_obstacle: np.ndarray  # its move left the map or hit an obstacle and was undone
     hit_agent: np.ndarray  # its move was undone by an agent conflict
     arrived: np.ndarray  # it stepped onto its goal this step
-    collisions_agents: int  # CA pairs this step
-    collisions_obstacles: int  # CO this step
+    collisions_agents: int | np.ndarray  # CA pairs this step ((B,) per instance for B instances)
+    collisions_obstacles: int | np.ndarray  # CO this step
 
     @property
     def collided(self) -> np.ndarray:
@@ -60,7 +60,7 @@ class Simulator:
         self.height, self.width = h, w = instance.shape
         self.num_agents = instance.num_agents
         self.goal = instance.goals[:, 0] * w + instance.goals[:, 1]
-        self._ids = np.arange(self.num_agents)
+        self.agent_ids = np.arange(self.num_agents)
         self._lower_bounds: np.ndarray | None = None
         # Transition table: next_cell[cell * 5 + action] is where the move lands, the cell itself
         # when it would leave the map or enter an obstacle (then blocked[...] is True).
@@ -74,11 +74,14 @@ class Simulator:
             blocked[:, :, a] = ~ok
         self.next_cell = nxt.ravel()
         self.blocked = blocked.ravel()
-        self._claim = np.empty(h * w, dtype=np.int64)  # scratch for vertex-conflict detection
-        self._mark = np.zeros(h * w, dtype=bool)
-        self._inst = np.zeros(self.num_agents, dtype=np.int64)  # one instance: every agent's is 0
-        self._none = np.zeros(self.num_agents, dtype=bool)
-        self._none.setflags(write=False)
+        self.cell_row, self.cell_col = np.divmod(np.arange(h * w), w)
+        # what `move_agents` reads besides the episode state: one instance, every agent's is 0
+        self.num_envs, self.cells_per_env = 1, h * w
+        self.inst = np.zeros(self.num_agents, dtype=np.int64)
+        self.claim = np.empty(h * w, dtype=np.int64)  # scratch for vertex-conflict detection
+        self.mark = np.zeros(h * w, dtype=bool)
+        self.no_hits = np.zeros(self.num_agents, dtype=bool)
+        self.no_hits.setflags(write=False)
         self.reset()
 
     def reset(self) -> None:
@@ -86,7 +89,7 @@ class Simulator:
         self.pos = inst.starts[:, 0] * self.width + inst.starts[:, 1]
         self.row, self.col = inst.starts[:, 0].copy(), inst.starts[:, 1].copy()
         self.occ = np.full(self.height * self.width, -1, dtype=np.int64)
-        self.occ[self.pos] = self._ids
+        self.occ[self.pos] = self.agent_ids
         self.t = 0
         self.on_goal = self.pos == self.goal
         self.num_on_goal = int(np.count_nonzero(self.on_goal))
@@ -101,29 +104,7 @@ class Simulator:
 
     def step(self, actions: np.ndarray) -> StepEvents:
         """Apply one joint action (M,) in {0..4}; resolve collisions; advance time by one."""
-        pos = self.pos
-        target, moved, hit_obstacle, hit_agent, ca = resolve_moves(
-            pos, actions, self.next_cell, self.blocked, self.occ, self._claim, self._mark, self._inst, 1, 0
-        )
-        if hit_agent is None:
-            hit_agent = self._none
-        ids = self._ids
-        self.occ[pos] = -1
-        self.occ[target] = ids
-        self.moves += moved
-        self.pos = target
-        self.row, self.col = np.divmod(target, self.width)
-        self.t += 1
-        on_goal = target == self.goal
-        arrived = on_goal > self.on_goal
-        self.arrival[arrived] = self.t
-        self.on_goal = on_goal
-        self.num_on_goal = int(np.count_nonzero(on_goal))
-        co = int(np.count_nonzero(hit_obstacle))
-        ca = int(ca[0])
-        self.collisions_agents += ca
-        self.collisions_obstacles += co
-        return StepEvents(moved, hit_obstacle, hit_agent, arrived, ca, co)
+        return move_agents(self, actions)
 
     @property
     def all_on_goal(self) -> bool:
@@ -158,25 +139,56 @@ class Simulator:
         return {key: float(value[0]) for key, value in table.items()}
 
 
+def move_agents(state, actions: np.ndarray, ticks: int | np.ndarray = 1) -> StepEvents:
+    """One primitive step of a `Simulator` or of B instances at once (`BatchedCore`): the collision
+    rules (`resolve_moves`), then occupancy, positions, moves, clock, arrivals and collision counts.
+
+    `state` holds the transition table and scratch arrays `resolve_moves` reads (next_cell, blocked,
+    occ, claim, mark, inst, num_envs, cells_per_env), agent_ids (written to occ), cell_row / cell_col
+    tables, no_hits (read-only all False), and the episode state pos, goal, moves, on_goal, arrival,
+    t, num_on_goal, collisions_agents / collisions_obstacles: plain ints for one instance, (B,) arrays
+    for B. `ticks`: what each instance's clock advances by (1, or (B,) 0/1 where some rest).
+    """
+    pos = state.pos
+    target, moved, hit_obstacle, hit_agent, ca = resolve_moves(state, pos, actions)
+    if hit_agent is None:
+        hit_agent = state.no_hits
+    state.occ[pos] = -1
+    state.occ[target] = state.agent_ids
+    state.moves += moved
+    state.pos = target
+    state.row, state.col = state.cell_row[target], state.cell_col[target]
+    state.t += ticks
+    on_goal = target == state.goal
+    arrived = on_goal > state.on_goal
+    state.on_goal = on_goal
+    if isinstance(state.t, int):  # one instance: plain ints
+        state.arrival[arrived] = state.t
+        state.num_on_goal = int(np.count_nonzero(on_goal))
+        ca, co = int(ca[0]), int(np.count_nonzero(hit_obstacle))
+    else:
+        state.arrival[arrived] = state.t[state.inst[arrived]]
+        state.num_on_goal = np.count_nonzero(on_goal.reshape(state.num_envs, -1), axis=1)
+        co = np.count_nonzero(hit_obstacle.reshape(state.num_envs, -1), axis=1)
+    state.collisions_agents += ca
+    state.collisions_obstacles += co
+    return StepEvents(moved, hit_obstacle, hit_agent, arrived, ca, co)
+
+
 def resolve_moves(
-    pos: np.ndarray,
-    actions: np.ndarray,
-    next_cell: np.ndarray,
-    blocked: np.ndarray,
-    occ: np.ndarray,
-    claim: np.ndarray,
-    mark: np.ndarray,
-    inst: np.ndarray,
-    num_envs: int,
-    cells_per_env: int,
+    state, pos: np.ndarray, actions: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
-    """The collision rules (module doc) for agents of `num_envs` instances in one flat cell space.
+    """The collision rules (module doc) for agents of ``state.num_envs`` instances in one flat cell
+    space (`move_agents` says what `state` holds).
 
     pos: (N,) cells; actions: (N,) in 0..4; next_cell / blocked: the transition table (`Simulator`);
-    occ: the agent id on each cell (-1 free); claim (cells,) and mark (cells,) bool, all False: scratch;
-    inst: (N,) each agent's instance, whose cells are [inst * cells_per_env, (inst + 1) * ...).
+    occ: the agent id on each cell (-1 free); claim (cells,) and mark (cells,) bool, all False: scratch
+    (claim of agent_ids' dtype); inst: (N,) each agent's instance, whose cells are
+    [inst * cells_per_env, (inst + 1) * ...).
     Returns (target, moved, hit_obstacle, hit_agent or None when no agent conflict, CA pairs (B,)).
     """
+    num_envs, inst, ids, claim = state.num_envs, state.inst, state.agent_ids, state.claim
+    next_cell, blocked, occ = state.next_cell, state.blocked, state.occ
     move = pos * 5 + actions
     target = np.asarray(next_cell[move], dtype=np.int64)
     hit_obstacle = blocked[move]
@@ -194,11 +206,12 @@ def resolve_moves(
             hit_agent = swap
             moved &= ~swap
     # Vertex conflicts: with repeated indices the last write wins, so the others read another id.
-    ids = np.arange(pos.size, dtype=claim.dtype)
     claim[target] = ids
     if np.count_nonzero(claim[target] != ids):
         hit_agent = np.zeros(pos.size, dtype=bool) if hit_agent is None else hit_agent.copy()
-        ca += _undo_vertex_conflicts(target, pos, hit_agent, claim, mark, ids, num_envs, cells_per_env)
+        ca += _undo_vertex_conflicts(
+            target, pos, hit_agent, claim, state.mark, ids, num_envs, state.cells_per_env
+        )
         moved = target != pos
     return target, moved, hit_obstacle, hit_agent, ca
 

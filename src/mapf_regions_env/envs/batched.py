@@ -5,8 +5,9 @@ cells, agents and heuristic slots live at offsets b * H * W, b * M and b * S of 
 (parts and edges are per-instance ids into tables padded to the largest instance), so the simulator's
 conflict resolution, the FoV gathers, the rewards and the subgoal rule run once over all agents: no
 move, claim or gather crosses instances; they are the single env's own functions
-(`simulator.resolve_moves` and `episode_metrics`, `rewards.IntrinsicReward`,
-`observations.fov_observation`, `core.subgoal_maps`). Each sub-instance is reset by its own `MAPFCore`
+(`simulator.move_agents` and `episode_metrics`, `core.after_moves` with `rewards.IntrinsicReward`,
+`observations.fov_observation`, `centre_channels` and `move_marks`, `core.assign_subgoals`,
+`valid_directions`, `check_directions` and `check_actions`). Each sub-instance is reset by its own `MAPFCore`
 (same instance, same regions, heuristics and subgoals, same generator), and then behaves exactly like
 the single env reset with that seed. Subgoals come from the env's own region route or from a
 `meta_controller` ``f(core, agents) -> directions``, as on `MAPFCore`: at a reset each instance's own
@@ -28,10 +29,10 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from ..config import EnvConfig
-from ..observations import AGENT, fov_observation, padded_grid
+from ..observations import AGENT, centre_channels, fov_observation, move_marks, padded_grid
 from ..rewards import IntrinsicReward
-from ..simulator import episode_metrics, resolve_moves
-from .core import MAPFCore, allowed_directions, subgoal_maps
+from ..simulator import episode_metrics, move_agents
+from .core import MAPFCore, after_moves, assign_subgoals, check_actions, check_directions, valid_directions
 from .joint import joint_observation_space
 from .primitive import make_core
 
@@ -67,20 +68,22 @@ class BatchedCore:
         self.radius = r = cfg.fov // 2
         n = b * m
         self.inst = np.repeat(np.arange(b), m)  # instance of each global agent
-        self.ids = np.arange(n)
-        self._ids32 = self.ids.astype(np.int32)
+        self.agent_ids = np.arange(n, dtype=np.int32)  # what occ holds
         # Per-cell tables in small dtypes: the step gathers from them at random cells, so their size
         # (cache misses) matters more than a cast of the (B * M,) result.
         local = np.arange(b * self.hw) % self.hw
         rows, cols = np.divmod(local, w)
-        self._cell_row, self._cell_col = rows.astype(np.int32), cols.astype(np.int32)
+        self.cell_row, self.cell_col = rows.astype(np.int32), cols.astype(np.int32)
         self._cell_region = np.zeros(b * self.hw, dtype=np.int32)  # global cell -> its region
         self.next_cell = np.zeros(b * self.hw * 5, dtype=np.int32)
         self.blocked = np.zeros(b * self.hw * 5, dtype=bool)
         self.mask_table = np.zeros((b * self.hw, 5), dtype=np.int8)
         self.occ = np.full(b * self.hw, -1, dtype=np.int32)
-        self._claim = np.empty(b * self.hw, dtype=np.int32)
-        self._mark = np.zeros(b * self.hw, dtype=bool)
+        self.claim = np.empty(b * self.hw, dtype=np.int32)  # `simulator.move_agents` scratch
+        self.mark = np.zeros(b * self.hw, dtype=bool)
+        self.cells_per_env = self.hw
+        self.no_hits = np.zeros(n, dtype=bool)
+        self.no_hits.setflags(write=False)
         # one padded grid per instance for both FoV maps: 1 obstacle (and off the map), 2 agent, else 0
         self.grid = np.ones((b, h + 2 * r, w + 2 * r), dtype=np.uint8)
         self._grid_view = np.lib.stride_tricks.sliding_window_view(self.grid, (cfg.fov,) * 2, (1, 2))
@@ -244,7 +247,6 @@ class BatchedCore:
         `active` ((B,) bool, default all) do not take this step: their agents stay, their clock, counts
         and last-step flags (``collided``, ``arrived``) are left as they were (their rewards are 0)."""
         cfg = self.config
-        b, m = self.num_envs, self.num_agents
         a = actions.reshape(-1)
         resting = None
         if active is not None and not active.all():
@@ -253,70 +255,21 @@ class BatchedCore:
         pos = self.pos
         channels = None
         if cfg.progress_reward:
-            centre = self.heuristic_offset + self.radius
-            channels = self.store[self.slot, self.row + centre[:, 0], self.col + centre[:, 1]]
-        # --- the simulator's collision rules, counts per instance
-        target, moved, hit_obstacle, hit_agent, ca = resolve_moves(
-            pos, a, self.next_cell, self.blocked, self.occ, self._claim, self._mark, self.inst, b, self.hw
-        )
-        if hit_agent is None:
-            hit_agent = np.zeros(pos.size, dtype=bool)
-        ids = self._ids32
-        self.occ[pos] = -1
-        self.occ[target] = ids
-        self.moves += moved
-        flat = self.grid.reshape(-1)
-        flat[self._grid_index[pos]] = 0
-        flat[self._grid_index[target]] = AGENT
-        self.pos = target
-        self.row, self.col = self._cell_row[target], self._cell_col[target]
-        self.t += 1 if resting is None else active
-        on_goal = target == self.goal
-        arrived = on_goal > self.on_goal
-        self.arrival[arrived] = self.t[self.inst[arrived]]
-        self.on_goal = on_goal
-        self.num_on_goal = np.count_nonzero(on_goal.reshape(b, m), axis=1)
-        co = np.count_nonzero(hit_obstacle.reshape(b, m), axis=1)
-        self.collisions_agents += ca
-        self.collisions_obstacles += co
-        collided = hit_obstacle | hit_agent
+            channels = centre_channels(
+                self.store, self.slot, self.row, self.col, self.heuristic_offset, self.radius
+            )
+        ev = move_agents(self, a, 1 if resting is None else active)  # the simulator's rules, per instance
+        move_marks(self.grid.reshape(-1), self._grid_index, pos, self.pos)
         if resting is None:
-            self.collided, self.arrived = collided, arrived
+            self.collided, self.arrived = ev.collided, ev.arrived
         else:
-            self.collided = np.where(resting, self.collided, collided)
-            self.arrived = np.where(resting, self.arrived, arrived)
-        # --- the intrinsic reward, per instance
-        region = self._cell_region[target].astype(np.int64)
-        changed = region != self.region
-        any_changed = np.count_nonzero(changed) > 0
-        events = any_changed or np.count_nonzero(arrived) > 0
-        rewards = self.reward(
-            changed & (region == self.sub_target) if events else None,
-            region,
-            arrived if events else None,
-            channels,
-            a,
-            moved,
-            (ca + co) > 0,
-            collided,
-            on_goal,
-            self.num_on_goal,
-        )
+            self.collided = np.where(resting, self.collided, ev.collided)
+            self.arrived = np.where(resting, self.arrived, ev.arrived)
+        region = self._cell_region[self.pos].astype(np.int64)
+        rewards = after_moves(self, self, ev, region, self.cell_part, channels, a, frozen)
         if resting is not None:
             rewards = np.where(active[:, None], rewards, 0.0)
         self.rewards = rewards
-        # --- subgoals of the agents that entered another region (the env's own rule)
-        if any_changed:
-            self.came_from[changed] = self.region[changed]
-            self.region = region
-            moved_on = np.flatnonzero(changed)
-            self.part[moved_on] = self.cell_part[target[moved_on]]
-            if self.meta_controller is None:
-                self._route_subgoals(moved_on, frozen)
-            elif self.auto_subgoals:
-                self._meta_subgoals(moved_on)
-        if not self.auto_subgoals and (any_changed or np.count_nonzero(arrived)):
-            self.needs_subgoal |= changed | (arrived & (self.sub_dir == 0))
         return rewards
 
     def _noise(self, inst: np.ndarray, frozen: np.ndarray | None) -> np.ndarray:
@@ -347,12 +300,25 @@ class BatchedCore:
             edge[away] = self.choice_edge[ga, pa, pick]
         return d, edge
 
+    def new_subgoals(self, g: np.ndarray, frozen: np.ndarray | None = None) -> None:
+        """`MAPFCore.new_subgoals` of global agents `g` (ascending); `frozen` instances draw nothing."""
+        if self.meta_controller is None:
+            self._route_subgoals(g, frozen)
+        else:
+            self._meta_subgoals(g)
+
+    def route_directions(self, g: np.ndarray) -> np.ndarray:
+        """`MAPFCore.route_directions` of global agents `g` (ascending)."""
+        return self.route_choice(g)[0]
+
     def valid_directions(self, g: np.ndarray) -> np.ndarray:
         """(k, 5) bool, `MAPFCore.valid_directions` of global agents `g`."""
         part = self.part[g]
-        mask = self.part_edges[self.inst[g], part]
-        mask[:, 0] = part == self.goal_part[g]
-        return mask
+        return valid_directions(self.part_edges[self.inst[g], part], part, self.goal_part[g])
+
+    def agent_name(self, g: int) -> str:
+        env, agent = divmod(g, self.num_agents)
+        return f"agent {agent} of env {env}"
 
     def set_subgoals(self, g: np.ndarray, directions: np.ndarray) -> None:
         """`MAPFCore.set_subgoals` of global agents `g` with valid directions (0 = goal vertex, 1..4)."""
@@ -367,27 +333,9 @@ class BatchedCore:
         away = np.flatnonzero(self.part[g] != self.goal_part[g])
         if away.size:
             chosen = np.asarray(self.meta_controller(self, g[away]))
-            if chosen.shape != away.shape or chosen.dtype.kind not in "iu":
-                raise ValueError(
-                    f"meta_controller must return {away.shape} integer directions, got {chosen.dtype} "
-                    f"{chosen.shape}"
-                )
-            self.check_directions(g[away], chosen)
+            check_directions(self, g[away], chosen, "meta_controller directions")
             d[away] = chosen
         self.set_subgoals(g, d)
-
-    def check_directions(self, g: np.ndarray, d: np.ndarray) -> None:
-        """A ValueError naming the first of global agents `g` whose direction is not allowed (as
-        `MAPFCore`'s check, with the sub-env)."""
-        ok = allowed_directions(self, g, d)
-        if not ok.all():
-            k = int(np.flatnonzero(~ok)[0])
-            i, agent = divmod(int(g[k]), self.num_agents)
-            valid = np.flatnonzero(self.valid_directions(g[k : k + 1])[0]).tolist()
-            raise ValueError(
-                f"subgoal direction {int(d[k])} for agent {agent} of env {i} in region "
-                f"{int(self.region[g[k]])} is not allowed (valid: {valid})"
-            )
 
     def instance_core(self, i: int) -> MAPFCore:
         """Instance i's own core with this batch's region state copied in (``region``, ``part``,
@@ -404,24 +352,10 @@ class BatchedCore:
 
     def _set_subgoals(self, g: np.ndarray, d: np.ndarray, edge: np.ndarray) -> None:
         inst, part = self.inst[g], self.part[g]
-        region = self.region[g]
         next_part = np.where(d == 0, part, self.edge_dst[inst, edge])
-        gm, offset = subgoal_maps(
-            self.config,
-            self._regions,
-            d,
-            region,
-            next_part,
-            self.goal_part[g],
-            self.goal_origin[g],
-            self.cores[0].cache.reach,
-        )
-        self.sub_dir[g] = d
-        self.sub_target[g] = self._regions.neighbor[region, d]
-        self.sub_part[g] = next_part
-        self.needs_subgoal[g] = False
+        reach = self.cores[0].cache.reach
+        gm = assign_subgoals(self, self._regions, g, d, next_part, self.goal_part[g], reach)
         self.slot[g] = np.where(gm, self.goal_slot[g], self.edge_slot[inst, edge] + inst * self.cap["slots"])
-        self.heuristic_offset[g] = offset
 
     # ---------------------------------------------------------------- reading
     def observe(self) -> dict[str, np.ndarray]:
@@ -450,17 +384,8 @@ class BatchedCore:
         return (self.t >= self.config.max_episode_steps) & (self.num_on_goal < self.num_agents)
 
     def check_actions(self, actions: object) -> np.ndarray:
-        """(B, M) int64 actions, or a ValueError naming the bad value."""
-        a = np.asarray(actions)
-        shape = (self.num_envs, self.num_agents)
-        if a.shape != shape:
-            raise ValueError(f"actions must have shape {shape}, got {a.shape}")
-        if a.dtype.kind not in "iu":
-            raise ValueError(f"actions must be integers in [0, 5), got dtype {a.dtype}")
-        if a.min() < 0 or a.max() > 4:
-            i, j = np.argwhere((a < 0) | (a > 4))[0]
-            raise ValueError(f"action {a[i, j].item()!r} for agent {j} of env {i} is outside [0, 5)")
-        return a.astype(np.int64, copy=False)
+        """(B, M) int64 actions, or a ValueError naming the bad value (`core.check_actions`)."""
+        return check_actions(actions, (self.num_envs, self.num_agents))
 
     def metrics(self) -> dict[str, np.ndarray]:
         """`Simulator.metrics` of every instance, each a (B,) float64 array."""

@@ -3,7 +3,9 @@
 Each sub-instance takes its own options step: its deciding agents get their subgoals, then its low level
 drives it one primitive step at a time until one of its options ends or its episode does. The primitive
 steps of every instance still inside its options step are one vectorised call; an instance whose step
-has ended rests until the others' end (``BatchedCore.step(active=...)``).
+has ended rests until the others' end (``BatchedCore.step(active=...)``). The options step's rules
+(the invalid-subgoal check or fallback, F, durations, the region-progress reward) are
+`options.OptionsLedger`'s, as the single env's.
 
 The low level is batched: a callable from the stacked primitive observations of all instances (the
 (B, M, ...) arrays of `BatchedCore.observe`, ``position`` (B, M, 2) and ``active`` (B,) bool, the
@@ -23,10 +25,9 @@ import numpy as np
 from ..config import EnvConfig, OptionsConfig
 from ..controllers import GreedyController
 from ..observations import RegionObserver
-from ..rewards import extrinsic_reward, region_progress
 from .batched import BatchedCore, BatchedVectorEnv, check_vector_options
-from .core import allowed_directions
-from .options import make_options_core, options_observation, options_observation_space
+from .core import check_actions
+from .options import OptionsLedger, make_options_core, options_observation, options_observation_space
 
 BatchedLowLevelFn = Callable[[dict[str, np.ndarray]], np.ndarray]
 
@@ -70,12 +71,7 @@ class BatchedOptionsCore:
         self.num_envs, self.num_agents = core.num_envs, core.num_agents
         self.low_level = low_level if low_level is not None else GreedyPerInstance(core.num_envs)
         self._observers: list[RegionObserver | None] = [None] * core.num_envs
-        n = core.num_envs * core.num_agents
-        self.pending_reward = np.zeros(n)
-        self.duration = np.zeros(n, dtype=np.int64)  # primitive steps since the agent's last decision
-        self.invalid = np.zeros(n, dtype=bool)
-        self.decided_in = np.zeros(n, dtype=np.int64)  # the region of each agent's last decision
-        self.decided_part = np.zeros(n, dtype=np.int64)
+        self.ledger = OptionsLedger(self.config, core.num_envs * core.num_agents)
 
     @property
     def loaded(self) -> np.ndarray:
@@ -97,11 +93,7 @@ class BatchedOptionsCore:
         if isinstance(self.low_level, GreedyPerInstance):
             self.low_level.reset(seed, which)
         agents = np.isin(core.inst, which)
-        self.pending_reward[agents] = 0.0
-        self.duration[agents] = 0
-        self.invalid[agents] = False
-        self.decided_in[agents] = core.region[agents]
-        self.decided_part[agents] = core.part[agents]
+        self.ledger.reset(agents, core.region[agents], core.part[agents])
 
     def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Subgoals for the deciding agents of the `active` instances (default all; the other entries
@@ -111,47 +103,21 @@ class BatchedOptionsCore:
         running = np.ones(b, dtype=bool) if active is None else np.array(active, dtype=bool)
         stepped = running[core.inst]
         deciding = np.flatnonzero(core.needs_subgoal & stepped)
-        chosen = self._checked_choices(np.asarray(actions).reshape(-1)[deciding], deciding)
-        self.invalid[stepped] = False
+        ledger = self.ledger
+        ledger.invalid[stepped] = False
         if deciding.size:
-            if self.config.invalid_subgoal == "shortest_route":
-                ok = allowed_directions(core, deciding, chosen)
-                if not ok.all():
-                    self.invalid[deciding[~ok]] = True
-                    chosen = chosen.copy()
-                    chosen[~ok] = core.route_choice(deciding[~ok])[0]
-            core.set_subgoals(deciding, chosen)
-            self.decided_in[deciding] = core.region[deciding]
-            self.decided_part[deciding] = core.part[deciding]
-            self.duration[deciding] = 0
-            self.pending_reward[deciding] = 0.0
+            ledger.decide(core, deciding, np.asarray(actions).reshape(-1)[deciding])
         while running.any():
             obs = core.observe()
             obs["position"], obs["active"] = core.positions(), running.copy()
             core.step(core.check_actions(self.low_level(obs)), active=running)
-            going = running[core.inst]
-            self.duration += going
-            self.pending_reward += extrinsic_reward(self.config, core.arrived & going)
+            ledger.tick(core.arrived, running[core.inst])
             ended_here = core.needs_subgoal.reshape(b, m).any(axis=1) | core.terminated | core.truncated
             running &= ~ended_here
         ended = stepped & (core.needs_subgoal | (core.terminated | core.truncated)[core.inst])
-        rewards = np.where(ended, self.pending_reward, 0.0)
-        if self.config.region_progress_reward:
-            moved = np.flatnonzero(ended & (core.region != self.decided_in))
-            for i in np.unique(core.inst[moved]):
-                g = moved[core.inst[moved] == i]
-                rewards[g] += region_progress(
-                    self.config, core.cores[i].routes, g - i * m, core.part[g], self.decided_part[g]
-                )
-        self.pending_reward[ended] = 0.0
-        return rewards.reshape(b, m), self.duration.reshape(b, m).copy()
-
-    def _checked_choices(self, chosen: np.ndarray, deciding: np.ndarray) -> np.ndarray:
-        """With ``invalid_subgoal="raise"``: a ValueError for the first forbidden direction, before any
-        state changes (as `MAPFCore.set_subgoals`' check)."""
-        if self.config.invalid_subgoal == "raise" and deciding.size:
-            self.core.check_directions(deciding, chosen)
-        return chosen
+        routes = [single.routes for single in core.cores]
+        rewards = ledger.finish(ended, core.region, core.part, routes)
+        return rewards.reshape(b, m), ledger.duration.reshape(b, m).copy()
 
     def observe(self) -> dict[str, np.ndarray]:
         """(B, M, ...) options observations: `options_observation` of each instance (the one builder)."""
@@ -168,8 +134,8 @@ class BatchedOptionsCore:
         shape = (self.num_envs, self.num_agents)
         info = self.core.agent_info()
         info["needs_subgoal"] = self.core.needs_subgoal.reshape(shape).copy()
-        info["duration"] = self.duration.reshape(shape).copy()
-        info["invalid_subgoal"] = self.invalid.reshape(shape).copy()
+        info["duration"] = self.ledger.duration.reshape(shape).copy()
+        info["invalid_subgoal"] = self.ledger.invalid.reshape(shape).copy()
         return info
 
     def metrics(self) -> dict[str, np.ndarray]:
@@ -202,15 +168,7 @@ class OptionsVectorEnv(BatchedVectorEnv):
     def step(self, actions):
         core = self.core
         self._check_loaded()
-        a = np.asarray(actions)
-        if a.shape != (self.num_envs, self.core.num_agents) or a.dtype.kind not in "iu":
-            raise ValueError(
-                f"actions must be an integer array of shape {(self.num_envs, self.core.num_agents)}, "
-                f"got {a.dtype} {a.shape}"
-            )
-        if (a < 0).any() or (a > 4).any():
-            i, j = np.argwhere((a < 0) | (a > 4))[0]
-            raise ValueError(f"action {a[i, j].item()!r} for agent {j} of env {i} is outside [0, 5)")
+        a = check_actions(actions, (self.num_envs, self.core.num_agents))
         again = self._autoreset
         rewards, _ = core.step(a, active=~again)
         return self._ended(rewards, again)

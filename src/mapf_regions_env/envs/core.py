@@ -13,7 +13,7 @@ import numpy as np
 from ..config import EnvConfig
 from ..heuristics import HeuristicCache
 from ..instances import Instance, generate_instance
-from ..observations import FovObserver
+from ..observations import FovObserver, centre_channels
 from ..regions import RegionRoutes, Regions
 from ..rewards import IntrinsicReward
 from ..routing import route_choice, shortest_route
@@ -30,23 +30,110 @@ def allowed_directions(core, agents: np.ndarray, directions: np.ndarray) -> np.n
     return in_range & core.valid_directions(agents)[np.arange(agents.size), np.clip(d, 0, 4)]
 
 
-def subgoal_maps(
-    config: EnvConfig,
+def valid_directions(part_edges: np.ndarray, part: np.ndarray, goal_part: np.ndarray) -> np.ndarray:
+    """(k, 5) bool subgoal directions of agents in parts `part` (`part_edges`: their parts' rows of
+    `Regions.part_edges`, a fresh array): 0 only in the goal part, 1..4 where the part has an edge."""
+    part_edges[:, 0] = part == goal_part
+    return part_edges
+
+
+def check_directions(core, agents: np.ndarray, d: np.ndarray, what: str = "subgoal directions") -> None:
+    """A ValueError unless `d` holds one allowed integer direction per agent of `agents`
+    (``core.agent_name`` names the first bad one); `what` names the directions' source."""
+    if d.shape != agents.shape or (d.size and d.dtype.kind not in "iu"):
+        raise ValueError(f"{what} must be {agents.shape} integers, got {d.dtype} {d.shape}")
+    ok = allowed_directions(core, agents, d)
+    if not ok.all():
+        k = int(np.flatnonzero(~ok)[0])
+        valid = np.flatnonzero(core.valid_directions(agents[k : k + 1])[0]).tolist()
+        raise ValueError(
+            f"subgoal direction {int(d[k])} for {core.agent_name(int(agents[k]))} in region "
+            f"{int(core.region[agents[k]])} is not allowed (valid: {valid})"
+        )
+
+
+def check_actions(actions: object, shape: tuple[int, ...]) -> np.ndarray:
+    """`shape` ((M,) or (B, M)) int64 moves in 0..4, or a ValueError naming the bad value and agent."""
+    a = np.asarray(actions)
+    if a.shape != shape:
+        raise ValueError(f"actions must have shape {shape}, got {a.shape}")
+    if a.dtype.kind not in "iu":
+        raise ValueError(f"actions must be integers in [0, 5), got dtype {a.dtype}")
+    if a.min() < 0 or a.max() > 4:
+        where = np.argwhere((a < 0) | (a > 4))[0]
+        name = f"agent {where[-1]}" + (f" of env {where[0]}" if a.ndim == 2 else "")
+        raise ValueError(f"action {a[tuple(where)].item()!r} for {name} is outside the action space [0, 5)")
+    return a.astype(np.int64, copy=False)
+
+
+def assign_subgoals(
+    core,
     regions: Regions,
+    agents: np.ndarray,
     d: np.ndarray,
-    region: np.ndarray,
     next_part: np.ndarray,
     goal_part: np.ndarray,
-    goal_origin: np.ndarray,
     reach: int,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Which heuristic map new subgoals (directions `d` from `region`, next part `next_part`) read, for
-    either core: (k,) True for the goal vertex's (in the goal part and, with ``goal_approach``, when the
-    next part is the goal part), else the crossings' of the part edge taken; and the (k, 2) offset from
-    an agent's cell to its FoV block in that map (which is centred on the goal's or the agent's region)."""
-    gm = next_part == goal_part if config.goal_approach else d == 0
-    anchor = np.where(gm[:, None], goal_origin, regions.origin[region])
-    return gm, reach - anchor
+) -> np.ndarray:
+    """New subgoals for `agents` of either core (directions `d` from their regions, next parts
+    `next_part`, goal parts `goal_part`): writes ``sub_dir``, ``sub_target``, ``sub_part``,
+    ``needs_subgoal`` and ``heuristic_offset`` (the offset from an agent's cell to its FoV block in
+    its heuristic map, which is centred on the goal's or the agent's region). Returns (k,) which read
+    the goal vertex's map (in the goal part and, with ``goal_approach``, when the next part is the
+    goal part); the others read the crossings' of the part edge taken."""
+    region = core.region[agents]
+    gm = next_part == goal_part if core.config.goal_approach else d == 0
+    anchor = np.where(gm[:, None], core.goal_origin[agents], regions.origin[region])
+    core.sub_dir[agents] = d
+    core.sub_target[agents] = regions.neighbor[region, d]  # (neighbor[r, 0] is r)
+    core.sub_part[agents] = next_part
+    core.needs_subgoal[agents] = False
+    core.heuristic_offset[agents] = reach - anchor
+    return gm
+
+
+def after_moves(
+    core,
+    state,
+    ev: StepEvents,
+    region: np.ndarray,
+    cell_part: np.ndarray,
+    channels: np.ndarray | None,
+    actions: np.ndarray,
+    frozen: np.ndarray | None = None,
+) -> np.ndarray:
+    """The rules after the moves, for either core (`MAPFCore` with its `Simulator` as `state`, or a
+    `BatchedCore` as both): the intrinsic reward (II-B.3: step penalty off the goal, bonus per
+    accomplished subgoal), then the options that end: on entering another region (`region`: each
+    agent's now, int64; `cell_part`: the part of each cell) the agent gets a new subgoal
+    (``core.new_subgoals``; `frozen`: instances that draw nothing), and at the options level its
+    ``needs_subgoal`` is set, as on arriving at the goal vertex while heading for it. Returns the
+    rewards."""
+    changed = region != core.region
+    any_changed = np.count_nonzero(changed) > 0  # count_nonzero: the cheapest "any" on small arrays
+    any_arrived = np.count_nonzero(ev.arrived) > 0
+    events = any_changed or any_arrived
+    rewards = core.reward(
+        changed & (region == core.sub_target) if events else None,
+        region,
+        ev.arrived if events else None,
+        channels,
+        actions,
+        ev.moved,
+        ev.collisions_agents + ev.collisions_obstacles > 0,
+        ev.collided,
+        state.on_goal,
+        state.num_on_goal,
+    )
+    if any_changed:
+        core.came_from[changed] = core.region[changed]
+        core.region = region
+        moved_on = np.flatnonzero(changed)
+        core.part[moved_on] = cell_part[state.pos[moved_on]]
+        core.new_subgoals(moved_on, frozen)
+    if not core.auto_subgoals and events:
+        core.needs_subgoal |= changed | (ev.arrived & (core.sub_dir == 0))
+    return rewards
 
 
 class MAPFCore:
@@ -135,12 +222,8 @@ class MAPFCore:
         self.last_events: StepEvents | None = None
         self.rewards = np.zeros(m, dtype=np.float64)
         self.reward.reset(m, self.regions.num_regions)
-        everyone = np.arange(m)
-        if self.auto_subgoals and self._check_meta:
-            self.set_subgoals(everyone, self._meta_directions(everyone))
-        else:  # the env's own rule; at the options level until it decides
-            self._route_subgoals(everyone)
-            self.needs_subgoal[:] = not self.auto_subgoals
+        self.new_subgoals(np.arange(m))
+        self.needs_subgoal[:] = not self.auto_subgoals
         return self.observe()
 
     # --------------------------------------------------------------- subgoals
@@ -151,6 +234,18 @@ class MAPFCore:
         if away.any():
             dirs[away] = (controller or self.meta_controller)(self, agents[away])
         return dirs
+
+    def route_directions(self, agents: np.ndarray) -> np.ndarray:
+        """The env's own rule's directions for `agents` (`routing.shortest_route`; 0 in the goal part)."""
+        return self._meta_directions(agents, shortest_route)
+
+    def new_subgoals(self, agents: np.ndarray, frozen: None = None) -> None:
+        """Subgoals for `agents` whose option ended: the meta controller's, or the env's own rule (at
+        the options level until it decides); `frozen` as `BatchedCore.new_subgoals` (always None)."""
+        if self.auto_subgoals and self._check_meta:
+            self.set_subgoals(agents, self._meta_directions(agents))
+        else:
+            self._route_subgoals(agents)
 
     def _route_subgoals(self, agents: np.ndarray) -> None:
         """Subgoals from the env's own rule (`routing.shortest_route`), reading the next edges once."""
@@ -167,9 +262,10 @@ class MAPFCore:
     def valid_directions(self, agents: np.ndarray) -> np.ndarray:
         """(k, 5) bool: 0 valid only in the goal part, 1..4 where the agent's part has an edge."""
         part = self.part[agents]
-        mask = self.regions.part_edges[part]
-        mask[:, 0] = part == self.routes.goal_part[agents]
-        return mask
+        return valid_directions(self.regions.part_edges[part], part, self.routes.goal_part[agents])
+
+    def agent_name(self, agent: int) -> str:
+        return f"agent {agent}"
 
     def set_subgoals(
         self, agents: np.ndarray, directions: np.ndarray, check: bool = True, edge: np.ndarray | None = None
@@ -180,9 +276,9 @@ class MAPFCore:
         agents = np.asarray(agents, dtype=np.int64)
         d = np.asarray(directions)
         if check:
-            self._check_directions(agents, d)
+            check_directions(self, agents, d)
         d = d.astype(np.int64, copy=False)
-        region, part = self.region[agents], self.part[agents]
+        part = self.part[agents]
         if edge is None:
             table = self.routes.next_edges(agents, part)[0]
             edge = table.ravel()[np.maximum(d - 1, 0) + 4 * np.arange(agents.size)]
@@ -190,37 +286,11 @@ class MAPFCore:
             next_part = np.where(d == 0, part, self.regions.edge_dst[edge])  # (edge -1 only where d == 0)
         else:
             next_part = part
-        gm, offset = subgoal_maps(
-            self.config,
-            self.regions,
-            d,
-            region,
-            next_part,
-            self.routes.goal_part[agents],
-            self.goal_origin[agents],
-            self.cache.reach,
-        )
-        self.sub_dir[agents] = d
-        self.sub_target[agents] = self.regions.neighbor[region, d]  # (neighbor[r, 0] is r)
-        self.sub_part[agents] = next_part
-        self.needs_subgoal[agents] = False
+        goal_part = self.routes.goal_part[agents]
+        gm = assign_subgoals(self, self.regions, agents, d, next_part, goal_part, self.cache.reach)
         keys = np.where(gm, self.cache.goal_key(self.sim.goal[agents]), edge)
         self.keys[agents] = keys
-        self.heuristic_offset[agents] = offset
         self.slots[agents] = self.cache.slots(keys, in_use=lambda: self.keys)
-
-    def _check_directions(self, agents: np.ndarray, d: np.ndarray) -> None:
-        if d.shape != agents.shape or (d.size and d.dtype.kind not in "iu"):
-            raise ValueError(f"subgoal directions must be {agents.shape} integers, got {d.dtype} {d.shape}")
-        ok = allowed_directions(self, agents, d)
-        if not ok.all():
-            i = int(np.flatnonzero(~ok)[0])
-            agent = int(agents[i])
-            valid = np.flatnonzero(self.valid_directions(agents[i : i + 1])[0]).tolist()
-            raise ValueError(
-                f"subgoal direction {int(d[i])} for agent {agent} in region {int(self.region[agent])} "
-                f"is not allowed (valid: {valid})"
-            )
 
     # ------------------------------------------------------------------- step
     def step(self, actions: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
@@ -230,45 +300,16 @@ class MAPFCore:
         old = sim.pos
         channels = None
         if cfg.progress_reward:  # heuristic channels at each agent's own cell, before the move
-            centre = self.heuristic_offset + self.observer.radius
-            channels = self.cache.store[self.slots, sim.row + centre[:, 0], sim.col + centre[:, 1]]
+            r = self.observer.radius
+            channels = centre_channels(
+                self.cache.store, self.slots, sim.row, sim.col, self.heuristic_offset, r
+            )
         ev = sim.step(actions)
         self.observer.move(old, sim.pos)
-        region = self.regions.cell_region_flat[sim.pos]
-        changed = region != self.region
-        any_changed = np.count_nonzero(changed) > 0  # count_nonzero: the cheapest "any" on small arrays
-        any_arrived = np.count_nonzero(ev.arrived) > 0
-
-        # Intrinsic reward (II-B.3): step penalty off the goal, bonus per accomplished subgoal.
-        events = any_changed or any_arrived
-        rewards = self.reward(
-            changed & (region == self.sub_target) if events else None,
-            region,
-            ev.arrived if events else None,
-            channels,
-            actions,
-            sim.pos != old if cfg.progress_reward else None,
-            np.array([ev.collisions_agents + ev.collisions_obstacles > 0]),
-            ev.collided,
-            sim.on_goal,
-            np.array([sim.num_on_goal]),
-        )[0]
-        self.rewards = rewards
+        region = self.regions.cell_region_flat[sim.pos].astype(np.int64)
+        self.rewards = after_moves(self, sim, ev, region, self.regions.cell_part, channels, actions)
         self.last_events = ev
-
-        # An option ends on entering another region, or on arriving at the goal vertex.
-        if any_changed:
-            self.came_from[changed] = self.region[changed]
-            self.region = region.astype(np.int64)
-            moved_on = np.flatnonzero(changed)
-            self.part[moved_on] = self.regions.cell_part[sim.pos[moved_on]]
-            if self.auto_subgoals and self._check_meta:
-                self.set_subgoals(moved_on, self._meta_directions(moved_on))
-            else:  # the env's own rule (at the options level, until it decides)
-                self._route_subgoals(moved_on)
-        if not self.auto_subgoals and (any_changed or any_arrived):
-            self.needs_subgoal |= changed | (ev.arrived & (self.sub_dir == 0))
-        return self.observe(), rewards
+        return self.observe(), self.rewards
 
     @property
     def terminated(self) -> bool:
@@ -284,16 +325,8 @@ class MAPFCore:
         return self.observer.observe(sim.row, sim.col, sim.pos, self.slots, self.heuristic_offset)
 
     def check_actions(self, actions: object) -> np.ndarray:
-        """(M,) int64 actions, or a ValueError naming the bad value."""
-        a = np.asarray(actions)
-        if a.shape != (self.num_agents,):
-            raise ValueError(f"actions must have shape ({self.num_agents},), got {a.shape}")
-        if a.dtype.kind not in "iu":
-            raise ValueError(f"actions must be integers in [0, 5), got dtype {a.dtype}")
-        if a.min() < 0 or a.max() > 4:
-            i = int(np.flatnonzero((a < 0) | (a > 4))[0])
-            raise ValueError(f"action {a[i].item()!r} for agent {i} is outside the action space [0, 5)")
-        return a.astype(np.int64, copy=False)
+        """(M,) int64 actions, or a ValueError naming the bad value (`check_actions`)."""
+        return check_actions(actions, (self.num_agents,))
 
     def metrics(self) -> dict[str, float]:
         return self.sim.metrics()

@@ -1,15 +1,18 @@
 """What every facade over `MAPFCore` shares: the render-mode check, per-agent dicts built from stacked
-arrays, read access to the episode (state, metrics, positions, instance, frames), and for the two
-PettingZoo ParallelEnvs the dict API built on their stacked-array twins."""
+arrays, read access to the episode (state, metrics, positions, instance, frames), for the two
+PettingZoo ParallelEnvs the dict API built on their stacked-array twins, and for the two gymnasium
+joint views their `reset` / `step`."""
 
 from __future__ import annotations
 
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces
 
 from ..instances import Instance
 from ..render import render
+from ..rewards import team_reward
 from .core import MAPFCore
 
 RENDER_MODES = ["rgb_array", "ansi", "human"]  # human: print the ANSI frame
@@ -33,10 +36,21 @@ def info_dicts(names: list[str], arrays: dict[str, np.ndarray]) -> dict[str, dic
 
 
 class CoreFacade:
-    """Mixin: read access to the episode that `self.core` runs."""
+    """Mixin: read access to the episode that `self.core` runs. A subclass provides `_start(seed)`
+    (stacked observations of a new episode), `_run(joint)` (stacked observations and (M,) rewards
+    after one env step of validated (M,) actions) and `_agent_info()` (the per-agent info arrays)."""
 
     core: MAPFCore
     render_mode: str | None
+
+    def _start(self, seed: int | None) -> dict[str, np.ndarray]:
+        raise NotImplementedError
+
+    def _run(self, joint: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        raise NotImplementedError
+
+    def _agent_info(self) -> dict[str, np.ndarray]:
+        raise NotImplementedError
 
     def state(self) -> np.ndarray:
         """Global state (3, H, W) uint8: obstacles, agents, goals."""
@@ -68,9 +82,8 @@ class ParallelFacade(CoreFacade):
     stacked-array twins `reset_arrays` / `step_arrays` (the same episode), which vectorised wrappers
     (TorchRL's, in helsa_torchrl.envs) call directly instead of taking the dicts apart again.
 
-    A subclass provides `_start(seed)` (stacked observations of a new episode), `_run(joint)`
-    (stacked observations and (M,) rewards after one env step) and `_agent_info()`, and may refuse
-    a partial action dict in `_check_given(given)`.
+    A subclass provides the `CoreFacade` hooks and may refuse a partial action dict in
+    `_check_given(given)`.
     """
 
     possible_agents: list[str]
@@ -79,20 +92,19 @@ class ParallelFacade(CoreFacade):
     action_spaces: dict[str, Any]
     _index: dict[str, int]
 
+    def _set_agents(self, observation_space: spaces.Dict) -> None:
+        """Agent names and their spaces: `observation_space` each, one `Discrete(5)` for every agent."""
+        self.possible_agents = [f"agent_{i}" for i in range(self.core.num_agents)]
+        self.agents = []
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        self.observation_spaces = dict.fromkeys(self.possible_agents, observation_space)
+        self.action_spaces = dict.fromkeys(self.possible_agents, spaces.Discrete(5))
+
     def observation_space(self, agent: str) -> Any:
         return self.observation_spaces[agent]
 
     def action_space(self, agent: str) -> Any:
         return self.action_spaces[agent]
-
-    def _start(self, seed: int | None) -> dict[str, np.ndarray]:
-        raise NotImplementedError
-
-    def _run(self, joint: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
-        raise NotImplementedError
-
-    def _agent_info(self) -> dict[str, np.ndarray]:
-        raise NotImplementedError
 
     def _check_given(self, given: np.ndarray) -> None:
         """Hook: raise when the agents that got no action in a PettingZoo step may not go without."""
@@ -141,6 +153,32 @@ class ParallelFacade(CoreFacade):
         if term or trunc:
             self.agents = []
         return obs, rewards, term, trunc, self._agent_info()
+
+
+class JointFacade(CoreFacade):
+    """Mixin of the gymnasium joint views (one Env, every agent's arrays stacked): `reset` / `step` on
+    the `CoreFacade` hooks; the reward is `team_reward`, the per-agent rewards are in
+    ``info["rewards"]``, and the infos have the same keys at every step (metrics: `metrics()`)."""
+
+    action_space: spaces.MultiDiscrete
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.action_space.seed(seed)
+        obs = self._start(seed)
+        return obs, self._info(np.zeros(self.core.num_agents))
+
+    def step(self, action):
+        if self.core.instance is None:
+            raise RuntimeError("call reset() before step()")
+        obs, rewards = self._run(self.core.check_actions(action))
+        return obs, team_reward(rewards), self.core.terminated, self.core.truncated, self._info(rewards)
+
+    def _info(self, rewards: np.ndarray) -> dict[str, np.ndarray]:
+        info = self._agent_info()
+        info["rewards"] = rewards
+        return info
 
 
 def joint_actions(

@@ -36,10 +36,10 @@ from ..config import OptionsConfig
 from ..controllers import GreedyController
 from ..instances import Instance
 from ..observations import RegionObserver
-from ..rewards import extrinsic_reward, region_progress, team_reward
-from ..routing import shortest_route
-from .core import MAPFCore, allowed_directions
-from .facade import RENDER_MODES, CoreFacade, ParallelFacade, check_render_mode
+from ..regions import RegionRoutes
+from ..rewards import extrinsic_reward, region_progress
+from .core import MAPFCore, allowed_directions, check_directions
+from .facade import RENDER_MODES, CoreFacade, JointFacade, ParallelFacade, check_render_mode
 from .primitive import make_core
 
 LowLevelFn = Callable[[dict[str, np.ndarray]], np.ndarray]
@@ -85,6 +85,75 @@ def options_observation(core: MAPFCore, observer: RegionObserver) -> dict[str, n
     return obs
 
 
+class OptionsLedger:
+    """What the options step keeps per agent, for one instance (M agents) or B (B * M, instance b's at
+    [b * M, (b + 1) * M)): the F pending since its last decision, that decision's region and part,
+    the primitive steps since (``duration``) and whether its last subgoal was replaced (``invalid``).
+    Its methods are the options step's rules for both `OptionsCore` and `BatchedOptionsCore`."""
+
+    def __init__(self, config: OptionsConfig, num_agents: int):
+        self.config = config
+        self.pending_reward = np.zeros(num_agents)
+        self.duration = np.zeros(num_agents, dtype=np.int64)
+        self.invalid = np.zeros(num_agents, dtype=bool)
+        self.decided_in = np.zeros(num_agents, dtype=np.int64)  # the region of each agent's last decision
+        self.decided_part = np.zeros(num_agents, dtype=np.int64)
+
+    def reset(self, agents: np.ndarray | slice, region: np.ndarray, part: np.ndarray) -> None:
+        """A fresh episode for `agents`, now in `region` / `part` (theirs)."""
+        self.pending_reward[agents] = 0.0
+        self.duration[agents] = 0
+        self.invalid[agents] = False
+        self.decided_in[agents] = region
+        self.decided_part[agents] = part
+
+    def decide(self, core: Any, deciding: np.ndarray, chosen: np.ndarray) -> None:
+        """Subgoals `chosen` for the `deciding` agents of `core` (a `MAPFCore` or `BatchedCore`): with
+        ``invalid_subgoal="raise"`` a ValueError for a forbidden one before any state changes, else
+        forbidden ones replaced by the env's own route (``core.route_directions``) and flagged."""
+        if self.config.invalid_subgoal == "raise":
+            check_directions(core, deciding, chosen)
+        else:
+            ok = allowed_directions(core, deciding, chosen)
+            if not ok.all():
+                self.invalid[deciding[~ok]] = True
+                chosen = chosen.copy()
+                chosen[~ok] = core.route_directions(deciding[~ok])
+        core.set_subgoals(deciding, chosen)
+        self.decided_in[deciding] = core.region[deciding]
+        self.decided_part[deciding] = core.part[deciding]
+        self.duration[deciding] = 0
+        self.pending_reward[deciding] = 0.0
+
+    def tick(self, arrived: np.ndarray, going: np.ndarray | None = None) -> None:
+        """One primitive step of the agents `going` (default all): their durations and the F of those
+        that `arrived` on their goal vertex."""
+        if going is None:
+            self.duration += 1
+            self.pending_reward += extrinsic_reward(self.config, arrived)
+        else:
+            self.duration += going
+            self.pending_reward += extrinsic_reward(self.config, arrived & going)
+
+    def finish(
+        self, ended: np.ndarray, region: np.ndarray, part: np.ndarray, routes: list[RegionRoutes]
+    ) -> np.ndarray:
+        """The rewards of the options that `ended` (agents now in `region` / `part`; `routes`: each
+        instance's): their pending F plus, with ``region_progress_reward``, `region_progress` of those
+        that ended in another region than they decided in; 0 elsewhere. Their pending F is paid."""
+        rewards = np.where(ended, self.pending_reward, 0.0)
+        if self.config.region_progress_reward:
+            m = ended.size // len(routes)
+            moved = np.flatnonzero(ended & (region != self.decided_in))
+            for i in np.unique(moved // m):
+                g = moved[moved // m == i]
+                rewards[g] += region_progress(
+                    self.config, routes[i], g - i * m, part[g], self.decided_part[g]
+                )
+        self.pending_reward[ended] = 0.0
+        return rewards
+
+
 class OptionsCore:
     """Array-level options loop shared by the PettingZoo and gymnasium facades."""
 
@@ -105,52 +174,31 @@ class OptionsCore:
             self.low_level = GreedyController(seed=seed)
         if self._observer is None or self._observer.regions is not core.regions:
             self._observer = RegionObserver(core.regions, self.config.region_view)
-        m = core.num_agents
-        self.pending_reward = np.zeros(m)
-        self.duration = np.zeros(m, dtype=np.int64)  # primitive steps since the last decision
-        self.invalid = np.zeros(m, dtype=bool)
-        self.decided_in = core.region.copy()  # the region of each agent's last decision
-        self.decided_part = core.part.copy()
+        self.ledger = OptionsLedger(self.config, core.num_agents)
+        self.ledger.reset(slice(None), core.region, core.part)
         return self.observe()
 
     def step(self, actions: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
         """Apply subgoals, run the low level until an option ends; returns (obs, rewards, durations)."""
         core = self.core
+        ledger = self.ledger
         deciding = np.flatnonzero(core.needs_subgoal)
-        self.invalid[:] = False
+        ledger.invalid[:] = False
         if deciding.size:
-            chosen = np.asarray(actions)[deciding]
-            if self.config.invalid_subgoal == "shortest_route":
-                ok = allowed_directions(core, deciding, chosen)
-                if not ok.all():
-                    self.invalid[deciding[~ok]] = True
-                    chosen = chosen.copy()
-                    chosen[~ok] = core._meta_directions(deciding[~ok], shortest_route)
-            core.set_subgoals(deciding, chosen)
-            self.decided_in[deciding] = core.region[deciding]
-            self.decided_part[deciding] = core.part[deciding]
-            self.duration[deciding] = 0
-            self.pending_reward[deciding] = 0.0
+            ledger.decide(core, deciding, np.asarray(actions)[deciding])
             self.primitive_obs = core.observe()  # the new subgoals' heuristic channels
         while True:
             # the low level sees the stacked primitive observations plus every agent's cell
             low = np.asarray(self.low_level({**self.primitive_obs, "position": core.positions()}))
             self.primitive_obs, _ = core.step(core.check_actions(low))
-            self.duration += 1
+            ledger.tick(core.last_events.arrived)
             if self.on_primitive_step is not None:
                 self.on_primitive_step(core)
-            self.pending_reward += extrinsic_reward(self.config, core.last_events.arrived)
             if core.needs_subgoal.any() or core.terminated or core.truncated:
                 break
         ended = core.needs_subgoal | core.terminated | core.truncated
-        rewards = np.where(ended, self.pending_reward, 0.0)
-        if self.config.region_progress_reward:
-            moved = np.flatnonzero(ended & (core.region != self.decided_in))
-            rewards[moved] += region_progress(
-                self.config, core.routes, moved, core.part[moved], self.decided_part[moved]
-            )
-        self.pending_reward[ended] = 0.0
-        return self.observe(), rewards, self.duration.copy()
+        rewards = ledger.finish(ended, core.region, core.part, [core.routes])
+        return self.observe(), rewards, ledger.duration.copy()
 
     def observe(self) -> dict[str, np.ndarray]:
         return options_observation(self.core, self._observer)
@@ -158,15 +206,15 @@ class OptionsCore:
     def agent_info(self) -> dict[str, np.ndarray]:
         info = self.core.agent_info()
         info["needs_subgoal"] = self.core.needs_subgoal.copy()
-        info["duration"] = self.duration.copy()
-        info["invalid_subgoal"] = self.invalid.copy()
+        info["duration"] = self.ledger.duration.copy()
+        info["invalid_subgoal"] = self.ledger.invalid.copy()
         return info
 
 
-class OptionsParallelEnv(ParallelFacade, ParallelEnv):
-    """Region subgoals as PettingZoo actions, with a low-level controller underneath (see module doc)."""
-
-    metadata = {"name": "mapf_regions_env_options_v0", "render_modes": RENDER_MODES, "render_fps": 4}
+class OptionsLevel(CoreFacade):
+    """Mixin of both options-level facades: the options loop from keyword options (`OptionsCore`, its
+    primitive `core`), and the `CoreFacade` hooks on it; a subclass sets its spaces in
+    `_set_spaces(region_view)`."""
 
     def __init__(
         self,
@@ -178,16 +226,12 @@ class OptionsParallelEnv(ParallelFacade, ParallelEnv):
     ):
         self.render_mode = check_render_mode(render_mode)
         self.options = make_options_core(instance, low_level, max_cycles, options)
-        self.core = core = self.options.core
-        region_view = self.options.config.region_view
-        self.config = core.config
-        self.possible_agents = [f"agent_{i}" for i in range(core.num_agents)]
-        self.agents: list[str] = []
-        self._index = {a: i for i, a in enumerate(self.possible_agents)}
-        space = options_observation_space(core.num_agents, region_view)
-        self.observation_spaces = dict.fromkeys(self.possible_agents, space)
-        act = spaces.Discrete(5)
-        self.action_spaces = dict.fromkeys(self.possible_agents, act)
+        self.core = self.options.core
+        self.config = self.core.config
+        self._set_spaces(self.options.config.region_view)
+
+    def _set_spaces(self, region_view: int) -> None:
+        raise NotImplementedError
 
     def _start(self, seed: int | None) -> dict[str, np.ndarray]:
         return self.options.reset(seed)
@@ -201,6 +245,15 @@ class OptionsParallelEnv(ParallelFacade, ParallelEnv):
     def _agent_info(self) -> dict[str, np.ndarray]:
         return self.options.agent_info()
 
+
+class OptionsParallelEnv(OptionsLevel, ParallelFacade, ParallelEnv):
+    """Region subgoals as PettingZoo actions, with a low-level controller underneath (see module doc)."""
+
+    metadata = {"name": "mapf_regions_env_options_v0", "render_modes": RENDER_MODES, "render_fps": 4}
+
+    def _set_spaces(self, region_view: int) -> None:
+        self._set_agents(options_observation_space(self.core.num_agents, region_view))
+
     def _check_given(self, given: np.ndarray) -> None:
         missing = np.flatnonzero(self.core.needs_subgoal & ~given)
         if missing.size:
@@ -208,51 +261,14 @@ class OptionsParallelEnv(ParallelFacade, ParallelEnv):
             raise ValueError(f"agents {names} need a subgoal but got no action")
 
 
-class OptionsJointEnv(CoreFacade, gymnasium.Env):
+class OptionsJointEnv(OptionsLevel, JointFacade, gymnasium.Env):
     """The options level as one gymnasium Env: stacked region triads, `MultiDiscrete([5] * M)` actions
     (entries of agents whose option is running are ignored); reward = `team_reward`, the mean of the
     agents' F (as the primitive joint view), the per-agent F in `info["rewards"]`."""
 
     metadata = {"render_modes": RENDER_MODES, "render_fps": 4}
 
-    def __init__(
-        self,
-        instance: Instance | None = None,
-        low_level: LowLevelFn | None = None,
-        render_mode: str | None = None,
-        max_cycles: int | None = None,
-        **options: Any,
-    ):
-        self.render_mode = check_render_mode(render_mode)
-        self.options = make_options_core(instance, low_level, max_cycles, options)
-        self.core = core = self.options.core
-        region_view = self.options.config.region_view
-        m = core.num_agents
+    def _set_spaces(self, region_view: int) -> None:
+        m = self.core.num_agents
         self.observation_space = options_observation_space(m, region_view, stacked=m)
         self.action_space = spaces.MultiDiscrete([5] * m)
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        if seed is not None:
-            self.action_space.seed(seed)
-        obs = self.options.reset(seed)
-        return obs, self._info(np.zeros(self.core.num_agents))
-
-    def step(self, action):
-        if self.core.instance is None:
-            raise RuntimeError("call reset() before step()")
-        a = np.asarray(action)
-        if a.shape != (self.core.num_agents,) or a.dtype.kind not in "iu":
-            raise ValueError(
-                f"action must be an integer array of shape ({self.core.num_agents},), got {a.shape}"
-            )
-        if (a < 0).any() or (a > 4).any():
-            raise ValueError("actions must be in [0, 5)")
-        obs, rewards, _ = self.options.step(a)
-        return obs, team_reward(rewards), self.core.terminated, self.core.truncated, self._info(rewards)
-
-    def _info(self, rewards: np.ndarray) -> dict[str, np.ndarray]:
-        """The same keys at every step (metrics: `metrics()`); the per-agent F in `rewards`."""
-        info = self.options.agent_info()
-        info["rewards"] = rewards
-        return info

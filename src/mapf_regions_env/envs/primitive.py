@@ -11,7 +11,7 @@ from pettingzoo import ParallelEnv
 from ..config import EnvConfig
 from ..instances import Instance
 from .core import MAPFCore, MetaControllerFn
-from .facade import RENDER_MODES, ParallelFacade, check_render_mode
+from .facade import RENDER_MODES, CoreFacade, ParallelFacade, check_render_mode
 
 
 def primitive_observation_space(fov: int) -> spaces.Dict:
@@ -48,18 +48,9 @@ def make_core(
     return MAPFCore(EnvConfig(**options), instance, meta_controller, auto_subgoals=auto_subgoals)
 
 
-class PrimitiveParallelEnv(ParallelFacade, ParallelEnv):
-    """MAPF with region subgoals, one primitive action per agent per step (PettingZoo Parallel API).
-
-    Actions: 0 stay, 1 up, 2 down, 3 left, 4 right. Agents missing from the action dict stay.
-    """
-
-    metadata = {
-        "name": "mapf_regions_env_v0",
-        "render_modes": RENDER_MODES,
-        "render_fps": 4,
-        "is_parallelizable": True,
-    }
+class PrimitiveLevel(CoreFacade):
+    """Mixin of both primitive-level facades: the core from keyword options, and the `CoreFacade`
+    hooks on it; a subclass sets its spaces in `_set_spaces()`."""
 
     def __init__(
         self,
@@ -72,15 +63,10 @@ class PrimitiveParallelEnv(ParallelFacade, ParallelEnv):
         self.render_mode = check_render_mode(render_mode)
         self.core = make_core(instance, meta_controller, max_cycles, options)
         self.config = self.core.config
-        self.possible_agents = [f"agent_{i}" for i in range(self.core.num_agents)]
-        self.agents: list[str] = []
-        self._index = {a: i for i, a in enumerate(self.possible_agents)}
-        obs_space = primitive_observation_space(self.config.fov)
-        self.observation_spaces = {a: obs_space for a in self.possible_agents}
-        act_space = spaces.Discrete(5)
-        self.action_spaces = {a: act_space for a in self.possible_agents}
-        h, w = self.config.map_size
-        self.state_space = spaces.Box(0, 1, (3, h, w), np.uint8)
+        self._set_spaces()
+
+    def _set_spaces(self) -> None:
+        raise NotImplementedError
 
     def _start(self, seed: int | None) -> dict[str, np.ndarray]:
         return self.core.reset(seed)
@@ -90,3 +76,22 @@ class PrimitiveParallelEnv(ParallelFacade, ParallelEnv):
 
     def _agent_info(self) -> dict[str, np.ndarray]:
         return self.core.agent_info()
+
+
+class PrimitiveParallelEnv(PrimitiveLevel, ParallelFacade, ParallelEnv):
+    """MAPF with region subgoals, one primitive action per agent per step (PettingZoo Parallel API).
+
+    Actions: 0 stay, 1 up, 2 down, 3 left, 4 right. Agents missing from the action dict stay.
+    """
+
+    metadata = {
+        "name": "mapf_regions_env_v0",
+        "render_modes": RENDER_MODES,
+        "render_fps": 4,
+        "is_parallelizable": True,
+    }
+
+    def _set_spaces(self) -> None:
+        self._set_agents(primitive_observation_space(self.config.fov))
+        h, w = self.config.map_size
+        self.state_space = spaces.Box(0, 1, (3, h, w), np.uint8)
