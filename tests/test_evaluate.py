@@ -205,6 +205,8 @@ def test_callable_policy_factory_with_workers():
         (["--policy", "lacam", "--time-limit", "0"], "--time-limit must be > 0, got 0.0"),
         (["--reference", "/tmp/x.csv"], "--reference goes with --suite"),
         (["--suite", "dense", "--reference", "/nonexistent.csv"], "is not a file"),
+        (["--families", "maze"], "--families goes with --suite"),
+        (["--suite", "dense", "--families", "maze,rooms"], "suite 'dense' has no family 'rooms'"),
     ],
 )
 def test_bad_input(argv, message, tmp_path, capsys):
@@ -240,6 +242,22 @@ def test_dense_suite_cases_follow_the_protocol():
         assert inst == case.instance()
     with pytest.raises(ValueError, match="unknown suite 'sparse'"):
         evaluate.suite_cases("sparse")
+
+
+def test_suite_rows_of_chosen_families():
+    cases = evaluate.suite_cases("dense", 2, seed=5, families=["maze", "random"])
+    assert [(c.scale, c.seed) for c in cases] == [
+        ("random-20x20/32", 5),
+        ("random-20x20/32", 6),
+        ("random-20x20/64", 5),
+        ("random-20x20/64", 6),
+        ("maze-21x21/32", 5),
+        ("maze-21x21/32", 6),
+        ("maze-21x21/64", 5),
+        ("maze-21x21/64", 6),
+    ]
+    full = evaluate.suite_cases("dense", 2, seed=5)
+    assert [c for c in full if c.family == "maze"] == [c for c in cases if c.family == "maze"]
 
 
 def test_suite_summary_cites_the_published_figures(tmp_path):
@@ -330,3 +348,10 @@ def test_leave_part_farther_from_the_command_line(tmp_path):
     assert [float(r["average_steps"]) for r in got] == [r["average_steps"] for r in want]
     off = read_rows(tmp_path / "off" / "results.csv")
     assert [r["average_steps"] for r in off] != [r["average_steps"] for r in got]
+
+
+def test_suite_families_from_the_command_line(tmp_path):
+    argv = ["--suite", "dense", "--families", "random", "--cases", "1", "--seed", "7", "--policy", "pibt"]
+    main([*argv, "--region-size", "map", "--out", str(tmp_path), "--no-progress"])
+    rows = read_rows(tmp_path / "results.csv")
+    assert [(r["scale"], r["seed"]) for r in rows] == [("random-20x20/32", "7"), ("random-20x20/64", "7")]

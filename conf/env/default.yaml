@@ -22,6 +22,8 @@ leave_part_farther: false   # true: heuristic channels point back into the part 
 progress_reward: 0.0          # not in the paper: opt-in dense shaping (docs/env.md); 0 = the paper's rewards
 heuristic_margin: 10
 heuristic_cache_mb: 256.0
+on_goal: stay                 # restart: lifelong episodes, a new goal on arrival (docs/env.md)
+goal_sequences: ""            # with restart: a goal-sequence file (docs/env.md)
 # options (upper) level
 region_view: 5
 extrinsic_reward: 1.0

@@ -6,9 +6,11 @@ import math
 import numbers
 from dataclasses import dataclass
 
+from .goal_files import GoalSequences, read_goal_file
 from .instances import TABLE_I, Instance, as_shape
 
 REWARD_MODES = ("team", "individual")
+ON_GOAL = ("stay", "restart")
 INVALID_SUBGOAL = ("shortest_route", "raise")
 
 
@@ -40,6 +42,13 @@ class EnvConfig:
         cycle of moves earns anything; it gives the controller a dense signal (used by the quickstart).
     heuristic_margin: accepted for compatibility, no effect (each BFS window is its domain's box).
     heuristic_cache_mb: bound on the memory of cached heuristic maps.
+    on_goal: "stay" (one-shot: the episode ends when every agent is on its goal) or "restart"
+        (lifelong: an agent that reaches its goal gets its next one at once; the episode only
+        truncates at `max_episode_steps`). Next goals come from each agent's own seeded stream
+        (`goal_streams.SeededGoals`) or from `goal_sequences`.
+    goal_sequences: "" (none) or, with "restart", a goal-sequence file (`goal_files`, its path or a read
+        `GoalSequences`) that gives each agent's start and goals; needs a fixed instance with those
+        starts and first goals (`GoalSequences.instance`).
     """
 
     map_size: int | tuple[int, int] | None = None
@@ -58,6 +67,8 @@ class EnvConfig:
     progress_reward: float = 0.0
     heuristic_margin: int = 10
     heuristic_cache_mb: float = 256.0
+    on_goal: str = "stay"
+    goal_sequences: str | GoalSequences = ""
 
     def resolve(self, instance: Instance | None) -> EnvConfig:
         """Check every field and fill the `None` defaults; returns a new config."""
@@ -74,6 +85,19 @@ class EnvConfig:
         _check_int("heuristic_margin", self.heuristic_margin, minimum=0)
         if not self.heuristic_cache_mb > 0:
             raise ValueError(f"heuristic_cache_mb must be positive, got {self.heuristic_cache_mb!r}")
+        if self.on_goal not in ON_GOAL:
+            raise ValueError(f"on_goal must be one of {ON_GOAL}, got {self.on_goal!r}")
+        sequences = self.goal_sequences
+        if isinstance(sequences, str) and not sequences:
+            sequences = None
+        if sequences is not None:
+            if self.on_goal != "restart":
+                raise ValueError(f"goal_sequences needs on_goal='restart', got on_goal={self.on_goal!r}")
+            if instance is None:
+                raise ValueError("goal_sequences needs a fixed instance (GoalSequences.instance(obstacles))")
+            if not isinstance(sequences, GoalSequences):
+                sequences = read_goal_file(sequences, instance.obstacles)
+            sequences.check_instance(instance)
         if instance is not None:
             if not isinstance(instance, Instance):
                 raise ValueError(f"instance must be an Instance, got {type(instance).__name__}")
@@ -105,6 +129,7 @@ class EnvConfig:
             steps = _check_int("max_episode_steps", self.max_episode_steps, minimum=1)
         fields = dict(self.__dict__)
         fields.update(map_size=shape, num_agents=agents, region_size=region, max_episode_steps=steps)
+        fields["goal_sequences"] = sequences
         return EnvConfig(**fields)
 
 

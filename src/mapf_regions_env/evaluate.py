@@ -39,13 +39,13 @@ import numpy as np
 from tqdm import tqdm
 
 from .animation import EpisodeRecorder
-from .config import EnvConfig
+from .config import ON_GOAL, EnvConfig
 from .controllers import CongestionAwarePolicy, GreedyController, ShortestRoutePolicy
 from .envs.options import OptionsJointEnv
 from .instances import TABLE_I, Instance, family_instance, generate_instance
 from .movingai import load_movingai, read_scen
 from .planners import LaCAMController, PIBTController
-from .simulator import METRIC_NAMES
+from .simulator import LIFELONG_METRIC_NAMES, METRIC_NAMES
 
 METRICS = METRIC_NAMES  # the CSV columns of every case's metrics
 
@@ -184,15 +184,23 @@ SUITES: dict[str, tuple[SuiteRow, ...]] = {"dense": DENSE_SUITE}
 SUITE_CASES = 32  # cases per suite row, as published
 
 
-def suite_cases(name: str, cases: int = SUITE_CASES, seed: int = 0) -> list[Case]:
-    """`cases` per row of the suite `name`, case k of every row seeded `seed` + k."""
+def suite_cases(
+    name: str, cases: int = SUITE_CASES, seed: int = 0, families: Sequence[str] | None = None
+) -> list[Case]:
+    """`cases` per row of the suite `name`, case k of every row seeded `seed` + k; with `families`,
+    only the rows of those map families (a CSR over 32 cases is noisy: this lets one family run many)."""
     if name not in SUITES:
         raise ValueError(f"unknown suite {name!r}: use one of {sorted(SUITES)}")
     if isinstance(cases, bool) or not isinstance(cases, int) or cases < 1:
         raise ValueError(f"cases must be a positive int, got {cases!r}")
+    known = sorted({row.family for row in SUITES[name]})
+    for family in families or ():
+        if family not in known:
+            raise ValueError(f"families: suite {name!r} has no family {family!r} (it has {known})")
     return [
         Case(row.scale, row.map_size, row.num_agents, row.max_episode_steps, seed + k, family=row.family)
         for row in SUITES[name]
+        if not families or row.family in families
         for k in range(cases)
     ]
 
@@ -282,6 +290,8 @@ def run_case(
     row["family"] = case.family or ("movingai" if case.scen_path else "table_i")
     row.update(map_height=instance.shape[0], map_width=instance.shape[1], num_agents=case.num_agents)
     row.update({k: metrics[k] for k in METRICS})
+    if options.get("on_goal") == "restart":  # lifelong: goals reached and throughput too
+        row.update({k: metrics[k] for k in LIFELONG_METRIC_NAMES})
     row["wall_s"] = round(time.perf_counter() - start, 4)
     return row
 
@@ -408,6 +418,23 @@ def soc_ratios(rows: Sequence[dict[str, Any]], reference: Sequence[dict[str, Any
     return {scale: float(np.mean(v)) if v else float("nan") for scale, v in ratios.items()}
 
 
+def lifelong_summary_markdown(rows: Sequence[dict[str, Any]]) -> str:
+    """One row of means per scale for lifelong episodes (``--on-goal restart``): throughput (goals
+    per step), per agent, goals per agent, CA, CO and the steps run."""
+    out = [
+        "| scale | model | cases | steps | throughput | per agent | goals/agent | CA | CO | wall s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for scale, group, mean in _scale_groups(rows):
+        out.append(
+            f"| {scale} | {group[0]['policy']} | {len(group)} | {mean('steps'):.0f} | "
+            f"{mean('throughput'):.3f} | {mean('throughput_per_agent'):.4f} | "
+            f"{mean('goals_per_agent'):.2f} | {mean('collisions_agents'):.1f} | "
+            f"{mean('collisions_obstacles'):.1f} | {mean('wall_s'):.1f} |"
+        )
+    return "\n".join(out) + "\n"
+
+
 def suite_summary_markdown(
     rows: Sequence[dict[str, Any]], reference: Sequence[dict[str, Any]] | None = None
 ) -> str:
@@ -479,6 +506,11 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         help=f"a named benchmark suite instead of Table I ({SUITE_CASES} cases per row unless --cases)",
     )
     parser.add_argument(
+        "--families",
+        type=lambda text: [x for x in text.split(",") if x],
+        help="with --suite: only the rows of these comma-separated map families (e.g. maze,random)",
+    )
+    parser.add_argument(
         "--reference",
         type=Path,
         help="with --suite: another run's results.csv on the same cases (e.g. LaCAM's); the summary "
@@ -493,6 +525,13 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     parser.add_argument("--map-size", type=int, help="a custom square scale (with --num-agents)")
     parser.add_argument("--num-agents", type=int, help="agents for --map-size, or the first k of each .scen")
     parser.add_argument("--max-episode-steps", type=int)
+    parser.add_argument(
+        "--on-goal",
+        choices=ON_GOAL,
+        default="stay",
+        help="restart: lifelong episodes (a new goal on arrival, run to --max-episode-steps); the rows "
+        "add goals reached and throughput, the summary is the throughput table",
+    )
     parser.add_argument(
         "--region-size",
         type=_region_size,
@@ -518,6 +557,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
             raise ValueError(f"--time-limit must be > 0, got {args.time_limit}")
         if args.suite is not None and args.instances is not None:
             raise ValueError("give --suite or --instances, not both")
+        if args.families is not None and args.suite is None:
+            raise ValueError("--families goes with --suite")
         reference = None
         if args.reference is not None:
             if args.suite is None:
@@ -527,7 +568,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
             with open(args.reference, newline="") as f:
                 reference = list(csv.DictReader(f))
         if args.suite is not None:
-            cases = suite_cases(args.suite, args.cases[0] if args.cases else SUITE_CASES, args.seed)
+            count = args.cases[0] if args.cases else SUITE_CASES
+            cases = suite_cases(args.suite, count, args.seed, args.families)
         elif args.instances is not None:
             cases = movingai_cases(args.instances, args.num_agents, args.seed)
         else:
@@ -549,6 +591,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         options["leave_part_farther"] = True
     if args.max_episode_steps is not None:
         options["max_episode_steps"] = args.max_episode_steps
+    if args.on_goal != "stay":
+        options["on_goal"] = args.on_goal
     policy: PolicySpec = args.policy
     if args.policy == "lacam" and args.time_limit != LACAM_TIME_LIMIT:
         policy = partial(lacam_policy, time_limit=args.time_limit)
@@ -564,7 +608,10 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         progress=not args.no_progress,
     )
     write_csv(rows, args.out / "results.csv")
-    table = suite_summary_markdown(rows, reference) if args.suite else summary_markdown(rows)
+    if args.on_goal == "restart":
+        table = lifelong_summary_markdown(rows)
+    else:
+        table = suite_summary_markdown(rows, reference) if args.suite else summary_markdown(rows)
     (args.out / "summary.md").write_text(table)
     print(table)
     print(f"rows: {args.out / 'results.csv'}", file=sys.stderr)

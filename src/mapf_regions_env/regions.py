@@ -170,40 +170,76 @@ class RegionRoutes:
 
     def __init__(self, regions: Regions, goal_cells: np.ndarray):
         self.regions = regions
-        self.goal_cell = np.asarray(goal_cells, dtype=np.int64)
+        self.goal_cell = np.array(goal_cells, dtype=np.int64)  # a copy: `set_goals` writes it
         self.scale = regions.shape[0] ** 2 + regions.shape[1] ** 2 + 1  # > any squared distance
         # gap[i, e]: squared distance from agent i's goal to edge e's crossings (the border segment
         # they lie on), with a spare column for missing edges (-1), whose hop count is UNREACHABLE
-        gr, gc = (x[:, None].astype(np.int32) for x in np.divmod(self.goal_cell, regions.shape[1]))
-        box = regions.edge_box.T[:, None, :].astype(np.int32)
-        dr = np.maximum(np.maximum(box[0] - gr, gr - box[1]), 0)
-        dc = np.maximum(np.maximum(box[2] - gc, gc - box[3]), 0)
         self.gap = np.zeros((self.goal_cell.size, regions.num_edges + 1), dtype=np.int32)
-        self.gap[:, :-1] = dr * dr + dc * dc
+        self.gap[:, :-1] = self._gaps(self.goal_cell)
         self.goal_region = regions.cell_region_flat[self.goal_cell].astype(np.int64)
         self.goal_part = regions.cell_part[self.goal_cell]
         goal_parts, self.row = np.unique(self.goal_part, return_inverse=True)
-        self.dist = np.full((goal_parts.size, regions.num_parts), UNREACHABLE, dtype=np.int32)
+        # per goal part (one row each, in order of first need): hops from every part, and per region
+        # its part closest to that goal part (ties: lowest index) with that distance
+        self.part_row = np.full(regions.num_parts, -1, dtype=np.int64)
+        self.dist = np.zeros((0, regions.num_parts), dtype=np.int32)
+        self._dist_ext = np.zeros((0, regions.num_parts + 1), dtype=np.int32)
+        self.region_part = np.zeros((0, regions.num_regions), dtype=np.int64)
+        self.region_dist = np.zeros((0, regions.num_regions), dtype=np.int32)
+        self._add_goal_parts(goal_parts)
+
+    def _gaps(self, cells: np.ndarray) -> np.ndarray:
+        """(k, E) int32 squared distances from goal `cells` to every edge's crossings' border segment."""
+        regions = self.regions
+        gr, gc = (x[:, None].astype(np.int32) for x in np.divmod(cells, regions.shape[1]))
+        box = regions.edge_box.T[:, None, :].astype(np.int32)
+        dr = np.maximum(np.maximum(box[0] - gr, gr - box[1]), 0)
+        dc = np.maximum(np.maximum(box[2] - gc, gc - box[3]), 0)
+        return dr * dr + dc * dc
+
+    def _add_goal_parts(self, goal_parts: np.ndarray) -> None:
+        """Rows of `dist`, `region_part` and `region_dist` for new goal parts (sorted, unique)."""
+        regions = self.regions
+        k = goal_parts.size
+        dist = np.full((k, regions.num_parts), UNREACHABLE, dtype=np.int32)
         if regions.num_edges:
             # the part graph is symmetric: hops from the goal part equal hops to it
             d = shortest_path(regions.part_graph(), unweighted=True, directed=True, indices=goal_parts)
-            self.dist[:] = np.where(np.isfinite(d), d, UNREACHABLE).astype(np.int32)
+            dist[:] = np.where(np.isfinite(d), d, UNREACHABLE).astype(np.int32)
         else:
-            self.dist[np.arange(goal_parts.size), goal_parts] = 0
-        self._dist_ext = np.concatenate(
-            [self.dist, np.full((goal_parts.size, 1), UNREACHABLE, dtype=np.int32)], axis=1
-        )
-        # per region: its part closest to each goal part (ties: lowest index), and that distance
+            dist[np.arange(k), goal_parts] = 0
         parts = regions.region_parts
         ptr = regions.region_parts_ptr
         nonempty = np.flatnonzero(ptr[1:] > ptr[:-1])
-        self.region_part = np.zeros((goal_parts.size, regions.num_regions), dtype=np.int64)
-        self.region_dist = np.full((goal_parts.size, regions.num_regions), UNREACHABLE, dtype=np.int32)
+        region_part = np.zeros((k, regions.num_regions), dtype=np.int64)
+        region_dist = np.full((k, regions.num_regions), UNREACHABLE, dtype=np.int32)
         if nonempty.size:
-            code = self.dist[:, parts].astype(np.int64) * regions.num_parts + parts[None, :]
+            code = dist[:, parts].astype(np.int64) * regions.num_parts + parts[None, :]
             best = np.minimum.reduceat(code, ptr[nonempty], axis=1)
-            self.region_part[:, nonempty] = best % regions.num_parts
-            self.region_dist[:, nonempty] = (best // regions.num_parts).astype(np.int32)
+            region_part[:, nonempty] = best % regions.num_parts
+            region_dist[:, nonempty] = (best // regions.num_parts).astype(np.int32)
+        self.part_row[goal_parts] = np.arange(self.dist.shape[0], self.dist.shape[0] + k)
+        ext = np.concatenate([dist, np.full((k, 1), UNREACHABLE, dtype=np.int32)], axis=1)
+        self.dist = np.concatenate([self.dist, dist])
+        self._dist_ext = np.concatenate([self._dist_ext, ext])
+        self.region_part = np.concatenate([self.region_part, region_part])
+        self.region_dist = np.concatenate([self.region_dist, region_dist])
+
+    def set_goals(self, agents: np.ndarray, cells: np.ndarray) -> None:
+        """New goal cells for `agents` (lifelong episodes): their goal regions, parts, edge gaps and
+        rows of hop counts (a goal part's row is computed the first time an agent needs it)."""
+        agents = np.asarray(agents, dtype=np.int64)
+        cells = np.asarray(cells, dtype=np.int64)
+        regions = self.regions
+        self.goal_cell[agents] = cells
+        self.gap[agents, :-1] = self._gaps(cells)
+        self.goal_region[agents] = regions.cell_region_flat[cells]
+        part = regions.cell_part[cells]
+        self.goal_part[agents] = part
+        new = np.unique(part[self.part_row[part] < 0])
+        if new.size:
+            self._add_goal_parts(new)
+        self.row[agents] = self.part_row[part]
 
     def distance(self, agents: np.ndarray, part: np.ndarray) -> np.ndarray:
         """Part-graph hop count from `part` (broadcastable against agents) to each agent's goal part."""

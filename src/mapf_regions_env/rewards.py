@@ -35,6 +35,12 @@ class IntrinsicReward:
             self.paid_region[agents] = False
             self.paid_goal[agents] = False
 
+    def forget(self, agents: np.ndarray) -> None:
+        """Nothing paid yet for `agents`, which got new goals (lifelong): new targets, new payments."""
+        if self.config.subgoal_reward_once:
+            self.paid_region[agents] = False
+            self.paid_goal[agents] = False
+
     def __call__(
         self,
         entered: np.ndarray | None,

@@ -34,6 +34,8 @@ METRIC_NAMES = (
     "average_moves",
     "steps",
 )
+# What `episode_metrics` adds for lifelong episodes (``on_goal="restart"``); not in the one-shot columns.
+LIFELONG_METRIC_NAMES = ("goals_reached", "goals_per_agent", "throughput", "throughput_per_agent")
 
 
 @dataclass
@@ -55,8 +57,9 @@ class StepEvents:
 class Simulator:
     """Positions, goals and collision resolution for one instance; no observations, no dicts."""
 
-    def __init__(self, instance: Instance):
+    def __init__(self, instance: Instance, lifelong: bool = False):
         self.instance = instance
+        self.lifelong = lifelong  # goals change on arrival (`goals_reached` counts them)
         self.height, self.width = h, w = instance.shape
         self.num_agents = instance.num_agents
         self.goal = instance.goals[:, 0] * w + instance.goals[:, 1]
@@ -86,6 +89,7 @@ class Simulator:
 
     def reset(self) -> None:
         inst = self.instance
+        self.goal = inst.goals[:, 0] * self.width + inst.goals[:, 1]  # (a lifelong episode moves them)
         self.pos = inst.starts[:, 0] * self.width + inst.starts[:, 1]
         self.row, self.col = inst.starts[:, 0].copy(), inst.starts[:, 1].copy()
         self.occ = np.full(self.height * self.width, -1, dtype=np.int64)
@@ -97,6 +101,7 @@ class Simulator:
         self.collisions_agents = 0
         self.collisions_obstacles = 0
         self.moves = np.zeros(self.num_agents, dtype=np.int64)  # steps in which each agent changed cell
+        self.goals_reached = np.zeros(self.num_agents, dtype=np.int64)  # lifelong: goals each reached
 
     def positions(self) -> np.ndarray:
         """(M, 2) int array of (row, col)."""
@@ -135,6 +140,7 @@ class Simulator:
             self.moves,
             np.array([self.collisions_agents]),
             np.array([self.collisions_obstacles]),
+            self.goals_reached if self.lifelong else None,
         )
         return {key: float(value[0]) for key, value in table.items()}
 
@@ -255,6 +261,7 @@ def episode_metrics(
     moves: np.ndarray,
     collisions_agents: np.ndarray,
     collisions_obstacles: np.ndarray,
+    goals_reached: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """`METRIC_NAMES` of B instances, each a (B,) float64 array, from (B * M,) agent arrays and (B,) clocks
     and counts (instance b's agents at [b * M, (b + 1) * M)).
@@ -265,6 +272,9 @@ def episode_metrics(
     (unfinished agents count the steps elapsed, i.e. the episode length at its end). Ratios to the
     lower bounds are NaN when the bound is 0. average_moves: mean number of steps in which an agent
     changed cell (its path without waits).
+    Lifelong (`LIFELONG_METRIC_NAMES`): goals_reached, the goals the agents reached in all (given
+    `goals_reached` (B * M,) per agent; one-shot: the agents on their goals now); goals_per_agent, its
+    mean per agent; throughput, goals per step; throughput_per_agent, goals per step and agent.
     """
     b = t.size
     m = on_goal.size // b
@@ -289,4 +299,19 @@ def episode_metrics(
         "makespan_ratio": ms_ratio,
         "average_moves": moves.reshape(b, m).mean(axis=1),
         "steps": np.asarray(t, dtype=np.float64),
+        **lifelong_metrics(
+            num_on_goal if goals_reached is None else goals_reached.reshape(b, m).sum(axis=1), t, m
+        ),
+    }
+
+
+def lifelong_metrics(goals: np.ndarray, t: np.ndarray, m: int) -> dict[str, np.ndarray]:
+    """`LIFELONG_METRIC_NAMES` from (B,) goals reached, clocks and M agents (0 throughput at t = 0)."""
+    goals = np.asarray(goals, dtype=np.float64)
+    steps = np.maximum(np.asarray(t, dtype=np.float64), 1.0)
+    return {
+        "goals_reached": goals,
+        "goals_per_agent": goals / m,
+        "throughput": goals / steps,
+        "throughput_per_agent": goals / steps / m,
     }

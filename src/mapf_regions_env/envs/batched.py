@@ -15,7 +15,7 @@ core calls it (``f(MAPFCore, local agents)``), later this batch does (``f(Batche
 agents)``, whose `instance_core` gives the instance's core with the batch's region state). With
 ``auto_subgoals=False`` (the options level, `batched_options`) the caller sets subgoals with
 `set_subgoals`, as on `MAPFCore`. Every heuristic map must fit the cache budget (they are all
-computed at reset).
+computed at reset); in lifelong episodes a new goal's map is computed when the goal is given.
 """
 
 from __future__ import annotations
@@ -56,6 +56,7 @@ class BatchedCore:
             raise ValueError("meta_controller: with auto_subgoals=False the caller sets the subgoals")
         self.num_envs = b = int(num_envs)
         self.auto_subgoals = auto_subgoals
+        self.lifelong = config.on_goal == "restart"
         self.cores = [
             MAPFCore(config, meta_controller=meta_controller, auto_subgoals=auto_subgoals) for _ in range(b)
         ]
@@ -106,6 +107,7 @@ class BatchedCore:
             ("on_goal", bool),
             ("arrival", np.int64),
             ("moves", np.int64),
+            ("goals_reached", np.int64),
             ("lower_bound", np.float64),
             ("region", np.int64),
             ("part", np.int64),
@@ -118,6 +120,7 @@ class BatchedCore:
             ("slot", np.int64),  # global slot: instance * slot capacity + the instance's own slot
             ("collided", bool),
             ("arrived", bool),  # stepped onto its goal in the last step
+            ("renewed", bool),  # lifelong: given a new goal in the last step
             ("needs_subgoal", bool),  # auto_subgoals=False: its option ended, it waits for set_subgoals
         ):
             setattr(self, name, np.zeros(n, dtype=dtype))
@@ -219,11 +222,12 @@ class BatchedCore:
         self.on_goal[a] = sim.on_goal
         self.arrival[a] = 0
         self.moves[a] = 0
+        self.goals_reached[a] = 0
         self.lower_bound[a] = sim.lower_bounds()
         self.t[i] = 0
         self.collisions_agents[i] = self.collisions_obstacles[i] = 0
         self.num_on_goal[i] = sim.num_on_goal
-        self.collided[a] = self.arrived[a] = False
+        self.collided[a] = self.arrived[a] = self.renewed[a] = False
         for name in ("region", "part", "sub_part", "sub_dir", "sub_target", "came_from", "needs_subgoal"):
             getattr(self, name)[a] = getattr(core, name)
         self.goal_part[a] = core.routes.goal_part
@@ -307,6 +311,59 @@ class BatchedCore:
         else:
             self._meta_subgoals(g)
 
+    def next_goals(self, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`MAPFCore.next_goals` of global agents `g` (ascending), from each instance's own stream:
+        which arrivals count, and the next goal cells (local flat, -1: none)."""
+        counted = np.zeros(g.size, dtype=bool)
+        cells = np.zeros(g.size, dtype=np.int64)
+        m, hw = self.num_agents, self.hw
+        inst = self.inst[g]
+        for i in np.unique(inst):
+            sel = inst == i
+            core = self.cores[i]
+            counted[sel], cells[sel] = core.goal_stream.arrive(g[sel] - i * m, self.pos[g[sel]] - i * hw)
+        return counted, cells
+
+    def change_goals(self, g: np.ndarray, cells: np.ndarray) -> None:
+        """`MAPFCore.change_goals` of global agents `g` (ascending) on each instance's own core, then
+        this batch's copies: goal cells, parts and origins, route choices, and the goals' heuristic maps
+        (computed by the instance's cache, which keeps every part edge's map; the store grows as the
+        padded slots fill)."""
+        m, hw = self.num_agents, self.hw
+        inst = self.inst[g]
+        for i in np.unique(inst).tolist():
+            sel = inst == i
+            gi, local, ci = g[sel], g[sel] - i * m, cells[sel]
+            core = self.cores[i]
+            core.change_goals(local, ci)
+            cache, e, s = core.cache, core.regions.num_edges, self.cap["slots"]
+            before, evictions = cache.num_used, cache.stats["evictions"]
+            old_keys = cache.slot_key[:before].copy()
+            live = np.concatenate([np.arange(e), cache.goal_key(core.sim.goal)])  # never evicted
+            cache.slots(cache.goal_key(ci), in_use=lambda live=live: live)
+            a = slice(i * m, (i + 1) * m)
+            evicted = cache.stats["evictions"] != evictions
+            if evicted:  # the live slots moved to the front: this instance's slot numbers, anew
+                moved = cache.key_slot[old_keys]
+                self.slot[a] = np.maximum(moved[self.slot[a] - i * s], 0) + i * s  # (renewed: reset below)
+                self.edge_slot[i, :e] = cache.key_slot[:e]
+            if cache.num_used > s:
+                self._fit_capacity(np.array([i]))
+                self._load_tables(i)
+            else:
+                first = 0 if evicted else before
+                self.store[i * s + first : i * s + cache.num_used] = cache.store[first : cache.num_used]
+            s = self.cap["slots"]
+            self.goal_slot[a] = cache.key_slot[cache.goal_key(core.sim.goal)] + i * s
+            self.goal[gi] = ci + i * hw
+            self.goal_part[gi] = core.routes.goal_part[local]
+            self.goal_origin[gi] = core.goal_origin[local]
+            p = core.regions.num_parts
+            parts = np.broadcast_to(np.arange(p), (local.size, p))
+            edge, _, cost = core.routes.next_edges(local[:, None], parts)
+            self.choice_edge[gi, :p] = edge
+            self.choice_cost[gi, :p] = cost
+
     def route_directions(self, g: np.ndarray) -> np.ndarray:
         """`MAPFCore.route_directions` of global agents `g` (ascending)."""
         return self.route_choice(g)[0]
@@ -377,11 +434,12 @@ class BatchedCore:
 
     @property
     def terminated(self) -> np.ndarray:
-        return self.num_on_goal == self.num_agents
+        return (self.num_on_goal == self.num_agents) & (not self.lifelong)
 
     @property
     def truncated(self) -> np.ndarray:
-        return (self.t >= self.config.max_episode_steps) & (self.num_on_goal < self.num_agents)
+        over = self.t >= self.config.max_episode_steps
+        return over if self.lifelong else over & (self.num_on_goal < self.num_agents)
 
     def check_actions(self, actions: object) -> np.ndarray:
         """(B, M) int64 actions, or a ValueError naming the bad value (`core.check_actions`)."""
@@ -397,6 +455,7 @@ class BatchedCore:
             self.moves,
             self.collisions_agents,
             self.collisions_obstacles,
+            self.goals_reached if self.lifelong else None,
         )
 
     def agent_info(self) -> dict[str, np.ndarray]:

@@ -110,6 +110,8 @@ class BatchedOptionsCore:
         while running.any():
             obs = core.observe()
             obs["position"], obs["active"] = core.positions(), running.copy()
+            if core.lifelong:  # the agents given a new goal by the last step
+                obs["goal_reached"] = core.renewed.reshape(b, m)
             core.step(core.check_actions(self.low_level(obs)), active=running)
             ledger.tick(core.arrived, running[core.inst])
             ended_here = core.needs_subgoal.reshape(b, m).any(axis=1) | core.terminated | core.truncated

@@ -11,6 +11,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..config import EnvConfig
+from ..goal_streams import goal_stream
 from ..heuristics import HeuristicCache
 from ..instances import Instance, generate_instance
 from ..observations import FovObserver, centre_channels
@@ -125,15 +126,50 @@ def after_moves(
         state.on_goal,
         state.num_on_goal,
     )
+    renewed = restart_goals(core, state, ev.arrived, frozen) if any_arrived and core.lifelong else None
+    if core.lifelong:  # who got a new goal this step (a low level such as PIBT restarts its priority)
+        core.renewed = renewed if renewed is not None else np.zeros(ev.arrived.size, dtype=bool)
     if any_changed:
         core.came_from[changed] = core.region[changed]
         core.region = region
         moved_on = np.flatnonzero(changed)
         core.part[moved_on] = cell_part[state.pos[moved_on]]
-        core.new_subgoals(moved_on, frozen)
+        if renewed is None:
+            core.new_subgoals(moved_on, frozen)
+    if renewed is not None:  # a new goal is a new region route at once
+        changed = changed | renewed
+        if np.count_nonzero(changed):
+            core.new_subgoals(np.flatnonzero(changed), frozen)
     if not core.auto_subgoals and events:
         core.needs_subgoal |= changed | (ev.arrived & (core.sub_dir == 0))
     return rewards
+
+
+def restart_goals(core, state, arrived: np.ndarray, frozen: np.ndarray | None = None) -> np.ndarray:
+    """The lifelong rule (``on_goal="restart"``) for either core, after the step's rewards: each
+    agent that `arrived` counts a goal reached (``state.goals_reached``; a goal file's last goal
+    once) and gets its next goal from its instance's stream (``core.next_goals``), with its goal
+    tables, region route and heuristic map (``core.change_goals``) and fresh "paid once" bookkeeping.
+    Agents of `frozen` instances (about to be reset) draw nothing. Returns (N,) bool: who got one."""
+    g = np.flatnonzero(arrived)
+    if frozen is not None:
+        g = g[~frozen[core.inst[g]]]
+    renewed = np.zeros(arrived.size, dtype=bool)
+    if not g.size:
+        return renewed
+    counted, cells = core.next_goals(g)
+    state.goals_reached[g[counted]] += 1
+    g, cells = g[cells >= 0], cells[cells >= 0]
+    if g.size:
+        renewed[g] = True
+        core.change_goals(g, cells)
+        core.reward.forget(g)
+        state.on_goal[g] = False
+        if isinstance(state.num_on_goal, int):
+            state.num_on_goal = int(np.count_nonzero(state.on_goal))
+        else:
+            state.num_on_goal = np.count_nonzero(state.on_goal.reshape(state.num_envs, -1), axis=1)
+    return renewed
 
 
 class MAPFCore:
@@ -162,6 +198,7 @@ class MAPFCore:
         self.meta_controller = meta_controller or shortest_route
         self._check_meta = meta_controller is not None  # the built-in rule only returns valid directions
         self.auto_subgoals = auto_subgoals
+        self.lifelong = self.config.on_goal == "restart"
         self.num_agents = self.config.num_agents
         self.np_random = np.random.default_rng()
         self.instance: Instance | None = None
@@ -172,7 +209,7 @@ class MAPFCore:
         if instance is not self.instance:
             cfg = self.config
             self.instance = instance
-            self.sim = Simulator(instance)
+            self.sim = Simulator(instance, self.lifelong)
             self.regions = Regions(instance.obstacles, cfg.region_size, instance.components)
             # Goal-vertex maps reach into the parts next to the goal part, so that an agent heading into
             # its goal part already follows the shortest path to its goal (see EnvConfig.goal_approach).
@@ -187,14 +224,17 @@ class MAPFCore:
                 fence=cfg.leave_part_farther,
             )
             self.observer = FovObserver(instance.obstacles, self.cache, cfg.fov, self.sim.blocked)
-            self.routes = RegionRoutes(self.regions, self.sim.goal)
-            self.goal_origin = self.regions.origin[self.routes.goal_region]
+            self._goals_moved = True
             # Paper III-B.1: every subgoal is known once the map is partitioned, so compute all the
             # heuristic maps now when they fit the cache budget (otherwise lazily, as agents need them).
             keys = np.concatenate([np.arange(self.regions.num_edges), self.cache.goal_key(self.sim.goal)])
             if keys.size <= self.cache.max_slots:
                 self.cache.slots(keys)
         self.sim.reset()
+        if self._goals_moved:  # a new map, or a lifelong episode moved the goals: the instance's routes
+            self.routes = RegionRoutes(self.regions, self.sim.goal)
+            self.goal_origin = self.regions.origin[self.routes.goal_region]
+            self._goals_moved = False
         self.observer.place(self.sim.pos)
 
     def reset(self, seed: int | None = None) -> dict[str, np.ndarray]:
@@ -224,7 +264,25 @@ class MAPFCore:
         self.reward.reset(m, self.regions.num_regions)
         self.new_subgoals(np.arange(m))
         self.needs_subgoal[:] = not self.auto_subgoals
+        if self.lifelong:  # each agent's next goals: seeded by (seed, agent), or the goal file's
+            goal_seed = seed if seed is not None else int(self.np_random.integers(2**63))
+            self.goal_stream = goal_stream(instance, goal_seed, cfg.goal_sequences)
+            self.renewed = np.zeros(m, dtype=bool)
         return self.observe()
+
+    # ------------------------------------------------------------- lifelong
+    def next_goals(self, agents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For `agents` that arrived on their goals: which arrivals count, and their next goal cells
+        (flat, -1: none) from the episode's goal stream (`goal_streams`)."""
+        return self.goal_stream.arrive(agents, self.sim.pos[agents])
+
+    def change_goals(self, agents: np.ndarray, cells: np.ndarray) -> None:
+        """New goal cells (flat) for `agents`: the simulator's goals, the region routes and the goal
+        regions' origins (their heuristic maps are computed when their subgoals are set)."""
+        self.sim.goal[agents] = cells
+        self.routes.set_goals(agents, cells)
+        self.goal_origin[agents] = self.regions.origin[self.routes.goal_region[agents]]
+        self._goals_moved = True
 
     # --------------------------------------------------------------- subgoals
     def _meta_directions(self, agents: np.ndarray, controller: MetaControllerFn | None = None) -> np.ndarray:
@@ -290,7 +348,10 @@ class MAPFCore:
         gm = assign_subgoals(self, self.regions, agents, d, next_part, goal_part, self.cache.reach)
         keys = np.where(gm, self.cache.goal_key(self.sim.goal[agents]), edge)
         self.keys[agents] = keys
+        evictions = self.cache.stats["evictions"]
         self.slots[agents] = self.cache.slots(keys, in_use=lambda: self.keys)
+        if self.cache.stats["evictions"] != evictions:  # the live slots moved: everyone's, anew
+            self.slots = self.cache.key_slot[self.keys].astype(np.int64)
 
     # ------------------------------------------------------------------- step
     def step(self, actions: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
@@ -313,11 +374,12 @@ class MAPFCore:
 
     @property
     def terminated(self) -> bool:
-        return self.sim.num_on_goal == self.num_agents
+        return self.sim.num_on_goal == self.num_agents and not self.lifelong
 
     @property
     def truncated(self) -> bool:
-        return self.sim.t >= self.config.max_episode_steps and self.sim.num_on_goal < self.num_agents
+        over = self.sim.t >= self.config.max_episode_steps
+        return over and (self.lifelong or self.sim.num_on_goal < self.num_agents)
 
     # ---------------------------------------------------------------- reading
     def observe(self) -> dict[str, np.ndarray]:

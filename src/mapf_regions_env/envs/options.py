@@ -189,7 +189,10 @@ class OptionsCore:
             self.primitive_obs = core.observe()  # the new subgoals' heuristic channels
         while True:
             # the low level sees the stacked primitive observations plus every agent's cell
-            low = np.asarray(self.low_level({**self.primitive_obs, "position": core.positions()}))
+            low_obs = {**self.primitive_obs, "position": core.positions()}
+            if core.lifelong:  # the agents given a new goal by the last step
+                low_obs["goal_reached"] = core.renewed
+            low = np.asarray(self.low_level(low_obs))
             self.primitive_obs, _ = core.step(core.check_actions(low))
             ledger.tick(core.last_events.arrived)
             if self.on_primitive_step is not None:

@@ -384,7 +384,11 @@ class PriorityTracker:
     def reset(self) -> None:
         self._pos: np.ndarray | None = None
 
-    def __call__(self, pos: np.ndarray, heuristic: np.ndarray) -> np.ndarray:
+    def __call__(
+        self, pos: np.ndarray, heuristic: np.ndarray, reached: np.ndarray | None = None
+    ) -> np.ndarray:
+        """(M,) priorities now; `reached` (M,) bool: agents that reached a goal in the last step and
+        already see their next one (lifelong), whose count restarts as on arriving."""
         m = pos.shape[0]
         pos = pos.astype(np.int64)
         at_goal = on_subgoal(heuristic)
@@ -411,6 +415,9 @@ class PriorityTracker:
                 self.stalled[stuck] = 0
         self.elapsed[at_goal] = 0
         self.stalled[at_goal] = 0
+        if reached is not None:
+            self.elapsed[reached] = 0
+            self.stalled[reached] = 0
         self._pos = pos
         self._view = heuristic.shape
         return np.where(at_goal, 0.0, 1.0 + self.elapsed) + self.fraction
@@ -505,7 +512,7 @@ class PIBTController:
             agents = np.asarray(agents)
             _check_shape("obs['agents']", agents, (pos.shape[0], *heuristic.shape[2:]))
         prefs = distance_preferences(heuristic, agents)
-        self.priority = self._priorities(pos, heuristic)
+        self.priority = self._priorities(pos, heuristic, obs.get("goal_reached"))
         order = rank_moves(prefs, mask, self.rng)
         self.intent = order[:, 0]
         views = _swap_views(obs, heuristic) if self.swap else None
