@@ -1,4 +1,4 @@
-"""Two in-process probes of COMA's learning dynamics at 40x40 / 8 agents (docs/helsa.md, section 6).
+"""Two in-process probes of COMA's learning dynamics at 40x40 / 8 agents (docs/experiments.md).
 
 Run from the repository root with the project's venv::
 

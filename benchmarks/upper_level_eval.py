@@ -1,6 +1,6 @@
 """Meta controllers above one trained controller at the Table I scales where congestion matters.
 
-Run from the repository root (CHECKPOINT: a `+experiment=upper` or `upper_route` run's `last.pt` or
+Run from the repository root (CHECKPOINT: a `+experiment=upper` or `pretrained` run's `last.pt` or
 `policy.pt`, whose actor is the frozen controller and whose Q network is the learned upper level)::
 
     nice -n 10 .venv/bin/python benchmarks/upper_level_eval.py CHECKPOINT \\

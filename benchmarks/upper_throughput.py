@@ -5,7 +5,7 @@ Run from the repository root with the project's venv::
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/upper_throughput.py --num-envs 1,8 --episodes 8 \
         --json benchmarks/results/upper_throughput.json
 
-Each row builds the upper-only run of ``+experiment=upper_route`` (the shipped ``pretrained_route``
+Each row builds the upper-only run of ``+experiment=pretrained`` (the shipped ``pretrained``'s
 controller frozen below, 80x80 / 32 agents, moves sampled as evaluated) with
 ``algorithm.upper.num_envs=B``. It then plays ``--episodes`` options-env episodes through the training
 loop's own `upper_phase`: B = 1 is one `make_options_env`, and B > 1 is one `BatchedOptionsEnv`
@@ -29,7 +29,7 @@ import tempfile
 
 from policy_decision_time import git_state, machine_facts
 
-BASE = ["+experiment=upper_route", "device=cpu", "eval_after_train=false", "checkpoint_interval=0"]
+BASE = ["+experiment=pretrained", "device=cpu", "eval_after_train=false", "checkpoint_interval=0"]
 BASE += ["algorithm.upper.learning_starts=1000000000"]  # collection alone: no IQL update
 
 

@@ -18,7 +18,7 @@ meta_controller: learned
 num_workers: 0          # collection processes (local backend) or collector workers (multiprocess, ray)
 num_envs: 1             # instances per collector env; > 1: one BatchedMAPFEnv (the env's own subgoal route)
 collector:
-  backend: local        # local | multiprocess | ray (docs/helsa.md: running on a cluster)
+  backend: local        # local | multiprocess | ray (docs/training.md: Faster collection)
   ray_address: null     # ray: null starts a local Ray instance; auto or host:port joins a running one
   ray_num_cpus: null    # the local Ray instance's CPUs (null: all of them)
 device: auto

@@ -3,12 +3,18 @@ importing torch lazily) an untrained smoke checkpoint and a one-torch-thread fix
 
 from __future__ import annotations
 
+import os
 from collections import deque
 
 import numpy as np
 import pytest
 
 from mapf_regions_env.instances import Instance
+
+# one torch / BLAS thread per test worker (pytest-xdist runs one worker per core): two threads per
+# worker on shared cores wait on each other; subprocesses the tests start inherit it
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 def grid(text: str) -> np.ndarray:

@@ -1,52 +1,49 @@
 # @package _global_
-# The recipe of the pretrained controller checkpoint: the quickstart's imitation of PIBT (flat,
-# behaviour cloning then DAgger rounds, priority and intent marks, COMA fine-tuning off) with 10
-# DAgger rounds instead of 6, then the quickstart's 20 evaluation cases at 40x40/8 and 80x80/32
-# (fresh seeds) with the quickstart's decoding (sampled, occupied penalty 6).
-#   OMP_NUM_THREADS=1 python -m helsa_torchrl.train +experiment=pretrained
-# The budget is set by episodes and rounds (reproducible for a fixed seed and thread count);
-# max_train_time_s is only a safety cap (no DAgger round starts after it).
-# The departure from the quickstart, from its measurements (docs/helsa.md, section 7): more DAgger
-# rounds helped most there (1 -> 3 -> 5 rounds: CA 497 -> 481 -> 83 per case at 80x80/32, before the
-# marks). As there, the COMA critic is not pretrained (critic: false; it costs ~2x a BC update and
-# only COMA fine-tuning, off here, reads it). Flat: a controller trained on 40x40/8 keeps the agent
-# density of every Table I scale; `helsa_torchrl.evaluate ... meta_controller=shortest_route` runs it under the
-# hierarchy.
+# Makes the shipped `pretrained`, the model to use: both levels learned, as the paper's HELSA. The IQL
+# upper level (prioritized replay, 2-step SMDP targets) trained alone for 20 minutes at 80x80 / 32
+# agents above the controller of +experiment=pretrained_controller (frozen; its moves sampled with its
+# evaluation rule), warm-started towards the shortest region route by DQfD's large-margin term
+# (algorithm.upper.margin_coef; not in the paper): every decision is labelled with the route's
+# choices, as PIBT labels every state for the controller, and TD on F may move the Q network off them
+# where that pays. At evaluation the Q network decides, except that a choice straight back into the
+# region the agent came from becomes the route's (eval_no_return; not in the paper), stored as the
+# checkpoint's decision rule.
+#   OMP_NUM_THREADS=1 python -m helsa_torchrl.train +experiment=pretrained       # above the shipped controller
+# From scratch, the controller first (its run's policy file then replaces the shipped one):
+#   OMP_NUM_THREADS=1 python -m helsa_torchrl.train +experiment=pretrained_controller
+#   OMP_NUM_THREADS=1 python -m helsa_torchrl.train +experiment=pretrained lower_checkpoint=RUN/policy.pt
+# Without the margin term (+experiment=upper, from random Q values and epsilon 1) no training episode
+# was solved in 35 minutes (docs/benchmarks.md, "Upper level on a trained controller").
+defaults:
+  - pretrained_controller
+  - _self_
+
 name: pretrained
-seed: 0
-total_frames: 0                 # no COMA fine-tuning (docs/helsa.md, section 7)
-hierarchy: false
-num_workers: 0
-device: auto
-log_interval: 256
-checkpoint_interval: 0
-max_train_time_s: 3000          # safety cap only
+lower_checkpoint: pretrained    # the shipped model's controller (only its actor is read), frozen
+total_frames: 0
+meta_controller: learned
+log_interval: 512               # options-env primitive steps
+checkpoint_interval: 16384
+max_train_time_s: 1200
 eval_after_train: true
 eval_cases: 20
-eval_scales: [40, 80]
-eval_seed: 1000000              # case k uses eval_seed + k; training episodes use other seeds
-eval_greedy: false              # sampled moves
-eval_occupied_penalty: 6        # the quickstart's decoding (conf/experiment/quickstart.yaml)
+eval_scales: [80]
+eval_no_return: true            # a choice back into the region left becomes the route's
 
 env:
-  reward_mode: individual       # paper: team
-  collision_penalty: -0.5       # paper: -5, paid by the whole team
-  progress_reward: 0.1          # dense shaping of the intrinsic reward (docs/env.md)
+  map_size: 80
+  num_agents: 32
+  max_episode_steps: 512
+  region_progress_reward: 0.1   # paper: 0 (docs/options.md)
 
 algorithm:
   imitation:
-    episodes: 300
-    expert: pibt
-    epochs: 2
-    batch_size: 256
-    slice_len: 16
-    lr: 0.001
-    critic: false
-    dagger_rounds: 10
-    dagger_episodes: 60
-    dagger_epochs: 1
-
-model:
-  own_cell_skip: true
-  priority_marks: true          # paper: the agents channel shows presence only
-  intent_marks: true
+    episodes: 0                 # the controller is trained already
+  upper:
+    eps_start: 0.2              # the margin term, not random choices, starts the Q network
+    eps_end: 0.05
+    eps_anneal_steps: 10000     # decisions
+    learning_starts: 500
+    total_episodes: 0           # until max_train_time_s
+    margin_coef: 1.0
+    margin: 0.8

@@ -2,17 +2,17 @@
 # The README's main job on a 2-core CPU, in 6-11 minutes end to end: imitation of PIBT (the
 # lower level's behaviour cloning, then DAgger rounds, as many of the 6 as start within
 # max_train_time_s), then 20 evaluation cases at 40x40/8 and 80x80/32 (fresh seeds), printed beside
-# Table II. Measured (README, docs/helsa.md section 7): a fresh clone, all 6 DAgger rounds, 7 min 34 s
+# Table II. Measured (README, docs/experiments.md): a fresh clone, all 6 DAgger rounds, 7 min 34 s
 # to train and evaluate after a 2.5-minute install: SR 1.00 / 1.00, CA 0.00 / 2.00 per case.
 #   python -m helsa_torchrl.train +experiment=quickstart
 #   python -m helsa_torchrl.train +experiment=quickstart total_frames=8192 algorithm.imitation.critic=true \
 #       model.priority_marks=false model.intent_marks=false   # + COMA fine-tuning (no marks there)
 # COMA fine-tuning is off here (total_frames: 0) because it made the policy worse in every run
-# measured (docs/helsa.md, section 7: SR 0.95 -> 0.40 at 40x40/8 after 8192 frames); the settings
+# measured (docs/experiments.md, "Learning": SR 0.95 -> 0.40 at 40x40/8 after 8192 frames); the settings
 # below are the ones measured, for `total_frames > 0`.
 # No worker processes: on 2 cores a multi-process collector takes ~50 s just to start.
 #
-# Departures from the paper (docs/helsa.md, section 7), all chosen from measurements:
+# Departures from the paper (docs/reproduction.md), all chosen from measurements (docs/experiments.md):
 # - the controller is behaviour cloning of PIBT, with DAgger rounds (PIBT labels the states the
 #   sampling actor visits);
 # - flat (hierarchy=false, Table III's "w/o hierarchy": every subgoal is the goal vertex, no upper
@@ -23,13 +23,13 @@
 #   toward the warm-start policy that decays to 0;
 # - each agent sees which neighbours have a higher PIBT priority and where those intend to go (the
 #   agents channel marked by `model.priority_marks` / `model.intent_marks`: each agent tells its FoV
-#   neighbours its priority and its first-choice move; docs/helsa.md section 7, "Priority and intent
-#   marks": CA 30.1 -> 19.2 per case at 80x80/32 over 40 cases, paths shorter);
+#   neighbours its priority and its first-choice move; docs/experiments.md, "Learning":
+#   CA 30.1 -> 19.2 per case at 80x80/32 over 40 cases, paths shorter);
 # - moves are sampled from the policy at evaluation: argmax, or temperatures 0.5 and 0.25, deadlock
 #   (SR 0.40-0.50 at 40x40/8, 0.00 at 80x80/32); the logits of moves into cells the agent sees
 #   occupied now or a higher-priority neighbour claims are lowered by 6 (the agent's own observation
 #   and its neighbours' messages, not a shield; fresh seeds, 30 cases: CA 14.30 -> 1.10 at 80x80/32,
-#   AS/LB 1.06 -> 1.06; docs/helsa.md, section 7, "Priority and intent marks").
+#   AS/LB 1.06 -> 1.06; docs/experiments.md, "Decoding rules").
 # `+experiment=paper` keeps the paper's settings.
 name: quickstart
 seed: 0
@@ -46,7 +46,7 @@ eval_scales: [40, 80]
 eval_seed: 1000000              # case k uses eval_seed + k; training episodes use other seeds
 eval_greedy: false              # sampled moves (documented above)
 eval_occupied_penalty: 6        # moves into cells the agent sees occupied or a higher-priority
-                                # neighbour claims lowered (docs/helsa.md section 7)
+                                # neighbour claims lowered (docs/experiments.md)
 
 env:
   reward_mode: individual       # paper: team

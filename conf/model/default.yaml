@@ -1,5 +1,5 @@
 # Sized for a 2-core CPU (16 channels x 2 blocks ~ 1.4 MMAC per agent;
-# measured: the whole lower actor ~24-36 ms per step for 800 agents, see docs/helsa.md). The paper
+# measured: the whole lower actor ~24-36 ms per step for 800 agents, see docs/benchmarks.md). The paper
 # gives no channel counts. GPU runs: model=large.
 defaults:
   - base_model

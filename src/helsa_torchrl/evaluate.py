@@ -5,7 +5,7 @@ environment the policy was trained in; the command line picks what to evaluate, 
 training config (`conf/config.yaml`)::
 
     python -m helsa_torchrl.evaluate checkpoint=runs/quickstart/.../last.pt
-    python -m helsa_torchrl.evaluate checkpoint=pretrained                       # the shipped checkpoint
+    python -m helsa_torchrl.evaluate checkpoint=pretrained                       # the shipped model
     python -m helsa_torchrl.evaluate checkpoint=PATH eval_scales=[40,80] eval_cases=5 eval_workers=2
     python -m helsa_torchrl.evaluate -m checkpoint=PATH env.region_size=6,8,10,12,14   # Fig. 5's study
     python -m helsa_torchrl.evaluate checkpoint=PATH shield=pibt                 # conflict-free moves
@@ -13,9 +13,10 @@ training config (`conf/config.yaml`)::
     python -m helsa_torchrl.evaluate checkpoint=PATH suite=dense eval_cases=32   # the dense benchmark
 
 `checkpoint=NAME` (no path separator or suffix) is a checkpoint shipped with the package
-(`helsa_torchrl.checkpoints`). Moves are decided by the checkpoint's own rule (its ``eval_greedy``,
-``eval_temperature`` and ``eval_occupied_penalty``: what it was evaluated with after training), each
-unless given on the command line.
+(`helsa_torchrl.checkpoints`; ``python -m helsa_torchrl.checkpoints`` lists them); its rows are
+labelled with that name, a file's with its run's name. Moves are decided by the checkpoint's own rule
+(its ``eval_greedy``, ``eval_temperature`` and ``eval_occupied_penalty``: what it was evaluated with
+after training), each unless given on the command line.
 
 `env.*` overrides given on the command line replace the checkpoint's env settings (e.g. the region size
 of the partition); all other env settings stay the checkpoint's. Cases are Table I's scales, case k of
@@ -59,7 +60,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from mapf_regions_env import evaluate as harness
 
-from .checkpoints import resolve_checkpoint
+from . import cli
+from .checkpoints import is_name, resolve_checkpoint
 from .config import (
     META_CONTROLLERS,
     SHIELDS,
@@ -76,6 +78,7 @@ __all__ = [
     "eval_env_options",
     "evaluate_checkpoint",
     "main",
+    "model_name",
     "option_groups",
     "policy_label",
     "stored_decoding",
@@ -181,10 +184,11 @@ def checkpoint_policy(
 ) -> tuple[DictConfig, Any]:
     """(the checkpoint's config with `env_overrides` applied, its picklable policy factory); `flat`
     evaluates a hierarchical checkpoint with the whole map as one region (Table III, w/o hierarchy),
-    `meta_controller` any checkpoint under the hierarchy with that upper level. Reads only the
+    `meta_controller` any checkpoint under the hierarchy with that upper level; `no_return` applies
+    to a learned upper level only (off, and not in the label, under any other). Reads only the
     checkpoint's config; the networks load in the factory."""
     from .checkpoint import checkpoint_info
-    from .models import CheckpointPolicyFactory
+    from .models import CheckpointPolicyFactory, meta_mode
 
     if shield not in (None, *SHIELDS):
         raise ValueError(f"shield must be None or one of {list(SHIELDS)}, got {shield!r}")
@@ -205,9 +209,12 @@ def checkpoint_policy(
         cfg.hierarchy, cfg.meta_controller = True, meta_controller
     if flat:
         cfg.hierarchy = False
+    no_return = bool(no_return) and meta_mode(cfg) == "learned"  # a rule for the Q network's choices only
     factory = CheckpointPolicyFactory(
         str(resolve_checkpoint(checkpoint).resolve()),
-        name=policy_label(cfg.name, greedy, shield, occupied_penalty, temperature, no_return)
+        name=policy_label(
+            model_name(checkpoint, cfg), greedy, shield, occupied_penalty, temperature, no_return
+        )
         + (f":{meta_controller}" if meta_controller else ""),
         greedy=greedy,
         processes=workers,
@@ -220,6 +227,12 @@ def checkpoint_policy(
     return cfg, factory
 
 
+def model_name(checkpoint: str | os.PathLike, cfg: DictConfig | dict[str, Any]) -> str:
+    """The name a checkpoint's rows carry: a shipped one's own (``pretrained``), else its run's (the
+    stored config's ``name``)."""
+    return os.fspath(checkpoint) if is_name(checkpoint) else str(cfg.get("name", "helsa"))
+
+
 def policy_label(
     name: str,
     greedy: bool = True,
@@ -228,7 +241,7 @@ def policy_label(
     temperature: float = 1.0,
     no_return: bool = False,
 ) -> str:
-    """The CSV's ``policy`` value of a checkpoint: ``helsa:<run name>``, then `decoding_suffix`."""
+    """The CSV's ``policy`` value of a checkpoint: ``helsa:<name>`` (`model_name`), then `decoding_suffix`."""
     return f"helsa:{name}" + decoding_suffix(greedy, shield, occupied_penalty, temperature, no_return)
 
 
@@ -361,17 +374,17 @@ def _meta_controller_from_command_line() -> str | None:
 
 
 @hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")
-def main(cfg: DictConfig) -> None:
-    """Hydra entry point: validate, evaluate `cfg.checkpoint`, print the summary table."""
-    try:
-        if cfg.checkpoint is None:
-            raise ValueError(
-                "give the checkpoint to evaluate: checkpoint=PATH (e.g. runs/<name>/<time>/last.pt)"
-            )
-        validate(cfg)
-    except ValueError as err:
-        print(f"helsa_torchrl.evaluate: {err}", file=sys.stderr)
-        sys.exit(2)
+@cli.exits_on_bad_input("helsa_torchrl.evaluate")
+def _hydra_main(cfg: DictConfig) -> None:
+    """Validate, evaluate `cfg.checkpoint`, print the summary table (bad input: one line, `cli`)."""
+    if cfg.checkpoint is None:
+        raise ValueError(
+            "give the checkpoint to evaluate: checkpoint=PATH (e.g. runs/<name>/<time>/policy.pt) "
+            "or a shipped one's name (e.g. checkpoint=pretrained)"
+        )
+    validate(cfg)
+    if cfg.instances is None and cfg.suite is None:
+        check_scales(list(cfg.eval_scales))
     from .models import set_torch_threads
     from .modules import retain_freed_memory
 
@@ -395,6 +408,23 @@ def main(cfg: DictConfig) -> None:
     )
     print(table)
     print(f"rows: {out / 'results.csv'} ({len(rows)} cases)", file=sys.stderr)
+
+
+def check_scales(scales: Sequence[int], field: str = "eval_scales") -> None:
+    """Table I's scales only (a map side each); `ValueError` naming `field` and its value otherwise."""
+    from mapf_regions_env.instances import TABLE_I
+
+    unknown = [int(s) for s in scales if int(s) not in TABLE_I]
+    if unknown or not scales:
+        raise ValueError(
+            f"{field} = {list(scales)} must be a non-empty list of Table I scales "
+            f"(e.g. {field}=[{','.join(str(s) for s in sorted(TABLE_I))}]); other maps: instances=DIR"
+        )
+
+
+def main() -> None:
+    """``python -m helsa_torchrl.evaluate checkpoint=... [overrides]``; bad input exits with one line."""
+    cli.run(_hydra_main, "helsa_torchrl.evaluate")
 
 
 if __name__ == "__main__":

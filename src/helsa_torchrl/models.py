@@ -593,9 +593,10 @@ def load_helsa_policy(
     temperature: float = 1.0,
     no_return: bool = False,
 ) -> HELSAPolicy:
-    """Rebuild the networks from the config stored in a training checkpoint and load their weights;
-    `meta_controller` (``learned`` / ``shortest_route``) replaces the checkpoint's upper level (a flat
-    checkpoint then runs under the hierarchy); `no_return` as in `HELSAPolicy`."""
+    """Rebuild the networks from the config stored in a training checkpoint (a path, or a shipped
+    one's name: ``load_helsa_policy("pretrained")``) and load their weights; `meta_controller`
+    (``learned`` / ``shortest_route``) replaces the checkpoint's upper level (a flat checkpoint then
+    runs under the hierarchy); `no_return` as in `HELSAPolicy`."""
     info = checkpoint_info(checkpoint_path)
     if info["config"] is None:
         raise ValueError(f"checkpoint {checkpoint_path} stores no config: cannot rebuild its networks")

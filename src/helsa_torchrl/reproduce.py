@@ -5,19 +5,25 @@
         checkpoints.coma_comm_attention=C
     python -m helsa_torchrl.reproduce fig5 checkpoint=PATH "region_sizes=[6,8,10,12,14]"
 
-* ``table2``: the checkpoint (``checkpoint=``, default the shipped ``pretrained_route``: imitated and
-  run under the hierarchy, as the paper's HELSA), the checkpoints of ``compare=`` (default the flat
-  ``pretrained`` and ``pretrained_helsa``, both levels learned), each in its own settings, and the
-  baselines (``baselines=``: harness policy names, default greedy, congestion-aware and PIBT, in the
-  main checkpoint's settings) at Table I's scales, with the paper's Table II rows.
+* ``table2``: the checkpoint (``checkpoint=``, default the shipped ``pretrained``: both levels
+  learned, as the paper's HELSA), the checkpoints of ``compare=`` (default the flat
+  ``pretrained_flat``), each in its own settings, and the baselines (``baselines=``: harness policy
+  names, default greedy, congestion-aware and PIBT, in the main checkpoint's settings) at Table I's
+  scales, with the paper's Table II rows.
 * ``table3``: each lower-level variant's checkpoint (``checkpoints.coma`` / ``coma_comm`` /
-  ``coma_comm_attention``, default the shipped ``pretrained_route_coma`` / ``pretrained_route_coma_comm``
-  / ``pretrained_route``, imitated under the hierarchy; a variant set to null is not run) with the
-  hierarchy and without it (the same controller, the whole map as one region), with the paper's rows.
-  A checkpoint trained flat (``pretrained_coma`` / ``pretrained_coma_comm`` / ``pretrained``) runs its
-  rows with the hierarchy under the shortest-route upper level (``meta_controller=shortest_route``).
-* ``fig5``: the checkpoint (default ``pretrained_route``) at test-time region sizes (``region_sizes=``),
-  success rate per scale; a flat-trained checkpoint again under the shortest-route upper level.
+  ``coma_comm_attention``, default the shipped ``variant_coma`` / ``variant_coma_comm`` /
+  ``pretrained``, imitated under the hierarchy; a variant set to null is not run) with the hierarchy
+  and without it (the same controller, the whole map as one region), with the paper's rows. The rows
+  with the hierarchy run every variant under one upper level, ``table3_meta_controller`` (default
+  the env's shortest region route, which the variants were imitated under; ``pretrained``'s
+  controller runs there without its learned upper level); null keeps each checkpoint's own. A
+  checkpoint trained flat runs its rows with the hierarchy under the shortest route in any case.
+* ``fig5``: the checkpoint (default ``pretrained``, under its learned upper level) at test-time
+  region sizes (``region_sizes=``), success rate per scale; a flat-trained checkpoint under the
+  shortest-route upper level.
+
+A shipped checkpoint's rows are labelled with its name (``helsa:pretrained``), a file's with its
+run's name.
 
 Each checkpoint's moves are decided by its own rule (its ``eval_greedy``, ``eval_temperature``,
 ``eval_occupied_penalty`` and ``eval_no_return``: what it was evaluated with after training) unless
@@ -36,7 +42,6 @@ from __future__ import annotations
 
 import csv
 import io
-import os
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -52,9 +57,17 @@ from tqdm import tqdm
 
 from mapf_regions_env import evaluate as harness
 
+from . import cli
 from .checkpoints import resolve_checkpoint
-from .config import SHIELDS, conf_dir
-from .evaluate import checkpoint_policy, decoding_suffix, option_groups, stored_decoding
+from .config import META_CONTROLLERS, SHIELDS, conf_dir
+from .evaluate import (
+    check_scales,
+    checkpoint_policy,
+    decoding_suffix,
+    model_name,
+    option_groups,
+    stored_decoding,
+)
 
 __all__ = ["TABLES", "VARIANTS", "ReproduceConfig", "main", "reproduce"]
 
@@ -67,9 +80,9 @@ VARIANTS = {"coma": "COMA", "coma_comm": "COMA+Comm", "coma_comm_attention": "CO
 class VariantCheckpoints:
     """Table III's checkpoints, one per lower-level variant (null: that variant is not run)."""
 
-    coma: str | None = "pretrained_route_coma"
-    coma_comm: str | None = "pretrained_route_coma_comm"
-    coma_comm_attention: str | None = "pretrained_route"
+    coma: str | None = "variant_coma"
+    coma_comm: str | None = "variant_coma_comm"
+    coma_comm_attention: str | None = "pretrained"  # its controller, under table3_meta_controller
 
 
 @dataclass
@@ -77,10 +90,12 @@ class ReproduceConfig:
     """`conf/reproduce.yaml`'s schema: unknown keys and wrong types fail while composing."""
 
     table: str = "table2"
-    checkpoint: str | None = "pretrained_route"  # the main checkpoint (table2, fig5)
+    checkpoint: str | None = "pretrained"  # the main checkpoint (table2, fig5)
     # table2: the checkpoints run beside the main one
-    compare: list[str] = field(default_factory=lambda: ["pretrained", "pretrained_helsa"])
+    compare: list[str] = field(default_factory=lambda: ["pretrained_flat"])
     checkpoints: VariantCheckpoints = field(default_factory=VariantCheckpoints)  # table3
+    # table3: the upper level of every variant's rows with the hierarchy (null: each checkpoint's own)
+    table3_meta_controller: str | None = "shortest_route"
     cases: int = 20  # per scale (the paper: 100)
     scales: list[int] = field(default_factory=lambda: [40, 80, 160, 240, 320, 400])
     seed: int = 1_000_000  # case k of a scale uses seed + k
@@ -137,6 +152,13 @@ def _check(cfg: DictConfig) -> None:
     if cfg.occupied_penalty is not None and not 0 <= float(cfg.occupied_penalty) < np.inf:
         penalty = cfg.occupied_penalty
         raise ValueError(f"occupied_penalty must be null or a finite number >= 0, got {penalty!r}")
+    meta = cfg.table3_meta_controller
+    if meta is not None and meta not in META_CONTROLLERS:
+        raise ValueError(
+            f"table3_meta_controller must be null or one of {list(META_CONTROLLERS)}, got {meta!r}"
+        )
+    if cfg.instances is None:
+        check_scales(list(cfg.scales), "scales")
     if cfg.shield is not None and cfg.shield not in SHIELDS:
         raise ValueError(f"shield must be null or one of {list(SHIELDS)}, got {cfg.shield!r}")
     if not cfg.unshielded and cfg.shield is None:
@@ -176,7 +198,7 @@ def _learned_jobs(
             path, env_overrides=overrides, shield=shield, workers=int(cfg.workers), flat=flat,
             meta_controller=meta, **rule,
         )  # fmt: skip
-        name = label + decoding_suffix(shield=shield, **rule)
+        name = label + decoding_suffix(shield=shield, **dict(rule, no_return=factory.no_return))
         factory = replace(factory, name=name)
         groups = option_groups(model_cfg, _cases(cfg))
         jobs.append(Job(name, factory, groups, learned=True, meta_controller=meta, **place))
@@ -204,7 +226,7 @@ def plan(cfg: DictConfig) -> list[Job]:
         for key, path in cfg.checkpoints.items():
             if path is None:
                 continue
-            meta = _upper_level(path)
+            meta = _upper_level(path, cfg.table3_meta_controller)
             for flat in (False, True):
                 setting = "no" if flat else "yes"
                 label = f"{VARIANTS[key]}:{'flat' if flat else 'hierarchy'}"
@@ -246,22 +268,27 @@ def _stored_config(path: str) -> dict[str, Any]:
 
 
 def _run_name(path: str) -> str:
-    return str(_stored_config(path).get("name", "helsa"))
+    return model_name(path, _stored_config(path))
 
 
-def _upper_level(path: str) -> str | None:
-    """The upper level of the checkpoint's rows with the hierarchy: its own (None) when trained with
-    it, else the env's shortest region route (a flat controller needs one to follow regions)."""
-    return None if _stored_config(path).get("hierarchy", False) else "shortest_route"
+def _upper_level(path: str, wanted: str | None = None) -> str | None:
+    """The upper level replacing the checkpoint's own in its rows with the hierarchy (None: its own):
+    `wanted` where that differs from the one it was trained with, else the env's shortest region
+    route for a checkpoint trained flat (a flat controller needs one to follow regions)."""
+    stored = _stored_config(path)
+    own = stored.get("meta_controller", "learned") if stored.get("hierarchy", False) else None
+    if wanted is not None and wanted != own:
+        return wanted
+    return None if own is not None else "shortest_route"
 
 
 def _upper_level_note(jobs: Sequence[Job]) -> list[str]:
-    """The markdown's note naming the models run under a replaced upper level (flat-trained ones)."""
+    """The markdown's note naming the models run under an upper level other than their own."""
     replaced = list(dict.fromkeys(f"{j.label} ({j.meta_controller})" for j in jobs if j.meta_controller))
     if not replaced:
         return []
     return [
-        "\nTrained flat, run here under a rule-based upper level (`meta_controller`): "
+        "\nRun here under an upper level other than the one trained with (`meta_controller`): "
         + ", ".join(replaced)
         + "."
     ]
@@ -304,7 +331,7 @@ def reproduce(cfg: DictConfig) -> dict[str, Any]:
                 pending.append((job, todo, options))
     workers = int(cfg.workers)
     total = sum(len(todo) for _, todo, _ in pending)
-    bar = tqdm(total=total, desc=f"reproduce {cfg.table}", unit="case", disable=not cfg.progress)
+    bar = tqdm(total=total, desc=f"reproduce {cfg.table}", unit="case", disable=not cfg.progress or not total)
     evaluated = 0
     for job, todo, options in pending:
         for start in range(0, len(todo), workers):  # a chunk per round of workers, saved as it ends
@@ -541,14 +568,11 @@ PLOTS = {"table2": table2_plot, "table3": table3_plot, "fig5": fig5_plot}
 
 # ------------------------------------------------------------------------------------------ CLI
 @hydra.main(config_path=str(conf_dir()), config_name="reproduce", version_base="1.3")
+@cli.exits_on_bad_input("helsa_torchrl.reproduce")
 def _hydra_main(cfg: DictConfig) -> None:
-    try:
-        plan(cfg)  # checked before any work (reproduce plans again: cheap, reads configs only)
-        if cfg.plots:
-            _pyplot()
-    except ValueError as err:
-        print(f"helsa_torchrl.reproduce: {err}", file=sys.stderr)
-        sys.exit(2)
+    plan(cfg)  # checked before any work (reproduce plans again: cheap, reads configs only)
+    if cfg.plots:
+        _pyplot()
     from .models import set_torch_threads
 
     set_torch_threads(int(cfg.workers))
@@ -569,8 +593,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(f"helsa_torchrl.reproduce: unknown table {table!r}; use one of {list(TABLES)}", file=sys.stderr)
         sys.exit(2)
     sys.argv = [sys.argv[0], f"table={table}", *args]
-    os.environ.setdefault("HYDRA_FULL_ERROR", "0")
-    _hydra_main()
+    cli.run(_hydra_main, "helsa_torchrl.reproduce")
 
 
 if __name__ == "__main__":

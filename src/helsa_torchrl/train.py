@@ -60,7 +60,7 @@ Fine-tuning (after imitation): the actor learns only after ``critic_warmup_frame
 from 0 over ``algorithm.imitation.actor_lr_ramp_frames``, and ``kl_coef * KL(warm start || actor)``
 decays to 0 over ``kl_decay_frames``. Every logged iteration records the share of "stay" among agents
 off their subgoal, the share of agent-steps whose move the env undid (conflicts) and the entropy, so a
-collapse onto "stay" (docs/helsa.md, section 6: COMA from scratch on these CPUs) shows in the CSV logs.
+collapse onto "stay" (docs/experiments.md: COMA from scratch on these CPUs) shows in the CSV logs.
 """
 
 from __future__ import annotations
@@ -92,6 +92,7 @@ from tqdm import tqdm
 
 from mapf_regions_env.controllers import route_choices
 
+from . import cli
 from .batched_env import BatchedOptionsEnv
 from .checkpoint import command_line, export_policy, load_checkpoint, save_checkpoint, source_commit
 from .collection import learned_subgoals, make_collector
@@ -848,7 +849,11 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
         cap = cfg.max_train_time_s
         imitation_phase(run, progress, None if cap is None else started + float(cap))
         counters["train_ms"] = int((time.perf_counter() - started) * 1000)
-    bar = tqdm(total=int(cfg.total_frames), initial=counters["frames"], disable=not progress, unit="frame")
+    # no bar where no frame is left to collect (imitation or an upper-only run alone: total_frames 0)
+    idle = counters["frames"] >= int(cfg.total_frames)
+    bar = tqdm(
+        total=int(cfg.total_frames), initial=counters["frames"], disable=not progress or idle, unit="frame"
+    )
     bar.set_description(str(cfg.name))
 
     while counters["frames"] < cfg.total_frames:
@@ -910,15 +915,21 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
 
 
 @hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")
-def main(cfg: DictConfig) -> None:
-    """Hydra entry point: a bad config exits with its message (status 2) before any work."""
-    try:
-        validate(cfg)
-    except ValueError as err:
-        print(f"helsa_torchrl.train: {err}", file=sys.stderr)
-        sys.exit(2)
+@cli.exits_on_bad_input("helsa_torchrl.train")
+def _hydra_main(cfg: DictConfig) -> None:
+    """Check the config before any work, train, name the files written (bad input: one line, `cli`)."""
+    validate(cfg)
+    if cfg.eval_after_train:
+        from .evaluate import check_scales
+
+        check_scales(list(cfg.eval_scales))
     result = train(cfg)
     print(f"checkpoint: {result['checkpoint']}, policy: {result['policy']}", file=sys.stderr)
+
+
+def main() -> None:
+    """``python -m helsa_torchrl.train +experiment=NAME [overrides]``; bad input exits with one line."""
+    cli.run(_hydra_main, "helsa_torchrl.train")
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ from .envs import MAPFCore, OptionsJointEnv, OptionsParallelEnv, PrimitiveJointE
 from .instances import TABLE_I, Instance, generate_instance, plant_dead_end_swaps
 from .movingai import load_movingai, save_movingai
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 LEVELS = {"primitive": PrimitiveParallelEnv, "options": OptionsParallelEnv}
 
 

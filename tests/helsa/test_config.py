@@ -36,6 +36,11 @@ REQUIRED = {
     "coma_comm_flat",
     "coma_comm_attention_flat",
     "region_sweep",
+    "pretrained",  # the shipped checkpoints' recipes (helsa_torchrl.checkpoints.SHIPPED)
+    "pretrained_controller",
+    "pretrained_flat",
+    "variant_coma",
+    "variant_coma_comm",
 }
 
 

@@ -1,16 +1,16 @@
-"""The shipped checkpoint ``pretrained`` (``src/helsa_torchrl/checkpoints/pretrained.pt``): found by name,
-made by ``python -m helsa_torchrl.train +experiment=pretrained`` with that experiment's settings, a small
-policy file, and it solves fixed 40x40/8 cases. Its Table III variants ``pretrained_coma`` and
-``pretrained_coma_comm`` likewise, and ``pretrained_route`` with its variants ``pretrained_route_coma``
-and ``pretrained_route_coma_comm`` (imitated under the region route): each made by its
-``+experiment=`` command with its lower-level modules; the latter three are the default checkpoints of
-``helsa_torchrl.reproduce``. A missing file fails these tests (it does not skip them).
+"""The shipped checkpoints (``src/helsa_torchrl/checkpoints/``): ``pretrained`` (both levels learned,
+the model to use), ``pretrained_flat`` (the controller trained and run flat) and Table III's variants
+``variant_coma`` / ``variant_coma_comm``. Each is found by name, listed by ``python -m
+helsa_torchrl.checkpoints`` with its role, a small policy file whose stored config is what its
+registered recipe composes, and the learned ones solve fixed 40x40/8 cases; the names before 0.2.0
+fail in one line naming the new one. A missing file fails these tests (it does not skip them).
 """
 
 from __future__ import annotations
 
 import csv
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -21,33 +21,31 @@ import torch
 from omegaconf import OmegaConf
 
 from helsa_torchrl.checkpoint import checkpoint_info
-from helsa_torchrl.checkpoints import DIR, resolve_checkpoint, shipped_checkpoints
+from helsa_torchrl.checkpoints import DIR, RENAMED, SHIPPED, resolve_checkpoint, shipped_checkpoints
 from helsa_torchrl.config import config_to_dict, load_config, validate
 from helsa_torchrl.evaluate import decoding_suffix, stored_decoding
 from helsa_torchrl.models import HELSAPolicy, build_models, load_helsa_policy, meta_mode
 
 REPO = Path(__file__).resolve().parents[2]
 EXPERIMENT = REPO / "conf" / "experiment" / "{}.yaml"
-COMMAND = "python -m helsa_torchrl.train +experiment={}"
-# the shipped Table III variants: name -> (model.comm, model.attention)
-VARIANTS = {
-    "pretrained_coma": (False, False),
-    "pretrained_coma_comm": (True, False),
-    "pretrained": (True, True),
+RECIPE = "python -m helsa_torchrl.train +experiment={}"
+# name -> (model.comm, model.attention, trained with the hierarchy)
+SHIPPED_MODULES = {
+    "pretrained": (True, True, True),
+    "pretrained_flat": (True, True, False),
+    "variant_coma": (False, False, True),
+    "variant_coma_comm": (True, False, True),
 }
-# the same variants imitated under the hierarchy (Table III's defaults)
-ROUTE_VARIANTS = {
-    "pretrained_route_coma": (False, False),
-    "pretrained_route_coma_comm": (True, False),
-    "pretrained_route": (True, True),
+# the run name each file records (its command is history: the experiment's name when it was made)
+RECORDED = {
+    "pretrained": "pretrained_helsa",
+    "pretrained_flat": "pretrained",
+    "variant_coma": "pretrained_route_coma",
+    "variant_coma_comm": "pretrained_route_coma_comm",
 }
-MAX_BYTES = 10 * 2**20  # 10 MiB
+MAX_TOTAL_BYTES = 5 * 10**6  # the weights in the wheel, all files together
 CASES_SEED = 1_000_000  # Table I cases 0..2 at 40x40/8 (the evaluation seeds, not training episodes)
-
-
-@pytest.fixture(scope="module")
-def info() -> dict[str, Any]:
-    return checkpoint_info("pretrained")  # ValueError naming the shipped names while the file is missing
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
 
 
 def leaves(tree: Any, prefix: str = "") -> dict[str, Any]:
@@ -66,35 +64,6 @@ def at(tree: dict[str, Any], dotted: str) -> Any:
     return tree
 
 
-def shipped_policy_info(name: str) -> dict[str, Any]:
-    """`checkpoint_info(name)` of a shipped file, after asserting its provenance: found by name, made by
-    its recorded command, a small policy file (no replay buffer, no optimizer state)."""
-    info = checkpoint_info(name)
-    assert name in shipped_checkpoints() and resolve_checkpoint(name) == DIR / f"{name}.pt"
-    assert info["command"] == COMMAND.format(name)
-    assert info["size_bytes"] <= MAX_BYTES, info["size_bytes"]
-    assert info["replay_buffers"] == [] and info["optimizers"] == []
-    return info
-
-
-def assert_solves_fixed_cases(name: str, rule: dict[str, Any], label: str) -> None:
-    """Three seeded Table I cases at 40x40/8, decided by `rule`: rows labelled `label`, all solved."""
-    from helsa_torchrl.evaluate import evaluate_checkpoint
-
-    rows, _ = evaluate_checkpoint(name, [40], 3, seed=CASES_SEED, progress=False, **rule)
-    assert {row["policy"] for row in rows} == {label}
-    assert [float(row["success"]) for row in rows] == [1.0] * 3, rows
-
-
-def test_found_by_name_and_a_small_policy_file(info):
-    assert shipped_policy_info("pretrained") == info
-    assert {"actor", "qnet"} <= set(info["modules"])
-    policy = load_helsa_policy("pretrained")
-    assert isinstance(policy, HELSAPolicy)
-    assert policy.meta_mode == meta_mode(load_config(["+experiment=pretrained"]))
-    validate(load_config(["checkpoint=pretrained"]))  # the entry points' config check takes the name
-
-
 def experiment_keys(name: str) -> set[str]:
     """The dotted keys conf/experiment/<name>.yaml sets, and those of the experiments it inherits."""
     tree = OmegaConf.to_container(OmegaConf.load(str(EXPERIMENT).format(name)), resolve=False)
@@ -105,77 +74,181 @@ def experiment_keys(name: str) -> set[str]:
     return keys
 
 
-@pytest.mark.parametrize("name", [*VARIANTS, *ROUTE_VARIANTS, "pretrained_helsa"])
-def test_config_is_the_composed_experiment(name):
-    """Every key conf/experiment/<name>.yaml (or its parent) sets has its composed value in the stored
-    config."""
-    stored = checkpoint_info(name)["config"]
-    composed = config_to_dict(load_config([f"+experiment={name}"]))
-    keys = experiment_keys(name)
-    assert "name" in keys and stored["name"] == name
-    wrong = {key: (at(stored, key), at(composed, key)) for key in keys}
+def recipe_experiment(name: str) -> str:
+    """The experiment of the registered recipe (``python -m helsa_torchrl.train +experiment=X``)."""
+    match = re.fullmatch(re.escape(RECIPE.format("")) + r"(\w+)", SHIPPED[name].recipe)
+    assert match, SHIPPED[name].recipe
+    return match.group(1)
+
+
+def assert_solves_fixed_cases(name: str, rule: dict[str, Any], label: str, **kwargs: Any) -> None:
+    """Three seeded Table I cases at 40x40/8, decided by `rule`: rows labelled `label`, all solved."""
+    from helsa_torchrl.evaluate import evaluate_checkpoint
+
+    rows, _ = evaluate_checkpoint(name, [40], 3, seed=CASES_SEED, progress=False, **rule, **kwargs)
+    assert {row["policy"] for row in rows} == {label}
+    assert [float(row["success"]) for row in rows] == [1.0] * 3, rows
+
+
+def test_the_registry_names_every_shipped_file_and_they_fit_in_5_mb():
+    assert shipped_checkpoints() == sorted(SHIPPED) == sorted(SHIPPED_MODULES)
+    sizes = [checkpoint_info(name)["size_bytes"] for name in shipped_checkpoints()]
+    assert sum(sizes) <= MAX_TOTAL_BYTES, sizes
+    assert not set(RENAMED) & set(shipped_checkpoints())
+
+
+def test_cli_prints_every_shipped_file_and_nothing_else():
+    """``python -m helsa_torchrl.checkpoints``: a row per file with its role, recipe, the command and
+    commit the file records, its size and its figures, as the registry and the file say."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "helsa_torchrl.checkpoints"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=ENV,
+    )
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr[-2000:]
+    rows = [line for line in proc.stdout.splitlines() if line.startswith("| ") and "---" not in line]
+    header, rows = rows[0], rows[1:]
+    assert header.split(" | ")[:3] == ["| name", "role", "recipe"]
+    cells = {row.split(" | ")[0][2:]: row.strip("| ").split(" | ") for row in rows}
+    assert sorted(cells) == shipped_checkpoints()
+    for name, (_, role, recipe, made, size, figures) in cells.items():
+        info = checkpoint_info(name)
+        assert role == SHIPPED[name].role and figures == SHIPPED[name].figures
+        assert recipe == f"`{SHIPPED[name].recipe}`"
+        assert made == f"`{info['command']}` @ {info['git_commit'][:7]}"
+        assert size == f"{info['size_bytes'] / 1e6:.2f} MB"
+    assert f"{len(cells)} files, " in proc.stdout
+
+
+@pytest.mark.parametrize("name", sorted(SHIPPED_MODULES))
+def test_each_is_a_small_policy_file_made_as_recorded_and_its_recipe_composes_its_config(name):
+    """Found by name, a policy file (no optimizer, no replay buffer) that records its command; its
+    modules as the recipe builds them; every key the recipe's experiment (or a parent) sets has that
+    value in the stored config, but the run name and, for ``pretrained``, the controller it was trained
+    above, both recorded under their names of before 0.2.0."""
+    info = checkpoint_info(name)
+    assert resolve_checkpoint(name) == DIR / f"{name}.pt"
+    assert info["command"] == RECIPE.format(RECORDED[name]) and info["config"]["name"] == RECORDED[name]
+    assert re.fullmatch(r"[0-9a-f]{40}", info["git_commit"])
+    assert info["replay_buffers"] == [] and info["optimizers"] == []
+    experiment = recipe_experiment(name)
+    assert experiment == name  # each recipe is named by what it makes
+    composed = load_config([f"+experiment={experiment}"])
+    comm, attention, hierarchy = SHIPPED_MODULES[name]
+    assert (composed.model.comm, composed.model.attention, composed.hierarchy) == (comm, attention, hierarchy)
+    stored = info["config"]
+    assert (stored["model"]["comm"], stored["model"]["attention"], stored["hierarchy"]) == (
+        comm,
+        attention,
+        hierarchy,
+    )
+    history = {"name"} | ({"lower_checkpoint"} if name == "pretrained" else set())
+    wanted = config_to_dict(composed)
+    wrong = {key: (at(stored, key), at(wanted, key)) for key in experiment_keys(experiment) - history}
     wrong = {key: pair for key, pair in wrong.items() if pair[0] != pair[1]}
     assert not wrong, f"stored != composed: {wrong}"
-
-
-@pytest.mark.parametrize(("name", "modules"), [*VARIANTS.items(), *ROUTE_VARIANTS.items()])
-def test_each_table3_variant_is_a_small_policy_file_of_its_modules(name, modules):
-    """Shipped by name, made by its recorded command, comm / attention as its experiment sets them, the
-    actor's parameters exactly those the composed config builds, and it loads as a policy."""
-    info = shipped_policy_info(name)
-    composed = load_config([f"+experiment={name}"])
-    assert (composed.model.comm, composed.model.attention) == modules
-    assert (info["config"]["model"]["comm"], info["config"]["model"]["attention"]) == modules
-    # trained flat (a departure from the paper's Table III), or imitated under the region route
-    assert info["config"]["hierarchy"] is (name in ROUTE_VARIANTS)
-    stored = torch.load(resolve_checkpoint(name), map_location="cpu", weights_only=False)["modules"]["actor"]
+    actor = torch.load(resolve_checkpoint(name), map_location="cpu", weights_only=True)["modules"]["actor"]
     built = build_models(composed).modules()["actor"].state_dict()
-    assert {k: tuple(v.shape) for k, v in stored.items()} == {k: tuple(v.shape) for k, v in built.items()}
+    assert {k: tuple(v.shape) for k, v in actor.items()} == {k: tuple(v.shape) for k, v in built.items()}
     assert isinstance(load_helsa_policy(name), HELSAPolicy)
 
 
+def test_checkpoint_pretrained_is_the_model_with_both_levels_learned():
+    """``pretrained``: the IQL upper level trained above a frozen imitated controller (no lower-level
+    update), decided by its Q network with the no-return rule stored as its decision rule; the name
+    resolves in every entry point's config check, and it solves fixed 40x40/8 cases so."""
+    info = checkpoint_info("pretrained")
+    cfg = info["config"]
+    assert (cfg["hierarchy"], cfg["meta_controller"]) == (True, "learned")
+    assert cfg["lower_checkpoint"] == "pretrained_route"  # recorded: its own controller, shipped before 0.2.0
+    assert info["counters"]["upper_updates"] > 0 and info["counters"]["lower_updates"] == 0
+    assert {"actor", "qnet"} <= set(info["modules"])
+    rule = stored_decoding("pretrained")
+    assert rule == {"greedy": False, "temperature": 1.0, "occupied_penalty": 6.0, "no_return": True}
+    policy = load_helsa_policy("pretrained", **rule)
+    assert policy.meta_mode == "learned" == meta_mode(load_config(["+experiment=pretrained"]))
+    assert policy.no_return
+    for key in ("checkpoint", "lower_checkpoint"):
+        validate(load_config([f"{key}=pretrained", "+experiment=pretrained"]))
+    assert_solves_fixed_cases("pretrained", rule, "helsa:pretrained:sampled:occupied-6:no-return")
+
+
+def test_pretrained_controller_runs_alone_under_the_shortest_route():
+    """The controller of ``pretrained`` under the env's shortest region route (what ``pretrained_route``
+    was before 0.2.0: the same weights), decided by its stored rule but the no-return one (a rule for
+    the learned upper level), solves the fixed cases."""
+    from helsa_torchrl.evaluate import checkpoint_policy
+
+    rule = stored_decoding("pretrained")
+    _, factory = checkpoint_policy("pretrained", meta_controller="shortest_route", **rule)
+    label = "helsa:pretrained:sampled:occupied-6:shortest_route"  # no-return: for a learned upper level
+    assert (factory.name, factory.no_return, factory.meta_controller) == (label, False, "shortest_route")
+    assert factory().meta_mode == "shortest_route"
+    assert_solves_fixed_cases("pretrained", rule, label, meta_controller="shortest_route")
+
+
+@pytest.mark.parametrize(("old", "new"), sorted(RENAMED.items()))
+def test_a_name_of_before_0_2_0_fails_in_one_line_naming_what_it_became(old, new, tmp_path):
+    """Every reader, the config check and reproduce's: ``FIELD = 'OLD' ...`` naming the new name."""
+    target = re.search(r"'(\w+)'", new).group(1)
+    assert target in shipped_checkpoints()
+    checks = [
+        ("checkpoint", lambda: resolve_checkpoint(old)),
+        ("checkpoint", lambda: checkpoint_info(old)),
+        ("checkpoint", lambda: load_helsa_policy(old)),
+        ("checkpoint", lambda: validate(load_config([f"checkpoint={old}"]))),
+        ("lower_checkpoint", lambda: validate(load_config([f"lower_checkpoint={old}"]))),
+    ]
+    for field, call in checks:
+        with pytest.raises(ValueError) as info:
+            call()
+        message = str(info.value)
+        assert message == f"{field} = {old!r} {new}" and "\n" not in message
+        assert "0.2.0" in message and f"'{target}'" in message
+
+
 def test_reproduce_defaults_to_the_shipped_checkpoints():
-    """`reproduce table3` runs the three shipped variants imitated under the hierarchy (each under its
-    own route; the flat-trained ones, given, under the shortest route), `table2` / `fig5` the main
-    checkpoint (`pretrained_route`, and `table2` the flat `pretrained` and `pretrained_helsa` beside
-    it), with no checkpoint on the command line."""
+    """``table2`` / ``fig5`` run ``pretrained`` (``table2`` with ``pretrained_flat`` beside it), each by
+    its own rule; ``table3`` the two variants under their own route and ``pretrained``'s controller
+    under the same route (in place of its learned upper level), with no checkpoint on the command line."""
     from helsa_torchrl.reproduce import VARIANTS as KEYS
     from helsa_torchrl.reproduce import plan
 
     cfg = load_config(["table=table3", "scales=[40]", "cases=1", "baselines=[]"], config_name="reproduce")
-    assert dict(cfg.checkpoints) == dict(zip(KEYS, ROUTE_VARIANTS))
-    jobs = plan(cfg)
-    rule = {key: decoding_suffix(**stored_decoding(name)) for key, name in cfg.checkpoints.items()}
-    assert [(job.label, job.meta_controller) for job in jobs] == [
-        (f"{method}:{setting}{rule[key]}", None)  # each decided by its own rule, under its own route
+    assert dict(cfg.checkpoints) == {
+        "coma": "variant_coma",
+        "coma_comm": "variant_coma_comm",
+        "coma_comm_attention": "pretrained",
+    }
+    # each by its own rule (the no-return rule of `pretrained`'s learned upper level applies to none)
+    assert {
+        decoding_suffix(**dict(stored_decoding(name), no_return=False)) for name in cfg.checkpoints.values()
+    } == {":sampled:occupied-6"}
+    meta = {"coma": None, "coma_comm": None, "coma_comm_attention": "shortest_route"}
+    assert [(job.label, job.meta_controller) for job in plan(cfg)] == [
+        (f"{method}:{setting}:sampled:occupied-6", meta[key] if setting == "hierarchy" else None)
         for key, method in KEYS.items()
         for setting in ("hierarchy", "flat")
     ]
-    flat = [f"checkpoints.{key}={name}" for key, name in zip(KEYS, VARIANTS)]  # the flat-trained ones
-    cfg = load_config(
-        ["table=table3", "scales=[40]", "cases=1", "baselines=[]", *flat], config_name="reproduce"
-    )
-    assert [job.meta_controller for job in plan(cfg)] == ["shortest_route", None] * 3
-    assert set(rule.values()) == {":sampled:occupied-6"}  # the pretrained recipe's
-    route = "helsa:pretrained_route" + decoding_suffix(**stored_decoding("pretrained_route"))
-    for table in ("table2", "fig5"):
+    helsa = "helsa:pretrained" + decoding_suffix(**stored_decoding("pretrained"))
+    assert helsa == "helsa:pretrained:sampled:occupied-6:no-return"
+    first = {"table2": helsa, "fig5": "helsa:pretrained:region6:sampled:occupied-6:no-return"}
+    for table, label in first.items():  # under its own (learned) upper level
         cfg = load_config([f"table={table}", "scales=[40]", "baselines=[]"], config_name="reproduce")
-        assert cfg.checkpoint == "pretrained_route"
-        assert plan(cfg)[0].label.startswith("helsa:pretrained_route")
-    # table2: the main checkpoint under the hierarchy, then the flat one and the one with both levels
-    # learned beside it (`compare`)
+        assert cfg.checkpoint == "pretrained"
+        assert (plan(cfg)[0].label, plan(cfg)[0].meta_controller) == (label, None)
     cfg = load_config(["table=table2", "scales=[40]", "baselines=[]"], config_name="reproduce")
-    assert list(cfg.compare) == ["pretrained", "pretrained_helsa"]
-    flat = "helsa:pretrained" + decoding_suffix(**stored_decoding("pretrained"))
-    helsa = "helsa:pretrained_helsa" + decoding_suffix(**stored_decoding("pretrained_helsa"))
-    assert [job.label for job in plan(cfg)] == [route, flat, helsa]
-    assert helsa.endswith(":no-return")
+    assert list(cfg.compare) == ["pretrained_flat"]
+    flat = "helsa:pretrained_flat" + decoding_suffix(**stored_decoding("pretrained_flat"))
+    assert [job.label for job in plan(cfg)] == [helsa, flat]
 
 
-def test_solves_fixed_40x40_cases(info, tmp_path):
-    """The README's command on three seeded Table I cases at 40x40/8: the moves are decided by the rule
-    the stored config documents (eval_greedy, eval_temperature, eval_occupied_penalty), and every case
-    is solved."""
+def test_the_readme_command_solves_fixed_40x40_cases_with_clean_output(tmp_path):
+    """``python -m helsa_torchrl.evaluate checkpoint=pretrained`` on three seeded Table I cases at
+    40x40/8: the stored decision rule, every case solved, no warning and no empty progress bar."""
     proc = subprocess.run(
         [sys.executable, "-m", "helsa_torchrl.evaluate", "checkpoint=pretrained", "eval_scales=[40]"]
         + ["eval_cases=3", f"eval_seed={CASES_SEED}", "eval_workers=1", f"out_dir={tmp_path / 'eval'}"]
@@ -184,61 +257,13 @@ def test_solves_fixed_40x40_cases(info, tmp_path):
         capture_output=True,
         text=True,
         timeout=300,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},  # 8 agents: one thread, however loaded the machine
+        env=ENV,  # 8 agents: one thread, however loaded the machine
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
+    output = proc.stdout + proc.stderr
+    assert not re.search(r"warning", output, re.IGNORECASE) and "0frame" not in output, output[-3000:]
     with open(tmp_path / "eval" / "results.csv") as f:
         rows = list(csv.DictReader(f))
-    composed = load_config(["+experiment=pretrained"])  # the decision rule the experiment documents
-    rule = {
-        "greedy": composed.eval_greedy,
-        "temperature": composed.eval_temperature,
-        "occupied_penalty": composed.eval_occupied_penalty,
-        "no_return": composed.eval_no_return,
-    }
-    assert stored_decoding("pretrained") == rule
-    label = "helsa:pretrained" + decoding_suffix(**rule)
+    label = "helsa:pretrained:sampled:occupied-6:no-return"
     assert [(row["scale"], row["policy"]) for row in rows] == [("40x40/8", label)] * 3
     assert [float(row["success"]) for row in rows] == [1.0] * 3, rows
-
-
-def test_route_checkpoint_is_imitated_and_run_under_the_region_route():
-    """``pretrained_route``: made by its recorded command, a small policy file of the main model trained
-    with the hierarchy (the shortest region route sets the subgoals; no learned upper level) whose DAgger
-    rounds the actor drove with its evaluation rule, that runs
-    under that route and solves fixed 40x40/8 cases there with its own decision rule."""
-    name = "pretrained_route"
-    cfg = shipped_policy_info(name)["config"]
-    assert (cfg["hierarchy"], cfg["meta_controller"]) == (True, "shortest_route")
-    assert cfg["algorithm"]["imitation"]["dagger_driver"] == "eval"  # DAgger drove as evaluated
-    model = cfg["model"]
-    assert (model["comm"], model["attention"], model["intent_marks"]) == (True, True, True)
-    rule = stored_decoding(name)
-    assert load_helsa_policy(name, **rule).meta_mode == "shortest_route"
-    assert_solves_fixed_cases(name, rule, "helsa:pretrained_route" + decoding_suffix(**rule))
-
-
-def test_helsa_checkpoint_learns_the_upper_level_above_the_frozen_route_controller():
-    """``pretrained_helsa`` (both levels learned, as the paper's HELSA): made by its recorded command, a
-    small policy file whose actor is `pretrained_route`'s, weight for weight (frozen while the upper
-    level trained), whose IQL upper level decides the subgoals with the no-return rule stored as its
-    decision rule, and which solves fixed 40x40/8 cases so."""
-    name = "pretrained_helsa"
-    info = shipped_policy_info(name)
-    cfg = info["config"]
-    assert (cfg["hierarchy"], cfg["meta_controller"], cfg["lower_checkpoint"]) == (
-        True,
-        "learned",
-        "pretrained_route",
-    )
-    assert info["counters"]["upper_updates"] > 0 and info["counters"]["lower_updates"] == 0
-    actor, lower = (
-        torch.load(resolve_checkpoint(n), map_location="cpu", weights_only=False)["modules"]["actor"]
-        for n in (name, cfg["lower_checkpoint"])
-    )
-    assert actor.keys() == lower.keys() and all(torch.equal(actor[k], lower[k]) for k in actor)
-    rule = stored_decoding(name)
-    assert rule == {"greedy": False, "temperature": 1.0, "occupied_penalty": 6.0, "no_return": True}
-    policy = load_helsa_policy(name, **rule)
-    assert policy.meta_mode == "learned" and policy.no_return
-    assert_solves_fixed_cases(name, rule, "helsa:pretrained_helsa:sampled:occupied-6:no-return")

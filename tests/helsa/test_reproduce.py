@@ -144,7 +144,8 @@ def test_a_flat_checkpoint_runs_its_hierarchy_rows_under_the_shortest_route(tmp_
     assert jobs["greedy:hierarchy"].meta_controller is None  # baselines follow the env's route anyway
     result = reproduce(config(*args, "baselines=[]"))
     assert result["evaluated"] == 4
-    note = "run here under a rule-based upper level (`meta_controller`): COMA:hierarchy (shortest_route)."
+    note = "Run here under an upper level other than the one trained with (`meta_controller`): "
+    note += "COMA:hierarchy (shortest_route)."
     assert note in result["markdown"]
     fig5 = plan(
         config("fig5", out, f"checkpoint={flat_checkpoint}", f"instances={tiny}", "region_sizes=[2,8]")
@@ -155,6 +156,19 @@ def test_a_flat_checkpoint_runs_its_hierarchy_rows_under_the_shortest_route(tmp_
         ("helsa:smoke_flat:region8", "shortest_route"),
     ]
     assert [j.groups[0][1]["region_size"] for j in learned] == [2, 8]
+
+
+def test_table3_runs_every_variant_under_one_upper_level_unless_null(tmp_path, checkpoint, tiny):
+    """A variant trained with its learned upper level runs its hierarchy rows under the shortest route
+    by default (``table3_meta_controller``), under its own with null; the flat rows keep one region."""
+    args = ("table3", tmp_path / "t", f"checkpoints.coma={checkpoint}", *ONLY_COMA, f"instances={tiny}")
+    jobs = {job.label: job for job in plan(config(*args, "baselines=[]"))}
+    assert (jobs["COMA:hierarchy"].meta_controller, jobs["COMA:flat"].meta_controller) == (
+        "shortest_route",
+        None,
+    )
+    jobs = {job.label: job for job in plan(config(*args, "baselines=[]", "table3_meta_controller=null"))}
+    assert (jobs["COMA:hierarchy"].meta_controller, jobs["COMA:flat"].meta_controller) == (None, None)
 
 
 def test_fig5_evaluates_each_region_size(tmp_path, checkpoint, tiny):
@@ -214,6 +228,8 @@ def test_each_checkpoint_is_decided_by_its_own_rule_unless_given(tmp_path):
         (["unshielded=false"], "unshielded=false drops the unshielded rows: it needs shield=pibt"),
         (["temperature=0"], "temperature must be null or a finite number > 0, got 0.0"),
         (["occupied_penalty=-1"], "occupied_penalty must be null or a finite number >= 0, got -1.0"),
+        (["scales=[41]"], r"scales = \[41\] must be a non-empty list of Table I scales \(e.g. scales=\[40,"),
+        (["table3_meta_controller=rule"], "table3_meta_controller must be null or one of"),
     ],
 )
 def test_bad_settings_fail_before_any_work(tmp_path, overrides, message):

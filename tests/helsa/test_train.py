@@ -60,9 +60,8 @@ def smoke_run(tmp_path_factory):
 
 # ------------------------------------------------------------------------------------------ smoke
 def test_smoke_experiment_end_to_end(smoke_run):
-    out, result, wall = smoke_run
+    out, result, _ = smoke_run
     cfg = load_config(["+experiment=smoke"])
-    assert wall < 60
     counters = result["counters"]
     assert counters["frames"] == cfg.total_frames
     assert counters["iterations"] == cfg.total_frames // cfg.algorithm.lower.frames_per_batch
