@@ -15,10 +15,12 @@ from mapf_regions_env.controllers import GreedyController, HeuristicFollower, Sh
 from mapf_regions_env.envs import OptionsJointEnv, PrimitiveJointEnv
 from mapf_regions_env.envs.batched import PrimitiveVectorEnv
 from mapf_regions_env.envs.batched_options import OptionsVectorEnv
+from mapf_regions_env.envs.options import options_observation
 from mapf_regions_env.evaluate import main as evaluate_main
 from mapf_regions_env.goal_files import GoalSequences, read_goal_file, write_goal_file
 from mapf_regions_env.goal_streams import SeededGoals
 from mapf_regions_env.instances import Instance, generate_instance
+from mapf_regions_env.observations import RegionObserver
 
 GOLDEN = Path(__file__).parent / "golden"
 RIGHT, LEFT, STAY = 4, 3, 0
@@ -241,6 +243,23 @@ def test_options_decisions_and_durations_across_goal_changes():
         assert (routes.goal_part == core.regions.cell_part[core.sim.goal]).all()
         assert (obs["action_mask"][:, 0] == (core.part == routes.goal_part)).all()
     assert changes >= 12 and not term and trunc
+
+
+def test_options_observation_follows_a_new_goal_at_once():
+    # an agent given a new goal stays in its region and part: its kept H~ must still be rebuilt
+    env = OptionsJointEnv(map_size=30, num_agents=12, on_goal="restart", max_episode_steps=150)
+    obs, info = env.reset(seed=5)
+    core, meta = env.core, ShortestRoutePolicy(seed=0)
+    changes, done = 0, False
+    while not done:
+        goals = core.sim.goal.copy()
+        obs, _, term, trunc, info = env.step(meta(obs))
+        done = term or trunc
+        fresh = options_observation(core, RegionObserver(core.regions, 5))
+        changes += int((core.sim.goal != goals).sum())
+        for key in ("heuristic", "off_map", "action_mask"):
+            np.testing.assert_array_equal(obs[key], fresh[key])
+    assert changes >= 12
 
 
 # ------------------------------------------------------------------ batched core

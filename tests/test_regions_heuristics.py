@@ -68,6 +68,39 @@ def test_region_routes_use_only_the_goal_component():
     assert routes.distance(np.array([1]), np.array([pocket])).tolist() == [UNREACHABLE]
 
 
+def test_region_routes_reuse_rows_and_answer_as_fresh_routes_after_goal_changes():
+    # lifelong goal changes: rows of goal parts no agent heads for are reused, the answers stay those
+    # of routes built for the new goals, and the store stays bounded
+    inst = generate_instance(24, 3, 0.2, seed=3)
+    reg = Regions(inst.obstacles, 4, inst.components)
+    width = inst.shape[1]
+    routes = RegionRoutes(reg, inst.goals[:, 0] * width + inst.goals[:, 1])
+    rng = np.random.default_rng(0)
+    free = np.flatnonzero(inst.components.ravel() == inst.components.ravel()[routes.goal_cell[0]])
+    agents, parts = np.arange(3), np.arange(reg.num_parts)
+    for _ in range(40):
+        who = rng.choice(3, size=rng.integers(1, 4), replace=False)
+        routes.set_goals(who, rng.choice(free, size=who.size, replace=False))
+        fresh = RegionRoutes(reg, routes.goal_cell)
+        # live rows <= 3 after reuse, up to 3 new ones: the store grows to at most twice that
+        assert routes.num_rows <= routes._dist_ext.shape[0] <= min(12, reg.num_parts)
+        np.testing.assert_array_equal(
+            routes.distance(agents[:, None], parts), fresh.distance(agents[:, None], parts)
+        )
+        regions = np.arange(reg.num_regions)
+        for method in ("region_distance", "representative"):
+            np.testing.assert_array_equal(
+                getattr(routes, method)(agents[:, None], regions),
+                getattr(fresh, method)(agents[:, None], regions),
+            )
+        grid_parts = np.broadcast_to(parts, (3, parts.size))  # next_edges: parts per agent
+        for got, want in zip(
+            routes.next_edges(agents[:, None], grid_parts), fresh.next_edges(agents[:, None], grid_parts)
+        ):
+            np.testing.assert_array_equal(got, want)
+    assert reg.num_parts > 12  # so the bound above means that rows were reused
+
+
 def test_a_wall_splits_a_region_into_parts_and_maps_stay_inside_the_part():
     obstacles = grid(DETOUR_MAP)
     comps = connected_components(obstacles)

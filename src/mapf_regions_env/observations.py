@@ -109,8 +109,9 @@ class RegionObserver:
     """The upper level's triad <N, T, H~> over the k x k regions centred on each agent's region (II-A.1).
 
     The heuristic and off-map channels of an agent depend only on its goal (the `routes`), its region
-    and its part, so they are kept between calls and rebuilt only for the agents whose region or part
-    changed (an options step moves few agents across a border); the counts are rebuilt every call."""
+    and its part, so they are kept between calls and rebuilt only for the agents whose region, part
+    or goal changed (an options step moves few agents across a border); the counts are rebuilt every
+    call."""
 
     def __init__(self, regions: Regions, view: int = 5):
         self.regions = regions
@@ -149,6 +150,7 @@ class RegionObserver:
             changed = kept["region"] != region
             if part is not None:
                 changed |= kept["part"] != part
+            changed |= kept["goal"] != routes.goal_cell  # a lifelong agent's new goal: a new route
             rows = np.flatnonzero(changed)
         if rows is None:
             safe, off, heuristic = self._static(np.arange(region.size), region, routes, part)
@@ -159,6 +161,7 @@ class RegionObserver:
             kept["safe"][rows], kept["off"][rows], kept["heuristic"][rows] = safe, off, heuristic
         kept["region"] = np.array(region, copy=True)
         kept["part"] = None if part is None else np.array(part, copy=True)
+        kept["goal"] = routes.goal_cell.copy()
         safe, off = kept["safe"], kept["off"]
         return {
             "agents": np.where(off, 0, counts[safe]).astype(np.int32),

@@ -26,6 +26,7 @@ from .instances import as_shape
 DELTAS = np.array([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]], dtype=np.int64)
 OPPOSITE = np.array([0, 2, 1, 4, 3], dtype=np.int64)
 UNREACHABLE = np.iinfo(np.int32).max
+ROUTE_BATCH_CELLS = 2**22  # hop counts per shortest-path batch (its float64 output is 8 bytes each)
 
 
 class Regions:
@@ -74,6 +75,12 @@ class Regions:
         order = np.argsort(self.part_region, kind="stable")
         self.region_parts = order  # parts grouped by region
         self.region_parts_ptr = np.searchsorted(self.part_region[order], np.arange(self.num_regions + 1))
+        # region_members[r]: r's parts in ascending order, padded with the sentinel part num_parts
+        counts = np.diff(self.region_parts_ptr)
+        width = max(1, int(counts.max(initial=0)))
+        slot = np.arange(order.size) - self.region_parts_ptr[self.part_region[order]]
+        self.region_members = np.full((self.num_regions, width), self.num_parts, dtype=np.int64)
+        self.region_members[self.part_region[order], slot] = order
 
     def _find_crossings(self, free: np.ndarray) -> None:
         """List every border crossing (source cell, direction, target cell), grouped into part edges."""
@@ -166,73 +173,92 @@ class RegionRoutes:
     goal in a straight line (squared Euclidean distance from the goal to the crossings' border
     segment): hop counts alone tie between many region routes, and this keeps the route near the
     line to the goal, where a 4-connected walk through the regions loses least. The hop count still
-    drops by one at every step of the route."""
+    drops by one at every step of the route.
+
+    One row of hop counts per goal part some agent heads for, computed when first needed; rows no
+    agent reads any more are reused before the store grows, so it holds about twice the goal parts
+    in use at most (and never more rows than parts). The distances from the goals to the crossings
+    are computed from the edges' border segments when read, never stored per agent and edge."""
 
     def __init__(self, regions: Regions, goal_cells: np.ndarray):
         self.regions = regions
         self.goal_cell = np.array(goal_cells, dtype=np.int64)  # a copy: `set_goals` writes it
         self.scale = regions.shape[0] ** 2 + regions.shape[1] ** 2 + 1  # > any squared distance
-        # gap[i, e]: squared distance from agent i's goal to edge e's crossings (the border segment
-        # they lie on), with a spare column for missing edges (-1), whose hop count is UNREACHABLE
-        self.gap = np.zeros((self.goal_cell.size, regions.num_edges + 1), dtype=np.int32)
-        self.gap[:, :-1] = self._gaps(self.goal_cell)
         self.goal_region = regions.cell_region_flat[self.goal_cell].astype(np.int64)
         self.goal_part = regions.cell_part[self.goal_cell]
-        goal_parts, self.row = np.unique(self.goal_part, return_inverse=True)
-        # per goal part (one row each, in order of first need): hops from every part, and per region
-        # its part closest to that goal part (ties: lowest index) with that distance
+        self.goal_rc = np.stack(np.divmod(self.goal_cell, regions.shape[1]), axis=1)
+        self._edge_box = np.concatenate([regions.edge_box, np.zeros((1, 4), dtype=np.int64)])
+        # part_row[p]: the row of hop counts toward goal part p (-1: none); each row has a spare
+        # last column (the sentinel part num_parts: missing edges, padding), always UNREACHABLE
         self.part_row = np.full(regions.num_parts, -1, dtype=np.int64)
-        self.dist = np.zeros((0, regions.num_parts), dtype=np.int32)
+        self.row_part = np.zeros(0, dtype=np.int64)
+        self.num_rows = 0
         self._dist_ext = np.zeros((0, regions.num_parts + 1), dtype=np.int32)
-        self.region_part = np.zeros((0, regions.num_regions), dtype=np.int64)
-        self.region_dist = np.zeros((0, regions.num_regions), dtype=np.int32)
-        self._add_goal_parts(goal_parts)
+        self.row = np.zeros(self.goal_cell.size, dtype=np.int64)
+        self._add_goal_parts(np.unique(self.goal_part))
+        self.row = self.part_row[self.goal_part]
 
-    def _gaps(self, cells: np.ndarray) -> np.ndarray:
-        """(k, E) int32 squared distances from goal `cells` to every edge's crossings' border segment."""
-        regions = self.regions
-        gr, gc = (x[:, None].astype(np.int32) for x in np.divmod(cells, regions.shape[1]))
-        box = regions.edge_box.T[:, None, :].astype(np.int32)
-        dr = np.maximum(np.maximum(box[0] - gr, gr - box[1]), 0)
-        dc = np.maximum(np.maximum(box[2] - gc, gc - box[3]), 0)
-        return dr * dr + dc * dc
+    @property
+    def dist(self) -> np.ndarray:
+        """(rows, parts) hop counts from every part to each row's goal part (a view)."""
+        return self._dist_ext[: self.num_rows, :-1]
+
+    def _reserve(self, k: int) -> None:
+        """Room for `k` more rows: first reuse the rows no agent reads, then grow the store."""
+        if self.num_rows + k <= self._dist_ext.shape[0]:
+            return
+        live = self.part_row[self.goal_part]  # the rows of the goal parts agents head for now
+        used = np.zeros(self.num_rows, dtype=bool)
+        used[live[live >= 0]] = True
+        if np.count_nonzero(used) < self.num_rows:  # compact: the live rows move to the front
+            keep = np.flatnonzero(used)
+            self.part_row[self.row_part[: self.num_rows][~used]] = -1
+            self._dist_ext[: keep.size] = self._dist_ext[keep]
+            self.row_part[: keep.size] = self.row_part[keep]
+            self.part_row[self.row_part[: keep.size]] = np.arange(keep.size)
+            self.row = self.part_row[self.goal_part]
+            self.num_rows = keep.size
+        if self.num_rows + k > self._dist_ext.shape[0]:
+            size = min(max(2 * (self.num_rows + k), 8), self.regions.num_parts)
+            size = max(size, self.num_rows + k)
+            grown = np.empty((size, self._dist_ext.shape[1]), dtype=np.int32)
+            grown[: self.num_rows] = self._dist_ext[: self.num_rows]
+            self._dist_ext = grown
+            parts = np.zeros(size, dtype=np.int64)
+            parts[: self.num_rows] = self.row_part[: self.num_rows]
+            self.row_part = parts
 
     def _add_goal_parts(self, goal_parts: np.ndarray) -> None:
-        """Rows of `dist`, `region_part` and `region_dist` for new goal parts (sorted, unique)."""
+        """Rows of hop counts for new goal parts (unique), in batches that bound the temporaries."""
         regions = self.regions
         k = goal_parts.size
-        dist = np.full((k, regions.num_parts), UNREACHABLE, dtype=np.int32)
+        self._reserve(k)
+        start = self.num_rows
+        out = self._dist_ext[start : start + k]
+        out[:, -1] = UNREACHABLE
         if regions.num_edges:
-            # the part graph is symmetric: hops from the goal part equal hops to it
-            d = shortest_path(regions.part_graph(), unweighted=True, directed=True, indices=goal_parts)
-            dist[:] = np.where(np.isfinite(d), d, UNREACHABLE).astype(np.int32)
+            graph = regions.part_graph()
+            step = max(1, ROUTE_BATCH_CELLS // max(regions.num_parts, 1))
+            for i in range(0, k, step):
+                # the part graph is symmetric: hops from the goal part equal hops to it
+                d = shortest_path(graph, unweighted=True, directed=True, indices=goal_parts[i : i + step])
+                d[~np.isfinite(d)] = UNREACHABLE
+                out[i : i + step, :-1] = d
         else:
-            dist[np.arange(k), goal_parts] = 0
-        parts = regions.region_parts
-        ptr = regions.region_parts_ptr
-        nonempty = np.flatnonzero(ptr[1:] > ptr[:-1])
-        region_part = np.zeros((k, regions.num_regions), dtype=np.int64)
-        region_dist = np.full((k, regions.num_regions), UNREACHABLE, dtype=np.int32)
-        if nonempty.size:
-            code = dist[:, parts].astype(np.int64) * regions.num_parts + parts[None, :]
-            best = np.minimum.reduceat(code, ptr[nonempty], axis=1)
-            region_part[:, nonempty] = best % regions.num_parts
-            region_dist[:, nonempty] = (best // regions.num_parts).astype(np.int32)
-        self.part_row[goal_parts] = np.arange(self.dist.shape[0], self.dist.shape[0] + k)
-        ext = np.concatenate([dist, np.full((k, 1), UNREACHABLE, dtype=np.int32)], axis=1)
-        self.dist = np.concatenate([self.dist, dist])
-        self._dist_ext = np.concatenate([self._dist_ext, ext])
-        self.region_part = np.concatenate([self.region_part, region_part])
-        self.region_dist = np.concatenate([self.region_dist, region_dist])
+            out[:, :-1] = UNREACHABLE
+            out[np.arange(k), goal_parts] = 0
+        self.part_row[goal_parts] = np.arange(start, start + k)
+        self.row_part[start : start + k] = goal_parts
+        self.num_rows = start + k
 
     def set_goals(self, agents: np.ndarray, cells: np.ndarray) -> None:
-        """New goal cells for `agents` (lifelong episodes): their goal regions, parts, edge gaps and
-        rows of hop counts (a goal part's row is computed the first time an agent needs it)."""
+        """New goal cells for `agents` (lifelong episodes): their goal regions, parts and rows of hop
+        counts (a goal part's row is computed the first time an agent needs it)."""
         agents = np.asarray(agents, dtype=np.int64)
         cells = np.asarray(cells, dtype=np.int64)
         regions = self.regions
         self.goal_cell[agents] = cells
-        self.gap[agents, :-1] = self._gaps(cells)
+        self.goal_rc[agents] = np.stack(np.divmod(cells, regions.shape[1]), axis=1)
         self.goal_region[agents] = regions.cell_region_flat[cells]
         part = regions.cell_part[cells]
         self.goal_part[agents] = part
@@ -244,15 +270,24 @@ class RegionRoutes:
     def distance(self, agents: np.ndarray, part: np.ndarray) -> np.ndarray:
         """Part-graph hop count from `part` (broadcastable against agents) to each agent's goal part."""
         row = self._row(agents, part)
-        return self.dist[row, part]
+        return self._dist_ext[row, part]
+
+    def _closest(self, agents: np.ndarray, region: np.ndarray) -> np.ndarray:
+        """hops * (num_parts + 1) + part of the part of `region` closest to each agent's goal part
+        (ties: lowest index; a region without parts: UNREACHABLE hops and the sentinel part)."""
+        members = self.regions.region_members[region]  # (..., L)
+        row = self._row(agents, region)[..., None]
+        hops = self._dist_ext[row, members].astype(np.int64)
+        return (hops * (self.regions.num_parts + 1) + members).min(axis=-1)
 
     def region_distance(self, agents: np.ndarray, region: np.ndarray) -> np.ndarray:
         """Hops from the closest part of `region` (broadcastable against agents) to the goal part."""
-        return self.region_dist[self._row(agents, region), region]
+        return (self._closest(agents, region) // (self.regions.num_parts + 1)).astype(np.int32)
 
     def representative(self, agents: np.ndarray, region: np.ndarray) -> np.ndarray:
-        """The part of `region` closest to each agent's goal part."""
-        return self.region_part[self._row(agents, region), region]
+        """The part of `region` closest to each agent's goal part (0 for a region without parts)."""
+        part = self._closest(agents, region) % (self.regions.num_parts + 1)
+        return np.where(part == self.regions.num_parts, 0, part)
 
     def next_edges(self, agents: np.ndarray, part: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(edge, hops, cost), each (..., 4): for each direction 1..4, the part edge out of `part` with
@@ -266,9 +301,12 @@ class RegionRoutes:
         dst = reg.direction_dst[part]
         hops = self._dist_ext.ravel()[row[..., None, None] * self._dist_ext.shape[1] + dst]
         agent = np.asarray(agents).reshape(row.shape)[..., None, None]
-        # flat gather (faster than 2-D fancy indexing); edge -1 reads the spare column: agent i's
-        # index i * (E + 1) - 1 is agent i - 1's spare column (agent 0's: the last one), all zero
-        gap = self.gap.ravel()[agent * self.gap.shape[1] + cand]
+        # squared distance from the goal to each edge's border segment (0 for a missing edge, -1)
+        box = self._edge_box[cand]  # (..., 4, L, 4); edge -1 reads the spare last row
+        gr, gc = self.goal_rc[agent, 0], self.goal_rc[agent, 1]
+        dr = np.maximum(np.maximum(box[..., 0] - gr, gr - box[..., 1]), 0)
+        dc = np.maximum(np.maximum(box[..., 2] - gc, gc - box[..., 3]), 0)
+        gap = np.where(cand >= 0, dr * dr + dc * dc, 0)
         cost = hops.astype(np.int64) * self.scale + gap
         if cand.shape[-1] == 1:
             return cand[..., 0], hops[..., 0], cost[..., 0]
