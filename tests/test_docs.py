@@ -43,6 +43,7 @@ SLOW = {
     "benchmarks.md:7": "a whole 400x400/800 episode",
     "benchmarks.md:8": "60 s of training per row",
     "benchmarks.md:9": "every agent of 600 maps",
+    "benchmarks.md:10": "10,000 agents on a 1000x1000 map for 1,000 steps",
     "checkpoints.md:1": "checkpoint evaluations of 20 cases per scale",
     "evaluation.md:1": "240-400 scales, a folder placeholder, recordings",
     "evaluation.md:3": "the whole dense suite",
