@@ -1,37 +1,26 @@
-"""Training throughput of HELSA (`helsa_torchrl.train`) on the CPU, one env vs `BatchedMAPFEnv` of B.
+"""Training throughput of the user-facing command, ``python -m helsa_torchrl.train +experiment=NAME``.
 
 Run from the repository root with the project's venv::
 
-    .venv/bin/python benchmarks/train_throughput.py --json benchmarks/results/train_throughput.json
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/train_throughput.py --num-envs default,1,8,32,64
 
-Each row is one real training run (`helsa_torchrl.train.train`, the loop that
-``python -m helsa_torchrl.train`` runs) at 40x40 / 8 agents for ``--seconds`` of training
-(``max_train_time_s``), without the evaluation, in a temporary folder, in one process (``num_workers=0``,
-the local collector), for every preset and every ``--num-envs`` B:
+Each row is one subprocess running the command a user types, at the preset's own settings (40x40 / 8
+agents for both presets), with only these overrides: ``max_train_time_s=--seconds``, no evaluation, no
+periodic checkpoints, a temporary ``out_dir``; and, for a row B (an int), ``num_envs=B num_workers=0``
+with ``algorithm.lower.frames_per_batch = B x env.max_episode_steps`` (every batch is one whole episode
+of each of the B instances, a minibatch larger than that cut to it). B = 1 is the PettingZoo-based
+env; B > 1 one `BatchedMAPFEnv`. ``default`` runs the preset exactly as shipped.
 
-* ``paper``: ``+experiment=paper`` (both levels learn: COMA below, IQL on options-env episodes above;
-  one COMA update per 1024 frames, one IQL update per decision);
-* ``quickstart``: ``+experiment=quickstart`` without its imitation phase (flat, COMA fine-tuning
-  settings: 2 epochs of 64-frame minibatches), so only the COMA phase is timed.
+The figures come from the run's own checkpoint counters (``last.pt``): ``agent_steps_per_s`` = frames x
+agents / ``train_ms`` (every phase included: collection, COMA updates, the options-env episodes and
+the IQL updates), with the COMA and IQL update counts per second and ``wall_s`` (the subprocess, its
+start included). ``--repeats`` runs the rows that many times, alternating, so a loaded machine's
+drift touches every row; compare ratios (``vs_first``: to the first row of the same repeat).
 
-B = 1 is the PettingZoo-based env (today's default); B > 1 steps B instances as one `BatchedMAPFEnv`
-(``num_envs=B``, the env's own subgoal route). Every batch is ``--steps`` steps of each of the B
-instances (``frames_per_batch = steps x B``; 256 = one whole episode at 40x40; a minibatch larger than
-that is cut to it), so a row's learning per frame is that of its preset whatever B.
-
-Reported per row: frames (primitive steps, summed over the B instances) collected, the seconds spent
-in each phase (``collect_s``: the TorchRL collector, env and actor; ``lower_update_s``: COMA losses,
-backward passes and optimiser steps; ``upper_rollout_s`` / ``upper_update_s``: the options-env episodes
-and the IQL updates), and the rates, each also as a ratio to the preset's B = 1 row of the same run:
-
-* ``collect_agent_steps_per_s``: agent-steps per second of collection alone;
-* ``agent_steps_per_s``: agent-steps collected **and learned** per second of training wall time
-  (frames x agents / ``train_ms`` of the checkpoint counters, every phase included), the headline;
-* ``lower_updates_per_s`` and ``upper_updates_per_s``.
-
-Extra Hydra overrides for every row: ``--override key=value`` (repeatable). Output: a markdown table on
-stdout and ``--json`` with ``date``, ``machine`` and ``git`` (from ``policy_decision_time.py``), the
-settings and one row per run.
+Presets: ``paper`` (``+experiment=paper``) and ``quickstart`` (``+experiment=quickstart`` without its
+imitation phase and its marks, so only COMA fine-tuning is timed). Extra Hydra overrides for every
+row: ``--override key=value`` (repeatable). Output: a markdown table on stdout and ``--json`` with
+``date``, ``machine`` and ``git`` (from ``policy_decision_time.py``), the settings and one row per run.
 """
 
 from __future__ import annotations
@@ -40,75 +29,93 @@ import argparse
 import datetime
 import json
 import os
+import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 from policy_decision_time import git_state, machine_facts
 
 NO_MARKS = ["model.priority_marks=false", "model.intent_marks=false"]  # imitation-only inputs
 PRESETS = {
-    "paper": ["+experiment=paper", "num_workers=0"],
+    "paper": ["+experiment=paper"],
     "quickstart": ["+experiment=quickstart", "algorithm.imitation.episodes=0", *NO_MARKS],
 }
+FIXED = ["eval_after_train=false", "total_frames=1000000000", "checkpoint_interval=0", "logger=csv"]
 
 
-def run_variant(preset: str, num_envs: int, steps: int, seconds: float, overrides: list[str]) -> dict:
-    from helsa_torchrl.config import load_config
-    from helsa_torchrl.train import train
+def row_overrides(preset: str, num_envs: str, overrides: list[str]) -> list[str]:
+    """The Hydra overrides of one row (`num_envs`: ``default`` or an int B, see the module doc)."""
+    settings = [*PRESETS[preset], *overrides]
+    if num_envs != "default":
+        from helsa_torchrl.config import load_config
 
-    settings = [
-        *PRESETS[preset],
-        f"num_envs={num_envs}",
-        f"algorithm.lower.frames_per_batch={steps * num_envs}",
-        *overrides,
-    ]
-    if load_config(settings).algorithm.lower.minibatch_size > steps * num_envs:  # paper at B = 1
-        settings.append(f"algorithm.lower.minibatch_size={steps * num_envs}")
-    cfg = load_config(
-        [
-            *settings,
-            "eval_after_train=false",
-            f"max_train_time_s={seconds}",
-            "total_frames=100000000",
-            "checkpoint_interval=0",
-        ]
-    )
-    agents = int(cfg.env.num_agents)
+        cfg = load_config(settings)
+        frames = int(cfg.env.max_episode_steps) * int(num_envs)
+        settings += [f"num_envs={num_envs}", "num_workers=0", f"algorithm.lower.frames_per_batch={frames}"]
+        if int(cfg.algorithm.lower.minibatch_size) > frames:  # paper at B < 4: one minibatch per batch
+            settings.append(f"algorithm.lower.minibatch_size={frames}")
+    return settings
+
+
+def run_row(preset: str, num_envs: str, seconds: float, overrides: list[str]) -> dict:
+    """One training run of the user-facing command in a subprocess; its checkpoint counters as rates."""
+    from helsa_torchrl.checkpoint import checkpoint_info
+
+    settings = row_overrides(preset, num_envs, overrides)
     with tempfile.TemporaryDirectory() as tmp:
+        cmd = [
+            sys.executable,
+            "-m",
+            "helsa_torchrl.train",
+            *settings,
+            *FIXED,
+            f"max_train_time_s={seconds}",
+            f"out_dir={tmp}/run",
+            f"hydra.run.dir={tmp}/hydra",
+        ]
         started = time.perf_counter()
-        result = train(cfg, out_dir=tmp, progress=False)
+        proc = subprocess.run(cmd, capture_output=True, text=True)
         wall = time.perf_counter() - started
-    c, t = result["counters"], result["timing"]
+        if proc.returncode != 0:
+            raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+        info = checkpoint_info(Path(tmp) / "run" / "last.pt")
+    c, cfg = info["counters"], info["config"]
+    agents = int(cfg["env"]["num_agents"])
     train_s = c["train_ms"] / 1000.0
-    agent_steps = c["frames"] * agents
     return {
         "preset": preset,
         "num_envs": num_envs,
         "overrides": settings,
         "agents": agents,
         "frames": c["frames"],
-        "agent_steps": agent_steps,
+        "iterations": c["iterations"],
         "lower_updates": c["lower_updates"],
         "upper_updates": c["upper_updates"],
         "upper_frames": c["upper_frames"],
-        "decisions": c["decisions"],
         "train_s": train_s,
-        "wall_s_with_setup": wall,
-        **{k: round(v, 3) for k, v in t.items()},
-        "collect_agent_steps_per_s": agent_steps / max(t["collect_s"], 1e-9),
-        "agent_steps_per_s": agent_steps / max(train_s, 1e-9),
+        "wall_s": wall,
+        "agent_steps_per_s": c["frames"] * agents / max(train_s, 1e-9),
         "lower_updates_per_s": c["lower_updates"] / max(train_s, 1e-9),
         "upper_updates_per_s": c["upper_updates"] / max(train_s, 1e-9),
     }
 
 
+def parse_sizes(text: str) -> list[str]:
+    """``default`` or ints >= 1, comma-separated; ValueError naming the flag otherwise."""
+    sizes = [s.strip() for s in text.split(",") if s.strip()]
+    if not sizes or any(s != "default" and (not s.isdigit() or int(s) < 1) for s in sizes):
+        raise ValueError(f"--num-envs must be comma-separated ints >= 1 or 'default', got {text!r}")
+    return sizes
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=90.0, help="training time per row")
-    parser.add_argument("--presets", default=",".join(PRESETS), help="comma-separated: paper,quickstart")
-    parser.add_argument("--num-envs", default="1,16,64", help="comma-separated B values (1 is the baseline)")
-    parser.add_argument("--steps", type=int, default=256, help="steps of each instance per batch")
+    parser.add_argument("--seconds", type=float, default=60.0, help="max_train_time_s of every row")
+    parser.add_argument("--presets", default="paper", help="comma-separated: paper,quickstart")
+    parser.add_argument("--num-envs", default="default,1,64", help="rows: 'default' (as shipped) or ints B")
+    parser.add_argument("--repeats", type=int, default=1, help="passes over the rows, alternating")
     parser.add_argument("--override", action="append", default=[], help="extra Hydra override")
     parser.add_argument("--json", default="benchmarks/results/train_throughput.json")
     args = parser.parse_args()
@@ -117,48 +124,38 @@ def main() -> None:
     if unknown:
         parser.error(f"unknown preset(s) {unknown}; choose from {sorted(PRESETS)}")
     try:
-        sizes = [int(b) for b in args.num_envs.split(",") if b]
-    except ValueError:
-        parser.error(f"--num-envs must be comma-separated ints, got {args.num_envs!r}")
-    if not sizes or min(sizes) < 1:
-        parser.error(f"--num-envs must be ints >= 1, got {args.num_envs!r}")
+        sizes = parse_sizes(args.num_envs)
+    except ValueError as err:
+        parser.error(str(err))
     if not args.seconds > 0:
         parser.error(f"--seconds must be positive, got {args.seconds}")
-    if args.steps < 1:
-        parser.error(f"--steps must be >= 1, got {args.steps}")
+    if args.repeats < 1:
+        parser.error(f"--repeats must be >= 1, got {args.repeats}")
     load_before = os.getloadavg()
     rows = []
-    for preset in presets:
-        base = None
-        for b in sizes:
-            row = run_variant(preset, b, args.steps, args.seconds, args.override)
-            base = row if b == 1 else base
-            for key in ("agent_steps_per_s", "collect_agent_steps_per_s"):
-                row[f"{key}_vs_b1"] = row[key] / base[key] if base else None
-            rows.append(row)
-            print(f"{preset} B={b}: {row['agent_steps_per_s']:.0f} agent-steps/s", file=sys.stderr)
+    for repeat in range(args.repeats):
+        for preset in presets:
+            first = None
+            for b in sizes:
+                row = {"repeat": repeat, **run_row(preset, b, args.seconds, args.override)}
+                first = first or row
+                row["vs_first"] = row["agent_steps_per_s"] / max(first["agent_steps_per_s"], 1e-9)
+                rows.append(row)
+                print(f"{preset} B={b}: {row['agent_steps_per_s']:.0f} agent-steps/s", file=sys.stderr)
     out = {
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "machine": {**machine_facts(), "load_before": load_before, "load_after": os.getloadavg()},
         "git": git_state(),
-        "settings": {"seconds": args.seconds, "steps": args.steps, "overrides": args.override},
+        "settings": {"seconds": args.seconds, "repeats": args.repeats, "overrides": args.override},
         "results": rows,
     }
-    print(
-        "| preset | B | frames | agent-steps/s (collected and learned) | vs B=1 | collection only | vs B=1 | "
-        "collect / lower / upper rollout / upper update s | COMA updates/s |"
-    )
-    print("|---|---:|---:|---:|---:|---:|---:|---|---:|")
+    print("| repeat | preset | B | frames | train s | agent-steps/s | vs first row | COMA / IQL updates/s |")
+    print("|---:|---|---|---:|---:|---:|---:|---|")
     for r in rows:
-        phases = " / ".join(
-            f"{r[k]:.1f}" for k in ("collect_s", "lower_update_s", "upper_rollout_s", "upper_update_s")
-        )
-        vs = [r[f"{k}_vs_b1"] for k in ("agent_steps_per_s", "collect_agent_steps_per_s")]
-        ratio = [f"{v:.1f}x" if v is not None else "-" for v in vs]
         print(
-            f"| {r['preset']} | {r['num_envs']} | {r['frames']} | {r['agent_steps_per_s']:.0f} | "
-            f"{ratio[0]} | {r['collect_agent_steps_per_s']:.0f} | {ratio[1]} | {phases} | "
-            f"{r['lower_updates_per_s']:.1f} |"
+            f"| {r['repeat']} | {r['preset']} | {r['num_envs']} | {r['frames']} | {r['train_s']:.1f} | "
+            f"{r['agent_steps_per_s']:.0f} | {r['vs_first']:.2f}x | "
+            f"{r['lower_updates_per_s']:.2f} / {r['upper_updates_per_s']:.1f} |"
         )
     if args.json:
         os.makedirs(os.path.dirname(args.json) or ".", exist_ok=True)

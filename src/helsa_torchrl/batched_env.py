@@ -27,7 +27,7 @@ from mapf_regions_env.envs.batched import BatchedCore
 from mapf_regions_env.envs.batched_options import BatchedLowLevelFn, BatchedOptionsCore
 from mapf_regions_env.envs.options import make_options_core
 from mapf_regions_env.envs.primitive import make_core
-from mapf_regions_env.simulator import METRIC_NAMES
+from mapf_regions_env.simulator import LIFELONG_METRIC_NAMES, METRIC_NAMES
 
 from .envs import GROUP, METRICS_PREFIX
 
@@ -106,7 +106,7 @@ class _BatchedLevelEnv(EnvBase):
             key: Unbounded(shape=(b, m), dtype=dtype, device=dev) for key, dtype in self.info_dtypes.items()
         }
         if self.metrics:
-            for name in METRIC_NAMES:
+            for name in (*METRIC_NAMES, *LIFELONG_METRIC_NAMES):  # every key of the core's metrics()
                 info[METRICS_PREFIX + name] = Unbounded(shape=(b, m), dtype=torch.float32, device=dev)
         group = {
             "observation": self._observation_spec(),

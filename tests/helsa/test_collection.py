@@ -9,6 +9,7 @@ import pytest
 import torch
 from torch import nn
 
+from helsa_torchrl.batched_env import BatchedMAPFEnv
 from helsa_torchrl.collection import collector_frames, learned_subgoals
 from helsa_torchrl.config import load_config, validate
 from helsa_torchrl.envs import GROUP
@@ -43,6 +44,24 @@ def test_frames_per_batch_rounds_to_the_envs_stepped_together():
                        "collector.backend=ray", "num_workers=2"])  # fmt: skip
     assert collector_frames(cfg) == 102 and not learned_subgoals(cfg)  # the workers: the env's route
     assert learned_subgoals(load_config(["+experiment=smoke"]))
+
+
+@pytest.mark.parametrize("experiment", ["paper", "coma", "coma_comm_flat"])
+def test_paper_collects_whole_episodes_on_one_batched_env_in_process(experiment, tmp_path):
+    """The fast path is the default: ``+experiment=paper`` (and the ablations built on it) step one
+    `BatchedMAPFEnv` of B instances in the training process, every batch one whole episode of each."""
+    cfg = load_config([f"+experiment={experiment}", *QUIET])
+    validate(cfg)
+    b, steps = int(cfg.num_envs), int(cfg.env.max_episode_steps)
+    assert b > 1 and cfg.num_workers == 0 and cfg.collector.backend == "local"
+    assert collector_frames(cfg) == cfg.algorithm.lower.frames_per_batch == b * steps
+    assert learned_subgoals(cfg) == bool(cfg.hierarchy)
+    run = build_run(cfg, tmp_path)
+    try:
+        assert isinstance(run.env, BatchedMAPFEnv) and tuple(run.env.batch_size) == (b,)
+        assert (run.env.core.meta_controller is run.meta) and ((run.meta is None) != bool(cfg.hierarchy))
+    finally:
+        run.close()
 
 
 def test_batched_collector_batch_is_envs_by_time_under_the_learned_upper_level(tmp_path):
