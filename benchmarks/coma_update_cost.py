@@ -37,7 +37,7 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import flop_registry
 
-from policy_decision_time import git_state, machine_facts
+from machine import git_state, machine_facts
 
 
 class CountFlops(TorchDispatchMode):

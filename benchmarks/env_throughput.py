@@ -68,8 +68,8 @@ APIS = ("pettingzoo", "joint", "gymnasium-make", "vector")
 DEFAULT_APIS = ("pettingzoo", "joint", "gymnasium-make")
 # The same scales, warm-up and memory reading as the POGEMA script (which imports nothing of ours).
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from machine import cpu_model  # noqa: E402
 from pogema_throughput import SCALES, WARMUP_STEPS, _peak_rss_mb  # noqa: E402
-from policy_decision_time import cpu_model  # noqa: E402
 
 
 def measure_once(map_size: int, api: str, steps: int, seed: int, num_envs: int = 1) -> dict:

@@ -75,14 +75,15 @@ def measure(args) -> dict:
     """One (scale, policy) run in this process; returns its row."""
     import numpy as np
 
+    from helsa_torchrl.decision import DecisionRule
     from helsa_torchrl.evaluate import checkpoint_policy, option_groups
+    from helsa_torchrl.malloc import retain_freed_memory
     from helsa_torchrl.models import set_torch_threads
-    from helsa_torchrl.modules import retain_freed_memory
     from mapf_regions_env import evaluate as harness
 
     retain_freed_memory()
     threads = set_torch_threads(1)
-    cfg, factory = checkpoint_policy(args.checkpoint, greedy=False)
+    cfg, factory = checkpoint_policy(args.checkpoint, rule=DecisionRule(greedy=False))
     case = harness.table_i_cases([args.scale], 1, args.seed)[0]
     options = dict(option_groups(cfg, [case])[0][1])
     options["max_episode_steps"] = args.warmup + args.steps + 1

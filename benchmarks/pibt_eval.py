@@ -32,10 +32,10 @@ import time
 
 import numpy as np
 
+from machine import cpu_model, git_state
 from mapf_regions_env.controllers import ShortestRoutePolicy
 from mapf_regions_env.evaluate import WHOLE_MAP, Policy, evaluate, table_i_cases
 from mapf_regions_env.planners import PIBTController
-from policy_decision_time import cpu_model, git_state
 
 SCALES = [40, 80, 160, 240, 320, 400]
 CASES = {40: 20, 80: 20, 160: 20, 240: 5, 320: 5, 400: 5}

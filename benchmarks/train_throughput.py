@@ -20,7 +20,7 @@ drift touches every row; compare ratios (``vs_first``: to the first row of the s
 Presets: ``paper`` (``+experiment=paper``) and ``quickstart`` (``+experiment=quickstart`` without its
 imitation phase and its marks, so only COMA fine-tuning is timed). Extra Hydra overrides for every
 row: ``--override key=value`` (repeatable). Output: a markdown table on stdout and ``--json`` with
-``date``, ``machine`` and ``git`` (from ``policy_decision_time.py``), the settings and one row per run.
+``date``, ``machine`` and ``git`` (from ``machine.py``), the settings and one row per run.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from policy_decision_time import git_state, machine_facts
+from machine import git_state, machine_facts
 
 NO_MARKS = ["model.priority_marks=false", "model.intent_marks=false"]  # imitation-only inputs
 PRESETS = {

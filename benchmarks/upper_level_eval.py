@@ -7,10 +7,10 @@ Run from the repository root (CHECKPOINT: a `+experiment=upper` or `pretrained` 
         --json benchmarks/results/upper_level_eval.json
 
 For each low level (`controller`: the checkpoint's actor, its moves decided by the checkpoint's own
-evaluation rule, `helsa_torchrl.evaluate.stored_decoding`; `pibt`: `PIBTController`) and each meta
+evaluation rule, `helsa_torchrl.evaluate.checkpoint_rule`; `pibt`: `PIBTController`) and each meta
 controller (`learned`: the checkpoint's Q network, masked argmax; `learned_no_return`: the same,
 with a choice straight back into the region the agent came from replaced by the shortest route's
-(`HELSAPolicy(no_return=True)`); `shortest_route`:
+(`DecisionRule(no_return=True)`); `shortest_route`:
 `ShortestRoutePolicy`; `congestion`: `CongestionAwarePolicy`), the harness
 (`mapf_regions_env.evaluate.evaluate`) runs the same generated cases (seeds `--seed` + k) with the
 checkpoint's env settings (10x10 regions, FoV 11). torch is seeded with each case's seed, so a row
@@ -31,12 +31,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from helsa_torchrl.evaluate import checkpoint_policy, eval_env_options, stored_decoding
+from helsa_torchrl.evaluate import checkpoint_policy, checkpoint_rule, eval_env_options
 from helsa_torchrl.models import load_helsa_policy, set_torch_threads
+from machine import cpu_model, git_state
 from mapf_regions_env.controllers import CongestionAwarePolicy, ShortestRoutePolicy
 from mapf_regions_env.evaluate import Policy, evaluate, table_i_cases
 from mapf_regions_env.planners import PIBTController
-from policy_decision_time import cpu_model, git_state
 
 METAS = ("learned", "learned_no_return", "shortest_route", "congestion")
 LOWS = ("controller", "pibt")
@@ -59,8 +59,8 @@ class MetaOverLow:
         helsa = None
         learned = self.meta.startswith("learned")
         if learned or self.low == "controller":
-            rule = stored_decoding(self.checkpoint, no_return=self.meta == "learned_no_return")
-            helsa = load_helsa_policy(self.checkpoint, seed=seed, **rule)
+            rule = checkpoint_rule(self.checkpoint, no_return=self.meta == "learned_no_return")
+            helsa = load_helsa_policy(self.checkpoint, seed=seed, rule=rule)
         if learned:
             meta = helsa.meta
         else:

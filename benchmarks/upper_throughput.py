@@ -27,7 +27,7 @@ import os
 import sys
 import tempfile
 
-from policy_decision_time import git_state, machine_facts
+from machine import git_state, machine_facts
 
 BASE = ["+experiment=pretrained", "device=cpu", "eval_after_train=false", "checkpoint_interval=0"]
 BASE += ["algorithm.upper.learning_starts=1000000000"]  # collection alone: no IQL update

@@ -6,7 +6,7 @@
 # (algorithm.upper.margin_coef; not in the paper): every decision is labelled with the route's
 # choices, as PIBT labels every state for the controller, and TD on F may move the Q network off them
 # where that pays. At evaluation the Q network decides, except that a choice straight back into the
-# region the agent came from becomes the route's (eval_no_return; not in the paper), stored as the
+# region the agent came from becomes the route's (decision.no_return; not in the paper), stored as the
 # checkpoint's decision rule.
 #   OMP_NUM_THREADS=1 python -m helsa_torchrl.train +experiment=pretrained       # above the shipped controller
 # From scratch, the controller first (its run's policy file then replaces the shipped one):
@@ -28,7 +28,8 @@ max_train_time_s: 1200
 eval_after_train: true
 eval_cases: 20
 eval_scales: [80]
-eval_no_return: true            # a choice back into the region left becomes the route's
+decision:
+  no_return: true               # a choice back into the region left becomes the route's
 
 env:
   map_size: 80

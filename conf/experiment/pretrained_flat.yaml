@@ -26,8 +26,9 @@ eval_after_train: true
 eval_cases: 20
 eval_scales: [40, 80]
 eval_seed: 1000000              # case k uses eval_seed + k; training episodes use other seeds
-eval_greedy: false              # sampled moves
-eval_occupied_penalty: 6        # the quickstart's decoding (conf/experiment/quickstart.yaml)
+decision:
+  greedy: false                 # sampled moves
+  occupied_penalty: 6           # the quickstart's decoding (conf/experiment/quickstart.yaml)
 
 env:
   reward_mode: individual       # paper: team

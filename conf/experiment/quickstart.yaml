@@ -44,8 +44,9 @@ eval_after_train: true
 eval_cases: 20
 eval_scales: [40, 80]
 eval_seed: 1000000              # case k uses eval_seed + k; training episodes use other seeds
-eval_greedy: false              # sampled moves (documented above)
-eval_occupied_penalty: 6        # moves into cells the agent sees occupied or a higher-priority
+decision:
+  greedy: false                 # sampled moves (documented above)
+  occupied_penalty: 6           # moves into cells the agent sees occupied or a higher-priority
                                 # neighbour claims lowered (docs/experiments.md)
 
 env:

@@ -26,7 +26,8 @@ eval_after_train: false         # benchmarks/upper_level_eval.py compares the me
 eval_cases: 5
 eval_scales: [160, 240, 320, 400]
 eval_seed: 1000000
-eval_greedy: false              # sampled moves, as the controller was evaluated
+decision:
+  greedy: false                 # sampled moves, as the controller was evaluated
 
 env:
   map_size: 80

@@ -57,6 +57,7 @@ from torch import nn
 from torch.optim import Optimizer
 
 from .checkpoints import resolve_checkpoint
+from .legacy import migrate_config
 
 FORMAT = "helsa-checkpoint"
 VERSION = 1
@@ -284,7 +285,7 @@ def load_checkpoint(
         _set_rng_state(rng, np_generator)
     return {
         "counters": dict(data["counters"]),
-        "config": data["config"],
+        "config": _config(data),
         "extra": data["extra"],
         "created": data.get("created"),
         "torch_version": data.get("torch_version"),
@@ -301,7 +302,7 @@ def checkpoint_info(path: str | os.PathLike) -> dict[str, Any]:
     data = _read(path, "cpu")
     return {
         "counters": dict(data["counters"]),
-        "config": data["config"],
+        "config": _config(data),
         "extra": data["extra"],
         "modules": sorted(data["modules"]),
         "optimizers": sorted(data["optimizers"]),
@@ -315,6 +316,11 @@ def checkpoint_info(path: str | os.PathLike) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------------------ reading
+def _config(data: dict[str, Any]) -> dict[str, Any] | None:
+    """The stored training config, an older file's keys renamed (`decision.migrate_config`)."""
+    return None if data["config"] is None else migrate_config(data["config"])
+
+
 def _read(path: Path, map_location: str | torch.device) -> dict[str, Any]:
     if not path.is_file():
         raise ValueError(f"checkpoint {path}: no such file")

@@ -39,10 +39,11 @@ from omegaconf import DictConfig, OmegaConf
 from mapf_regions_env.config import INVALID_SUBGOAL, EnvConfig, OptionsConfig
 
 from .checkpoints import resolve_checkpoint
+from .decision import DecisionRule
+from .legacy import migrate_config
 
 CONFIG_NAME = "config"
 LOGGERS = ("csv", "tensorboard", "wandb")
-SHIELDS = ("pibt",)  # evaluation-time collision shields (`shield=null`: none)
 OPTIMIZERS = ("rmsprop", "adam")
 TARGET_UPDATES = ("soft", "hard")
 CRITIC_LOSSES = ("l2", "smooth_l1", "l1")
@@ -90,6 +91,11 @@ EnvSchema = _derive_schema(
 )
 
 
+DecisionSchema = _derive_schema(
+    "DecisionSchema", "The decision rule (`helsa_torchrl.decision.DecisionRule`).", DecisionRule
+)
+
+
 @dataclass
 class LowerLevelSchema:
     """COMA for the lower-level controller. Paper: actor and critic with RMSProp, lr 1e-3, alpha 0.99.
@@ -100,20 +106,20 @@ class LowerLevelSchema:
     `num_epochs` times.
     """
 
-    optimizer: str = "rmsprop"
-    lr: float = 1e-3
-    critic_lr: float = 1e-3
-    rmsprop_alpha: float = 0.99
-    rmsprop_eps: float = 1e-5
-    gamma: float = 0.99
-    td_lambda: float = 0.8
-    entropy_coef: float = 0.01
+    optimizer: str = "rmsprop"  # paper: RMSProp for actor and critic (rmsprop | adam)
+    lr: float = 1e-3  # paper
+    critic_lr: float = 1e-3  # paper
+    rmsprop_alpha: float = 0.99  # paper ("decay rate")
+    rmsprop_eps: float = 1e-5  # not in the paper
+    gamma: float = 0.99  # not in the paper for the lower level
+    td_lambda: float = 0.8  # not in the paper
+    entropy_coef: float = 0.01  # not in the paper
     actor_loss: str = "sampled"  # COMA's -A log pi(a); "expected": all-action estimator (not in the paper)
-    critic_loss: str = "l2"
-    target_update: str = "hard"
+    critic_loss: str = "l2"  # l2 | smooth_l1 | l1
+    target_update: str = "hard"  # hard: a copy every target_update_interval critic updates; soft: Polyak
     tau: float = 0.005
     target_update_interval: int = 200
-    frames_per_batch: int = 1024
+    frames_per_batch: int = 1024  # 4 episodes of 256 steps
     minibatch_size: int = 1024
     num_epochs: int = 1
     max_grad_norm: float = 10.0
@@ -133,19 +139,19 @@ class UpperLevelSchema:
     every decision is labelled for (the route is known at every state, as PIBT is for the lower level).
     """
 
-    optimizer: str = "adam"
-    lr: float = 5e-4
+    optimizer: str = "adam"  # not in the paper
+    lr: float = 5e-4  # not in the paper
     rmsprop_alpha: float = 0.99
-    batch_size: int = 32
-    n_steps: int = 2
-    gamma: float = 0.99
+    batch_size: int = 32  # paper
+    n_steps: int = 2  # paper: 2-step TD (Eq. 4)
+    gamma: float = 0.99  # paper
     buffer_size: int = 100_000
     learning_starts: int = 1_000
     per_alpha: float = 0.6
     per_beta: float = 0.4
     eps_start: float = 1.0
     eps_end: float = 0.05
-    eps_anneal_steps: int = 50_000
+    eps_anneal_steps: int = 50_000  # upper-level decisions
     target_update_interval: int = 200
     double_dqn: bool = True
     max_grad_norm: float = 10.0
@@ -181,9 +187,9 @@ class ImitationSchema:
     `dagger_rounds` rounds then let the actor (sampling) drive `dagger_episodes` episodes each, the
     expert labelling every state it visits, followed by `dagger_epochs` more passes over the buffer;
     `dagger_driver` = `eval` samples the driver's moves with the run's evaluation rule
-    (`eval_temperature`, `eval_occupied_penalty`), so DAgger labels the states the evaluated policy
-    visits, `sampled` from the plain logits. `dead_end_swaps` = k > 0 plants k agent pairs that must
-    swap out of a dead-end corridor into every imitation episode's map (its last 2k agents;
+    (``decision.temperature``, ``decision.occupied_penalty``), so DAgger labels the states the
+    evaluated policy visits, `sampled` from the plain logits. `dead_end_swaps` = k > 0 plants k agent
+    pairs that must swap out of a dead-end corridor into every imitation episode's map (its last 2k agents;
     `mapf_regions_env.instances.plant_dead_end_swaps`), a situation random maps seldom produce.
     `mix` (items `{family, map_size, num_agents}`, `MixItemSchema`): imitation episode k draws its
     map from the k-th item, round robin (`family_instance`), under the run's other env options;
@@ -286,11 +292,7 @@ class TrainConfig:
     eval_scales: list[int] = field(default_factory=lambda: [40, 80, 160, 240, 320, 400])
     eval_seed: int = 1_000_000  # case k of a scale uses eval_seed + k, away from training seeds
     eval_workers: int = 1  # evaluation processes (mapf_regions_env.evaluate workers)
-    eval_greedy: bool = True  # argmax moves at evaluation; false samples them (seeded per case)
-    eval_temperature: float = 1.0  # sampled moves: logits / temperature (> 1: flatter)
-    eval_occupied_penalty: float = 0.0  # >0: moves into cells the agent sees occupied lose this much logit
-    eval_no_return: bool = False  # learned upper level: a choice back into `came_from` -> the route's
-    shield: str | None = None  # helsa_torchrl.evaluate: "pibt" resolves the actor's moves conflict-free
+    decision: DecisionSchema = field(default_factory=DecisionSchema)  # how the learned policy decides
     suite: str | None = None  # helsa_torchrl.evaluate: a harness benchmark suite (`dense`), not Table I
     instances: str | None = None  # helsa_torchrl.evaluate: a MovingAI .map/.scen folder, not Table I
     instances_agents: int | None = None  # the first k agents of each .scen (None: all of them)
@@ -374,8 +376,11 @@ def config_to_dict(cfg: DictConfig | TrainConfig) -> dict[str, Any]:
 
 
 def config_from_dict(data: dict[str, Any] | DictConfig) -> DictConfig:
-    """The inverse of `config_to_dict`, type-checked against `TrainConfig` (unknown keys raise)."""
-    return OmegaConf.merge(OmegaConf.structured(TrainConfig), data)  # type: ignore[return-value]
+    """The inverse of `config_to_dict`, type-checked against `TrainConfig` (unknown keys raise); an
+    older file's decision-rule keys move into ``decision`` (`decision.migrate_config`)."""
+    if isinstance(data, DictConfig):
+        data = OmegaConf.to_container(data, resolve=True)  # type: ignore[assignment]
+    return OmegaConf.merge(OmegaConf.structured(TrainConfig), migrate_config(data))  # type: ignore[return-value]
 
 
 # -------------------------------------------------------------------------------------- validation
@@ -430,9 +435,10 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
     at_least("checkpoint_interval", cfg.checkpoint_interval, 0)
     at_least("eval_cases", cfg.eval_cases, 1)
     at_least("eval_workers", cfg.eval_workers, 1)
-    if not (_is_number(cfg.eval_occupied_penalty) and 0 <= cfg.eval_occupied_penalty < math.inf):
-        bad("eval_occupied_penalty", cfg.eval_occupied_penalty, "must be a finite number >= 0")
-    positive("eval_temperature", cfg.eval_temperature)
+    try:
+        DecisionRule.of(cfg.decision)
+    except ValueError as err:
+        errors.append(f"decision.{err}")
     one_of("logger", cfg.logger, LOGGERS)
     one_of("meta_controller", cfg.meta_controller, META_CONTROLLERS)
     if not (isinstance(cfg.device, str) and _DEVICE.match(cfg.device)):
@@ -454,8 +460,6 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
             bad("algorithm.imitation.episodes", episodes, "must be 0 with lower_checkpoint")
         if cfg.algorithm.upper.total_episodes == 0 and cfg.max_train_time_s is None:
             bad("algorithm.upper.total_episodes", 0, "0 needs max_train_time_s with lower_checkpoint")
-    if cfg.shield is not None:
-        one_of("shield", cfg.shield, SHIELDS)
     if cfg.instances is not None:
         folder = Path(str(cfg.instances))
         if not folder.is_dir():
@@ -470,8 +474,13 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
         one_of("suite", cfg.suite, tuple(SUITES))
         if cfg.instances is not None:
             bad("suite", cfg.suite, "goes without instances (each replaces Table I)")
-    if cfg.eval_after_train and not cfg.eval_scales:
-        bad("eval_scales", list(cfg.eval_scales), "must not be empty with eval_after_train")
+    if cfg.eval_after_train:
+        from mapf_regions_env.instances import TABLE_I
+
+        if not cfg.eval_scales or not set(cfg.eval_scales) <= set(TABLE_I):
+            example = ",".join(str(side) for side in sorted(TABLE_I))
+            rule = f"must be Table I scales with eval_after_train, e.g. eval_scales=[{example}]"
+            bad("eval_scales", list(cfg.eval_scales), rule)
 
     # env (reusing the env's own checks)
     env = cfg.env

@@ -44,8 +44,7 @@ Speed: the stock `PettingZooWrapper` works agent by agent in Python (spec indexi
 ``torch.tensor`` per agent and info value), which costs far more than the env's own step. The
 factories therefore build `StackedPettingZooWrapper`, a subclass that fills the same tensordict from
 the env's stacked arrays (``reset_arrays`` / ``step_arrays``), one copy per key, with identical
-output (tested leaf by leaf against the stock wrapper); docs/benchmarks.md has the timing
-(`benchmarks/torchrl_wrapper_step.py`).
+output (tested leaf by leaf against the stock wrapper).
 """
 
 from __future__ import annotations

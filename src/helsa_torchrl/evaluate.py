@@ -8,15 +8,15 @@ training config (`conf/config.yaml`)::
     python -m helsa_torchrl.evaluate checkpoint=pretrained                       # the shipped model
     python -m helsa_torchrl.evaluate checkpoint=PATH eval_scales=[40,80] eval_cases=5 eval_workers=2
     python -m helsa_torchrl.evaluate -m checkpoint=PATH env.region_size=6,8,10,12,14   # Fig. 5's study
-    python -m helsa_torchrl.evaluate checkpoint=PATH shield=pibt                 # conflict-free moves
+    python -m helsa_torchrl.evaluate checkpoint=PATH decision.shield=pibt        # conflict-free moves
     python -m helsa_torchrl.evaluate checkpoint=PATH instances=DIR instances_agents=16   # MovingAI
     python -m helsa_torchrl.evaluate checkpoint=PATH suite=dense eval_cases=32   # the dense benchmark
 
 `checkpoint=NAME` (no path separator or suffix) is a checkpoint shipped with the package
 (`helsa_torchrl.checkpoints`; ``python -m helsa_torchrl.checkpoints`` lists them); its rows are
-labelled with that name, a file's with its run's name. Moves are decided by the checkpoint's own rule
-(its ``eval_greedy``, ``eval_temperature`` and ``eval_occupied_penalty``: what it was evaluated with
-after training), each unless given on the command line.
+labelled with that name, a file's with its run's name. Moves are decided by the checkpoint's own
+`DecisionRule` (what it was evaluated with after training), each ``decision.*`` field unless given on
+the command line.
 
 `env.*` overrides given on the command line replace the checkpoint's env settings (e.g. the region size
 of the partition); all other env settings stay the checkpoint's. Cases are Table I's scales, case k of
@@ -31,7 +31,7 @@ Hydra run folder), and prints the table.
 `suite=dense` replaces Table I by the harness's dense suite (POGEMA's benchmark protocol,
 `mapf_regions_env.evaluate.DENSE_SUITE`: `eval_cases` per row, seeded `eval_seed + k`) and writes
 the suite's summary (CSR, ISR, the published figures beside each row).
-`shield=pibt` (off by default) runs the learned moves through the PIBT collision shield
+`decision.shield=pibt` (off by default) runs the learned moves through the PIBT collision shield
 (`HELSAPolicy`); the policy column then ends in `:pibt-shielded`, so shielded and unshielded rows
 stand apart.
 
@@ -40,9 +40,9 @@ every scale, so its cases run scale by scale with `region_size` = the map side. 
 on the command line runs any checkpoint under the hierarchy with that upper level (a flat one with
 `meta_controller=shortest_route`: its controller follows the region route's subgoals, regions of the
 checkpoint's `env.region_size`; the policy column then ends in `:shortest_route`).
-`eval_greedy=false eval_temperature=1.5` samples from the logits divided by 1.5;
-`eval_greedy=false eval_occupied_penalty=2` samples moves with the logits of moves into cells the
-agent sees occupied (or, with the priority marks, a higher-priority neighbour claims) lowered by 2
+`decision.greedy=false decision.temperature=1.5` samples from the logits divided by 1.5;
+`decision.greedy=false decision.occupied_penalty=2` samples moves with the logits of moves into cells
+the agent sees occupied (or, with the priority marks, a higher-priority neighbour claims) lowered by 2
 (its own observation, not a shield).
 """
 
@@ -62,36 +62,21 @@ from mapf_regions_env import evaluate as harness
 
 from . import cli
 from .checkpoints import is_name, resolve_checkpoint
-from .config import (
-    META_CONTROLLERS,
-    SHIELDS,
-    conf_dir,
-    config_from_dict,
-    env_kwargs,
-    resolve_out_dir,
-    validate,
-)
+from .config import META_CONTROLLERS, conf_dir, config_from_dict, env_kwargs, resolve_out_dir, validate
+from .decision import DecisionRule, stored_rule
 
 __all__ = [
     "checkpoint_policy",
-    "decoding_suffix",
+    "checkpoint_rule",
     "eval_env_options",
     "evaluate_checkpoint",
     "main",
     "model_name",
     "option_groups",
     "policy_label",
-    "stored_decoding",
     "subgoal_success_rate",
 ]
 
-# the training config's decision-rule fields -> (checkpoint_policy's argument, type, default)
-DECODING = {
-    "eval_greedy": ("greedy", bool, True),
-    "eval_temperature": ("temperature", float, 1.0),
-    "eval_occupied_penalty": ("occupied_penalty", float, 0.0),
-    "eval_no_return": ("no_return", bool, False),
-}
 # fields a case (its generated instance and Table I's episode limit) fixes, not the environment options
 _INSTANCE_FIELDS = ("map_size", "num_agents", "obstacle_density", "max_episode_steps")
 
@@ -113,23 +98,16 @@ def evaluate_checkpoint(
     env_overrides: Mapping[str, Any] | None = None,
     out_dir: str | os.PathLike | None = None,
     progress: bool = True,
-    greedy: bool = True,
-    shield: str | None = None,
+    rule: DecisionRule | None = None,
     instances: str | os.PathLike | None = None,
     instances_agents: int | None = None,
-    occupied_penalty: float = 0.0,
     meta_controller: str | None = None,
-    temperature: float = 1.0,
-    no_return: bool = False,
     suite: str | None = None,
 ) -> tuple[list[dict[str, Any]], str]:
     """Evaluate a checkpoint's `HELSAPolicy` on `cases` Table I cases per scale; returns (rows, table).
 
-    `greedy` False samples the controller's moves (torch seeded with each case's seed, so the rows
-    do not depend on `workers`) instead of taking the argmax. `shield="pibt"` resolves them into
-    conflict-free moves. `temperature` divides the sampled moves' logits; `occupied_penalty` > 0
-    lowers the logits of moves into cells the agent sees occupied and `no_return` keeps a learned
-    upper level from sending an agent straight back (`HELSAPolicy`). `meta_controller`
+    `rule` decides (None: the checkpoint's own `DecisionRule`); sampled moves are seeded with each
+    case's seed, so the rows do not depend on `workers`. `meta_controller`
     (``"shortest_route"`` / ``"learned"``) runs the checkpoint under the hierarchy with that upper
     level, also a flat one (its controller then follows the region route's subgoals). `instances` (a
     MovingAI folder) replaces `scales` / `cases` by one case per ``.scen`` with its first
@@ -147,15 +125,7 @@ def evaluate_checkpoint(
     if instances is not None:  # the folder is read (and checked) before any work
         case_list = harness.movingai_cases(instances, instances_agents, seed)
     cfg, factory = checkpoint_policy(
-        checkpoint,
-        env_overrides=env_overrides,
-        greedy=greedy,
-        shield=shield,
-        workers=workers,
-        occupied_penalty=occupied_penalty,
-        meta_controller=meta_controller,
-        temperature=temperature,
-        no_return=no_return,
+        checkpoint, env_overrides=env_overrides, rule=rule, workers=workers, meta_controller=meta_controller
     )
     if case_list is None:
         case_list = harness.table_i_cases([int(s) for s in scales], cases, seed)
@@ -173,25 +143,21 @@ def evaluate_checkpoint(
 def checkpoint_policy(
     checkpoint: str | os.PathLike,
     env_overrides: Mapping[str, Any] | None = None,
-    greedy: bool = True,
-    shield: str | None = None,
+    rule: DecisionRule | None = None,
     workers: int = 1,
     flat: bool = False,
-    occupied_penalty: float = 0.0,
     meta_controller: str | None = None,
-    temperature: float = 1.0,
-    no_return: bool = False,
 ) -> tuple[DictConfig, Any]:
-    """(the checkpoint's config with `env_overrides` applied, its picklable policy factory); `flat`
-    evaluates a hierarchical checkpoint with the whole map as one region (Table III, w/o hierarchy),
-    `meta_controller` any checkpoint under the hierarchy with that upper level; `no_return` applies
-    to a learned upper level only (off, and not in the label, under any other). Reads only the
-    checkpoint's config; the networks load in the factory."""
+    """(the checkpoint's config with `env_overrides` applied, its picklable policy factory); `rule`
+    decides (None: the checkpoint's own), its ``no_return`` under a learned upper level only (off, and
+    not in the label, under any other); `flat` evaluates a hierarchical checkpoint with the whole map
+    as one region (Table III, w/o hierarchy), `meta_controller` any checkpoint under the hierarchy with
+    that upper level. Reads only the checkpoint's config; the networks load in the factory."""
     from .checkpoint import checkpoint_info
     from .models import CheckpointPolicyFactory, meta_mode
 
-    if shield not in (None, *SHIELDS):
-        raise ValueError(f"shield must be None or one of {list(SHIELDS)}, got {shield!r}")
+    if rule is not None and not isinstance(rule, DecisionRule):
+        raise ValueError(f"rule must be a DecisionRule, got {rule!r}")
     info = checkpoint_info(checkpoint)
     if info["config"] is None:
         raise ValueError(f"checkpoint {checkpoint} stores no config: cannot rebuild its networks")
@@ -209,20 +175,16 @@ def checkpoint_policy(
         cfg.hierarchy, cfg.meta_controller = True, meta_controller
     if flat:
         cfg.hierarchy = False
-    no_return = bool(no_return) and meta_mode(cfg) == "learned"  # a rule for the Q network's choices only
+    rule = stored_rule(info["config"]) if rule is None else rule
+    if meta_mode(cfg) != "learned":  # a rule for the Q network's choices only
+        rule = rule.replace(no_return=False)
     factory = CheckpointPolicyFactory(
         str(resolve_checkpoint(checkpoint).resolve()),
-        name=policy_label(
-            model_name(checkpoint, cfg), greedy, shield, occupied_penalty, temperature, no_return
-        )
+        name=policy_label(model_name(checkpoint, cfg), rule)
         + (f":{meta_controller}" if meta_controller else ""),
-        greedy=greedy,
+        rule=rule,
         processes=workers,
-        shield=shield,
-        occupied_penalty=occupied_penalty,
         meta_controller=meta_controller,
-        temperature=temperature,
-        no_return=no_return,
     )
     return cfg, factory
 
@@ -233,52 +195,18 @@ def model_name(checkpoint: str | os.PathLike, cfg: DictConfig | dict[str, Any]) 
     return os.fspath(checkpoint) if is_name(checkpoint) else str(cfg.get("name", "helsa"))
 
 
-def policy_label(
-    name: str,
-    greedy: bool = True,
-    shield: str | None = None,
-    occupied_penalty: float = 0.0,
-    temperature: float = 1.0,
-    no_return: bool = False,
-) -> str:
-    """The CSV's ``policy`` value of a checkpoint: ``helsa:<name>`` (`model_name`), then `decoding_suffix`."""
-    return f"helsa:{name}" + decoding_suffix(greedy, shield, occupied_penalty, temperature, no_return)
+def policy_label(name: str, rule: DecisionRule | None = None) -> str:
+    """The CSV's ``policy`` value of a checkpoint: ``helsa:<name>`` (`model_name`), then the rule's
+    `DecisionRule.label`."""
+    return f"helsa:{name}" + (rule or DecisionRule()).label()
 
 
-def decoding_suffix(
-    greedy: bool = True,
-    shield: str | None = None,
-    occupied_penalty: float = 0.0,
-    temperature: float = 1.0,
-    no_return: bool = False,
-) -> str:
-    """The decision rule as a label's tail: ``:sampled`` (``:sampled-T<t>`` at a temperature other than
-    1), ``:occupied-<penalty>``, ``:no-return`` and ``:<shield>-shielded`` where those apply ("" for
-    plain argmax)."""
-    label = ""
-    if not greedy:
-        label += ":sampled" + (f"-T{temperature:g}" if temperature != 1 else "")
-    label += f":occupied-{occupied_penalty:g}" if occupied_penalty else ""
-    label += ":no-return" if no_return else ""
-    return label + (f":{shield}-shielded" if shield else "")
-
-
-def stored_decoding(checkpoint: str | os.PathLike, **given: Any) -> dict[str, Any]:
-    """The decision rule `checkpoint` was evaluated with after training (its config's ``eval_greedy``,
-    ``eval_temperature``, ``eval_occupied_penalty`` and ``eval_no_return``; the defaults where an older
-    file lacks one), as the keyword arguments ``greedy`` / ``temperature`` / ``occupied_penalty`` /
-    ``no_return`` of `checkpoint_policy`;
-    each of those in `given` that is not None replaces the stored one."""
+def checkpoint_rule(checkpoint: str | os.PathLike, **given: Any) -> DecisionRule:
+    """The `DecisionRule` `checkpoint` was evaluated with after training, each field of `given` that
+    is not None in its place."""
     from .checkpoint import checkpoint_info
 
-    stored = checkpoint_info(checkpoint)["config"] or {}
-    rule = {}
-    for key, (arg, kind, default) in DECODING.items():
-        value = given.pop(arg, None)
-        rule[arg] = kind(stored.get(key, default) if value is None else value)
-    if given:
-        raise ValueError(f"unknown decision-rule argument(s) {sorted(given)}; known: {sorted(rule)}")
-    return rule
+    return stored_rule(checkpoint_info(checkpoint)["config"]).replace(**given)
 
 
 def option_groups(cfg: DictConfig, cases: Sequence[harness.Case]) -> list[tuple[list, dict[str, Any]]]:
@@ -356,15 +284,14 @@ def _env_overrides_from_command_line(cfg: DictConfig) -> dict[str, Any]:
     }
 
 
-def _decoding(cfg: DictConfig) -> dict[str, Any]:
-    """``eval_greedy`` / ``eval_temperature`` / ``eval_occupied_penalty`` / ``eval_no_return`` each as
-    given on the command line, else the checkpoint's own (the decision rule it was evaluated with
-    after training, e.g. sampled moves for the imitation policies), as `checkpoint_policy`'s keyword
-    arguments."""
-    given = _command_line_keys()
-    return stored_decoding(
-        cfg.checkpoint, **{arg: cfg[key] for key, (arg, _, _) in DECODING.items() if key in given}
-    )
+def _rule(cfg: DictConfig) -> DecisionRule:
+    """The checkpoint's own `DecisionRule` (what it was evaluated with after training, e.g. sampled
+    moves for the imitation policies), with each ``decision.*`` field given on the command line."""
+    given = {key.split(".", 1)[1] for key in _command_line_keys() if key.startswith("decision.")}
+    if "decision" in _command_line_keys():
+        given = set(cfg.decision.keys())
+    stored = checkpoint_rule(cfg.checkpoint).as_dict()
+    return DecisionRule.of({**stored, **{key: cfg.decision[key] for key in given}})
 
 
 def _meta_controller_from_command_line() -> str | None:
@@ -385,8 +312,8 @@ def _hydra_main(cfg: DictConfig) -> None:
     validate(cfg)
     if cfg.instances is None and cfg.suite is None:
         check_scales(list(cfg.eval_scales))
+    from .malloc import retain_freed_memory
     from .models import set_torch_threads
-    from .modules import retain_freed_memory
 
     retain_freed_memory()
     set_torch_threads(cfg.eval_workers)
@@ -399,12 +326,11 @@ def _hydra_main(cfg: DictConfig) -> None:
         workers=int(cfg.eval_workers),
         env_overrides=_env_overrides_from_command_line(cfg),
         out_dir=out,
-        shield=cfg.shield,
+        rule=_rule(cfg),
         instances=cfg.instances,
         instances_agents=cfg.instances_agents,
         suite=cfg.suite,
         meta_controller=_meta_controller_from_command_line(),
-        **_decoding(cfg),
     )
     print(table)
     print(f"rows: {out / 'results.csv'} ({len(rows)} cases)", file=sys.stderr)

@@ -46,7 +46,8 @@ from mapf_regions_env.planners import (
 )
 
 from .checkpoint import checkpoint_info, load_checkpoint
-from .config import SHIELDS, config_from_dict
+from .config import config_from_dict
+from .decision import DecisionRule, stored_rule
 from .modules.policy import (
     GROUP,
     PRIMITIVE_OBS,
@@ -273,7 +274,9 @@ class LearnedMetaController:
             from mapf_regions_env.routing import shortest_route
 
             batch = hasattr(core, "instance_core")
-            actions[bad] = core.route_choice(agents[bad])[0] if batch else shortest_route(core, agents[bad])
+            actions[bad] = (
+                core.next_route_step(agents[bad])[0] if batch else shortest_route(core, agents[bad])
+            )
         if self.record:
             t = int(core.sim.t) if hasattr(core, "sim") else -1  # a batch has a clock per instance
             self.records.append(Decision(t, agents.copy(), obs, actions.copy(), greedy))
@@ -318,14 +321,6 @@ class LearnedMetaController:
         return records
 
 
-def check_decoding(name: str, value: Any, positive: bool = False) -> float:
-    """`value` as a finite float >= 0 (> 0 with `positive`), or a ValueError naming `name`."""
-    number = isinstance(value, (int, float)) and not isinstance(value, bool)
-    if not (number and np.isfinite(value) and (value > 0 if positive else value >= 0)):
-        raise ValueError(f"{name} must be a finite number {'>' if positive else '>='} 0, got {value!r}")
-    return float(value)
-
-
 def decoding_logits(
     logits: torch.Tensor, agents: torch.Tensor, temperature: float = 1.0, occupied_penalty: float = 0.0
 ) -> torch.Tensor:
@@ -343,20 +338,19 @@ class HELSAPolicy:
     upper Q network (``meta_mode="learned"``), the env's shortest region route (``"shortest_route"``)
     or 0 = the goal vertex (``"goal"``, the flat ablation, where every agent is in its goal region).
     With ``needs_subgoal`` (M,) in `obs` (the harness adds it) the Q network runs only on those agents
-    and the other entries are 0 (the env ignores them). ``no_return=True`` (off by default; not in the
-    paper): a learned choice straight back into the region the agent came from (``came_from``) becomes
-    the shortest region route's choice, so two regions whose Q values point at each other cannot keep
-    an agent shuttling between them.
+    and the other entries are 0 (the env ignores them). `rule` (a `DecisionRule`, the plain argmax by
+    default) decides: with ``no_return`` a learned choice straight back into the region the agent came
+    from (``came_from``) becomes the shortest region route's choice, so two regions whose Q values
+    point at each other cannot keep an agent shuttling between them.
     ``low_level(obs)``: primitive observations plus ``position`` (M, 2) -> (M,) moves from the COMA
-    actor: the masked argmax (``greedy=True``, with the communication's hard gates deterministic) or a
-    sample (``greedy=False``, as during training; draws from torch's global generator).
-    ``shield="pibt"`` (off by default) hands the actor's move probabilities to
+    actor: the masked argmax (``rule.greedy``, with the communication's hard gates deterministic) or a
+    sample (as during training; draws from torch's global generator) from the logits divided by
+    ``rule.temperature``. ``rule.shield = "pibt"`` hands the actor's move probabilities to
     `mapf_regions_env.planners.PIBTShield` (seeded with `seed`), which turns them into moves without
     vertex or swap conflicts; a sampled move is ranked first, then the others by probability.
-    ``temperature`` (1 by default) divides the logits of sampled moves (> 1: flatter). ``occupied_penalty``
-    > 0 (0 by default) first lowers the logit of every move into a cell the agent sees occupied by that
-    much (`occupied_move_logits`: the agent's own observation only, not a shield); with the marks, also
-    into a cell a higher-priority neighbour claims (occupied now or claimed next: either can collide).
+    ``rule.occupied_penalty`` > 0 first lowers the logit of every move into a cell the agent sees
+    occupied by that much (`occupied_move_logits`: the agent's own observation only, not a shield);
+    with the marks, also into a cell a higher-priority neighbour claims (occupied now or claimed next).
     ``priority_marks`` (a checkpoint's ``model.priority_marks``) marks the agents channel with PIBT's
     priorities (`mapf_regions_env.planners.priority_marks`): ``obs["priority"]`` (M,) where given
     (imitation passes the expert's), else the policy's own `PriorityTracker` (seeded with `seed`).
@@ -371,39 +365,31 @@ class HELSAPolicy:
         actor: ProbabilisticActor,
         qnet: TensorDictModule | None = None,
         meta_mode: str = "learned",
-        greedy: bool = True,
+        rule: DecisionRule | None = None,
         seed: int | None = 0,
         device: str | torch.device = "cpu",
-        shield: str | None = None,
-        occupied_penalty: float = 0.0,
-        temperature: float = 1.0,
         priority_marks: bool = False,
         intent_marks: bool = False,
-        no_return: bool = False,
     ):
-        if shield not in (None, *SHIELDS):
-            raise ValueError(f"shield must be None or one of {list(SHIELDS)}, got {shield!r}")
+        self.rule = rule = rule or DecisionRule()
+        if not isinstance(rule, DecisionRule):
+            raise ValueError(f"rule must be a DecisionRule, got {rule!r}")
         if meta_mode not in ("learned", "shortest_route", "goal"):
             raise ValueError(f"meta_mode must be 'learned', 'shortest_route' or 'goal', got {meta_mode!r}")
         if meta_mode == "learned" and qnet is None:
             raise ValueError("meta_mode='learned' needs the upper-level qnet")
-        self.occupied_penalty = check_decoding("occupied_penalty", occupied_penalty)
-        self.temperature = check_decoding("temperature", temperature, positive=True)
         self.actor = actor
         self.qnet = qnet
         self.meta_mode = meta_mode
-        self.greedy = greedy
         self.device = torch.device(device)
         self._route = ShortestRoutePolicy(seed)
-        self.shield = shield
-        self._shield = PIBTShield(seed) if shield == "pibt" else None
+        self._shield = PIBTShield(seed) if rule.shield == "pibt" else None
         if intent_marks and not priority_marks:
             raise ValueError("intent_marks needs priority_marks")
         self.priority_marks, self.intent_marks = priority_marks, intent_marks
         self._marks_rng = np.random.default_rng(seed)
         self._priorities = PriorityTracker(self._marks_rng) if priority_marks else None
         self._kept: dict[str, Any] | None = None  # the last step's observations and embeddings
-        self.no_return = bool(no_return)
 
     def meta(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         mask = np.asarray(obs["action_mask"]).astype(bool)
@@ -417,7 +403,7 @@ class HELSAPolicy:
         if rows.size:
             q = q_values(self.qnet, obs, None if given is None else rows).cpu()
             out[rows] = masked_argmax(q, torch.from_numpy(mask[rows])).numpy()
-            if self.no_return:
+            if self.rule.no_return:
                 self._no_return(obs, rows, out)
         return out
 
@@ -435,7 +421,7 @@ class HELSAPolicy:
         if self._shield is None:
             return action.numpy().astype(np.int64)
         probs = torch.softmax(logits.double(), dim=-1)  # masked moves: 0
-        if not self.greedy:  # the sampled move first, the others by probability
+        if not self.rule.greedy:  # the sampled move first, the others by probability
             probs = probs + torch.nn.functional.one_hot(action, N_ACTIONS)
         return self._shield(probs.numpy(), obs)
 
@@ -446,26 +432,26 @@ class HELSAPolicy:
         """(moves, the logits they were drawn from) for the (already marked) observations `marked` of
         M agents, or of (A, M) agents of A instances at once (`BatchedLowLevel`); `obs` unmarked."""
         td, tensors = self._primitive_td(marked)
-        mode = ExplorationType.DETERMINISTIC if self.greedy else ExplorationType.RANDOM
+        greedy = self.rule.greedy
+        mode = ExplorationType.DETERMINISTIC if greedy else ExplorationType.RANDOM
         was_training = self.actor.training
-        if self.greedy and was_training:
+        if greedy and was_training:
             self.actor.eval()
         try:
             with set_exploration_type(mode):
                 out = self._run_actor(td, tensors)
         finally:
-            if self.greedy and was_training:
+            if greedy and was_training:
                 self.actor.train()
         action = out.get((GROUP, "action")).cpu()
         logits = out.get((GROUP, "logits")).cpu()
-        temperature = 1.0 if self.greedy else self.temperature
-        if self.occupied_penalty > 0 or temperature != 1:
+        temperature, penalty = 1.0 if greedy else self.rule.temperature, self.rule.occupied_penalty
+        if penalty > 0 or temperature != 1:
             seen = tensors["agents"] > 0
             if self.priority_marks:  # the marks draw higher-priority neighbours where they intend to go
                 seen |= torch.as_tensor(np.asarray(obs["agents"])) > 0  # so add where they stand now
-            logits = decoding_logits(logits, seen, temperature, self.occupied_penalty)
-            sampled = not self.greedy
-            action = torch.distributions.Categorical(logits=logits).sample() if sampled else logits.argmax(-1)
+            logits = decoding_logits(logits, seen, temperature, penalty)
+            action = logits.argmax(-1) if greedy else torch.distributions.Categorical(logits=logits).sample()
         return action, logits
 
     def _marked(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -535,8 +521,8 @@ class BatchedLowLevel:
     seeded ``seed + i``. No shield (a training-time low level)."""
 
     def __init__(self, policy: HELSAPolicy, num_envs: int, seed: int = 0):
-        if policy.shield is not None:
-            raise ValueError(f"BatchedLowLevel runs without a shield, got shield={policy.shield!r}")
+        if policy.rule.shield is not None:
+            raise ValueError(f"BatchedLowLevel runs without a shield, got shield={policy.rule.shield!r}")
         self.policy = policy
         self.marks = [
             HELSAPolicy(
@@ -585,18 +571,15 @@ def _take_rows(td: TensorDict, keys: list, rows: torch.Tensor) -> TensorDict:
 def load_helsa_policy(
     checkpoint_path: str | os.PathLike,
     seed: int = 0,
-    greedy: bool = True,
     device: str = "cpu",
-    shield: str | None = None,
-    occupied_penalty: float = 0.0,
+    rule: DecisionRule | None = None,
     meta_controller: str | None = None,
-    temperature: float = 1.0,
-    no_return: bool = False,
 ) -> HELSAPolicy:
     """Rebuild the networks from the config stored in a training checkpoint (a path, or a shipped
-    one's name: ``load_helsa_policy("pretrained")``) and load their weights; `meta_controller`
+    one's name: ``load_helsa_policy("pretrained")``) and load their weights. `rule` decides (None: the
+    checkpoint's own, the `DecisionRule` it was evaluated with after training); `meta_controller`
     (``learned`` / ``shortest_route``) replaces the checkpoint's upper level (a flat checkpoint then
-    runs under the hierarchy); `no_return` as in `HELSAPolicy`."""
+    runs under the hierarchy), and a ``no_return`` rule applies under a learned upper level only."""
     info = checkpoint_info(checkpoint_path)
     if info["config"] is None:
         raise ValueError(f"checkpoint {checkpoint_path} stores no config: cannot rebuild its networks")
@@ -614,19 +597,19 @@ def load_helsa_policy(
         module.eval()
     if meta_controller is not None:
         cfg.hierarchy, cfg.meta_controller = True, meta_controller
+    rule = stored_rule(info["config"]) if rule is None else rule
+    mode = meta_mode(cfg)
+    if mode != "learned":  # a rule for the Q network's choices only
+        rule = rule.replace(no_return=False)
     return HELSAPolicy(
         models.actor,
         models.qnet,
-        meta_mode=meta_mode(cfg),
-        greedy=greedy,
+        meta_mode=mode,
+        rule=rule,
         seed=seed,
         device=device,
-        shield=shield,
-        occupied_penalty=occupied_penalty,
-        temperature=temperature,
         priority_marks=bool(cfg.model.priority_marks),
         intent_marks=bool(cfg.model.intent_marks),
-        no_return=no_return,
     )
 
 
@@ -635,31 +618,19 @@ class CheckpointPolicyFactory:
     """Picklable policy factory for `mapf_regions_env.evaluate.evaluate`: ``factory(seed=s)`` loads the
     checkpoint's `HELSAPolicy` (in the worker process that runs the case). `name` fills the CSV's
     ``policy`` column; with `processes` > 1 (evaluation workers sharing the cores) each process gets
-    its share of torch threads; `shield`, `occupied_penalty`, `temperature` and `no_return` as in
-    `HELSAPolicy`."""
+    its share of torch threads; `rule` decides (`load_helsa_policy`)."""
 
     path: str
     name: str = "helsa"
-    greedy: bool = True
+    rule: DecisionRule = field(default_factory=DecisionRule)
     processes: int = 1
-    shield: str | None = None
-    occupied_penalty: float = 0.0
     meta_controller: str | None = None  # None: the checkpoint's own upper level
-    temperature: float = 1.0
-    no_return: bool = False
 
     def __call__(self, seed: int = 0) -> HELSAPolicy:
         if self.processes > 1:
             set_torch_threads(self.processes)
-        if not self.greedy:  # sampled moves draw from torch's global generator: one stream per case
+        if not self.rule.greedy:  # sampled moves draw from torch's global generator: one stream per case
             torch.manual_seed(seed)
         return load_helsa_policy(
-            Path(self.path),
-            seed=seed,
-            greedy=self.greedy,
-            shield=self.shield,
-            occupied_penalty=self.occupied_penalty,
-            meta_controller=self.meta_controller,
-            temperature=self.temperature,
-            no_return=self.no_return,
+            Path(self.path), seed=seed, rule=self.rule, meta_controller=self.meta_controller
         )

@@ -25,9 +25,9 @@
 A shipped checkpoint's rows are labelled with its name (``helsa:pretrained``), a file's with its
 run's name.
 
-Each checkpoint's moves are decided by its own rule (its ``eval_greedy``, ``eval_temperature``,
-``eval_occupied_penalty`` and ``eval_no_return``: what it was evaluated with after training) unless
-``greedy=``, ``temperature=`` or ``occupied_penalty=`` is given. ``shield=pibt`` adds the learned
+Each checkpoint's moves are decided by its own `DecisionRule` (what it was evaluated with after
+training), each field of it unless given as ``decision.<field>=`` (``greedy``, ``temperature``,
+``occupied_penalty``, ``no_return``). ``shield=pibt`` adds the learned
 policies' rows with the PIBT collision shield beside the unshielded ones (``unshielded=false``: the
 shielded ones only); ``instances=DIR`` replaces
 Table I's generated cases by a MovingAI folder (``instances_agents``). Every row of ``results.csv`` in
@@ -59,15 +59,9 @@ from mapf_regions_env import evaluate as harness
 
 from . import cli
 from .checkpoints import resolve_checkpoint
-from .config import META_CONTROLLERS, SHIELDS, conf_dir
-from .evaluate import (
-    check_scales,
-    checkpoint_policy,
-    decoding_suffix,
-    model_name,
-    option_groups,
-    stored_decoding,
-)
+from .config import META_CONTROLLERS, conf_dir
+from .decision import SHIELDS, DecisionRule
+from .evaluate import check_scales, checkpoint_policy, checkpoint_rule, model_name, option_groups
 
 __all__ = ["TABLES", "VARIANTS", "ReproduceConfig", "main", "reproduce"]
 
@@ -83,6 +77,17 @@ class VariantCheckpoints:
     coma: str | None = "variant_coma"
     coma_comm: str | None = "variant_coma_comm"
     coma_comm_attention: str | None = "pretrained"  # its controller, under table3_meta_controller
+
+
+@dataclass
+class RuleOverrides:
+    """`DecisionRule` fields that replace each checkpoint's own (null: its own); the shield of the
+    shielded rows is the root's ``shield``."""
+
+    greedy: bool | None = None  # argmax moves (false: sampled, seeded per case)
+    temperature: float | None = None  # sampled moves: logits / temperature
+    occupied_penalty: float | None = None  # >0: moves into seen-occupied or claimed cells lowered
+    no_return: bool | None = None  # a learned upper level's choice back into the region left -> the route's
 
 
 @dataclass
@@ -102,11 +107,7 @@ class ReproduceConfig:
     workers: int = 1
     shield: str | None = None  # "pibt": shielded rows beside the unshielded ones
     unshielded: bool = True  # false (with a shield): the shielded rows only, e.g. added to a finished run
-    # the decision rule; null: each checkpoint's own (its eval_greedy / eval_temperature /
-    # eval_occupied_penalty, what it was evaluated with after training)
-    greedy: bool | None = None  # argmax moves (false: sampled, seeded per case)
-    temperature: float | None = None  # sampled moves: logits / temperature
-    occupied_penalty: float | None = None  # >0: moves into seen-occupied or claimed cells lowered
+    decision: RuleOverrides = field(default_factory=RuleOverrides)  # null fields: each checkpoint's own
     baselines: list[str] = field(default_factory=lambda: ["greedy", "congestion", "pibt"])
     region_sizes: list[int] = field(default_factory=lambda: [6, 8, 10, 12, 14])  # fig5
     instances: str | None = None  # a MovingAI .map/.scen folder instead of Table I
@@ -147,11 +148,10 @@ def _check(cfg: DictConfig) -> None:
     for key in ("cases", "workers"):
         if int(cfg[key]) < 1:
             raise ValueError(f"{key} must be >= 1, got {cfg[key]!r}")
-    if cfg.temperature is not None and not 0 < float(cfg.temperature) < np.inf:
-        raise ValueError(f"temperature must be null or a finite number > 0, got {cfg.temperature!r}")
-    if cfg.occupied_penalty is not None and not 0 <= float(cfg.occupied_penalty) < np.inf:
-        penalty = cfg.occupied_penalty
-        raise ValueError(f"occupied_penalty must be null or a finite number >= 0, got {penalty!r}")
+    try:
+        DecisionRule().replace(**cfg.decision)
+    except ValueError as err:
+        raise ValueError(f"decision.{err}") from None
     meta = cfg.table3_meta_controller
     if meta is not None and meta not in META_CONTROLLERS:
         raise ValueError(
@@ -188,17 +188,14 @@ def _learned_jobs(
     upper level (a flat checkpoint with the hierarchy)."""
     jobs = []
     model_cfg = None
-    # the checkpoint's own decision rule, where the config leaves it null
-    rule = stored_decoding(
-        path, greedy=cfg.greedy, temperature=cfg.temperature, occupied_penalty=cfg.occupied_penalty
-    )
+    rule = checkpoint_rule(path, **cfg.decision)  # the checkpoint's own, where the config leaves it null
     shields = [None] if cfg.unshielded else []
     for shield in shields + ([cfg.shield] if cfg.shield else []):
         model_cfg, factory = checkpoint_policy(
-            path, env_overrides=overrides, shield=shield, workers=int(cfg.workers), flat=flat,
-            meta_controller=meta, **rule,
+            path, env_overrides=overrides, rule=rule.replace(shield=shield) if shield else rule,
+            workers=int(cfg.workers), flat=flat, meta_controller=meta,
         )  # fmt: skip
-        name = label + decoding_suffix(shield=shield, **dict(rule, no_return=factory.no_return))
+        name = label + factory.rule.label()
         factory = replace(factory, name=name)
         groups = option_groups(model_cfg, _cases(cfg))
         jobs.append(Job(name, factory, groups, learned=True, meta_controller=meta, **place))

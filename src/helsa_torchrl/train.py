@@ -90,15 +90,17 @@ from torchrl.objectives import HardUpdate, SoftUpdate, ValueEstimators
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
-from mapf_regions_env.controllers import route_choices
+from mapf_regions_env.controllers import route_option_mask
 
 from . import cli
 from .batched_env import BatchedOptionsEnv
 from .checkpoint import command_line, export_policy, load_checkpoint, save_checkpoint, source_commit
 from .collection import learned_subgoals, make_collector
 from .config import conf_dir, config_to_dict, env_kwargs, resolve_device, resolve_out_dir, validate
+from .decision import DecisionRule
 from .envs import GROUP, make_options_env
 from .imitation import AgentCountBuffers, collect_rollouts, fit, make_expert
+from .malloc import retain_freed_memory
 from .models import (
     BatchedLowLevel,
     HELSAPolicy,
@@ -107,7 +109,6 @@ from .models import (
     build_models,
     set_torch_threads,
 )
-from .modules import retain_freed_memory
 from .modules.policy import upper_qvalue_actor
 from .objectives import (
     BCLoss,
@@ -151,9 +152,9 @@ def decision_spec(n_actions: int = 5) -> Composite:
 
 def decision_transitions(traj: TensorDictBase, group: str = GROUP) -> TensorDict:
     """Options-env rollout [T] (all M agents every row) -> one row per decision whose option ended [K],
-    with the shortest region route's choices (`route_choices`) beside the taken action. A rollout
-    [B, T] of B sub-envs (``break_when_all_done``) counts each sub-env's first episode, its B x M agents
-    as one group.
+    with the shortest region route's choices (`route_option_mask`, stored as ``route_choices``) beside
+    the taken action. A rollout [B, T] of B sub-envs (``break_when_all_done``) counts each sub-env's
+    first episode, its B x M agents as one group.
 
     The env applies an agent's action only where ``needs_subgoal`` was set; that option ends at the
     first row e >= t where the next ``needs_subgoal`` or ``done`` is set, and row e's ``next`` holds its
@@ -185,7 +186,7 @@ def decision_transitions(traj: TensorDictBase, group: str = GROUP) -> TensorDict
     root.batch_size = [k]
     # the shortest region route's choices at each decision (the IQL loss's optional margin term)
     heuristic, mask = root.get(("observation", "heuristic")), root.get("action_mask")
-    choices = route_choices(heuristic.cpu().numpy(), mask.cpu().numpy())
+    choices = route_option_mask(heuristic.cpu().numpy(), mask.cpu().numpy())
     root.set("route_choices", torch.from_numpy(choices).to(mask.device))
     after = nxt.select("observation", "action_mask", "reward", "done", "terminated")[e, agent]
     after.batch_size = [k]
@@ -478,7 +479,7 @@ def build_run(cfg: DictConfig, out_dir: str | Path | None) -> Run:
 def sampling_low_level(cfg: DictConfig, models: Models, device: torch.device, eval_rule: bool = False) -> Any:
     """The actor as a low-level controller on stacked arrays, sampling (DAgger's driver, the options
     env's low level), with the observation marks its config asks for; with `eval_rule`, the logits
-    as the evaluation samples them (`eval_temperature`, `eval_occupied_penalty`)."""
+    as the evaluation samples them (``decision.temperature``, ``decision.occupied_penalty``)."""
     return sampling_policy(cfg, models, device, eval_rule).low_level
 
 
@@ -486,14 +487,15 @@ def sampling_policy(
     cfg: DictConfig, models: Models, device: torch.device, eval_rule: bool = False
 ) -> HELSAPolicy:
     """The `HELSAPolicy` whose low level `sampling_low_level` is."""
-    m = cfg.model
+    m, rule = cfg.model, DecisionRule.of(cfg.decision)
+    sampled = DecisionRule(greedy=False)
+    if eval_rule:
+        sampled = DecisionRule(False, rule.temperature, rule.occupied_penalty)
     return HELSAPolicy(
         models.actor,
         meta_mode="goal",
-        greedy=False,
+        rule=sampled,
         device=device,
-        occupied_penalty=float(cfg.eval_occupied_penalty) if eval_rule else 0.0,
-        temperature=float(cfg.eval_temperature) if eval_rule else 1.0,
         priority_marks=bool(m.priority_marks),
         intent_marks=bool(m.intent_marks),
     )
@@ -904,10 +906,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
             workers=int(cfg.eval_workers),
             out_dir=run.out / "eval",
             progress=progress,
-            greedy=bool(cfg.eval_greedy),
-            occupied_penalty=float(cfg.eval_occupied_penalty),
-            temperature=float(cfg.eval_temperature),
-            no_return=bool(cfg.eval_no_return),
+            rule=DecisionRule.of(cfg.decision),
         )
         print(table)
         result.update(rows=rows, table=table)
@@ -917,12 +916,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
 @hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")
 @cli.exits_on_bad_input("helsa_torchrl.train")
 def _hydra_main(cfg: DictConfig) -> None:
-    """Check the config before any work, train, name the files written (bad input: one line, `cli`)."""
-    validate(cfg)
-    if cfg.eval_after_train:
-        from .evaluate import check_scales
-
-        check_scales(list(cfg.eval_scales))
+    """Train (the config checked before any work), name the files written (bad input: one line, `cli`)."""
     result = train(cfg)
     print(f"checkpoint: {result['checkpoint']}, policy: {result['policy']}", file=sys.stderr)
 

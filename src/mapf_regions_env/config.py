@@ -40,7 +40,6 @@ class EnvConfig:
         any other move, 0 for staying or being sent back by a collision. That is the potential-based
         shaping on -distance (Ng et al. 1999) except that moves keeping the distance also cost, so no
         cycle of moves earns anything; it gives the controller a dense signal (used by the quickstart).
-    heuristic_margin: accepted for compatibility, no effect (each BFS window is its domain's box).
     heuristic_cache_mb: bound on the memory of cached heuristic maps.
     on_goal: "stay" (one-shot: the episode ends when every agent is on its goal) or "restart"
         (lifelong: an agent that reaches its goal gets its next one at once; the episode only
@@ -65,7 +64,6 @@ class EnvConfig:
     goal_approach: bool = True
     leave_part_farther: bool = False
     progress_reward: float = 0.0
-    heuristic_margin: int = 10
     heuristic_cache_mb: float = 256.0
     on_goal: str = "stay"
     goal_sequences: str | GoalSequences = ""
@@ -82,7 +80,6 @@ class EnvConfig:
             raise ValueError(f"reward_mode must be one of {REWARD_MODES}, got {self.reward_mode!r}")
         for name in ("step_penalty", "subgoal_reward", "collision_penalty", "progress_reward"):
             _check_finite(name, getattr(self, name))
-        _check_int("heuristic_margin", self.heuristic_margin, minimum=0)
         if not self.heuristic_cache_mb > 0:
             raise ValueError(f"heuristic_cache_mb must be positive, got {self.heuristic_cache_mb!r}")
         if self.on_goal not in ON_GOAL:

@@ -91,14 +91,14 @@ class ShortestRoutePolicy:
         return self._choose(obs, cost=np.zeros(obs["action_mask"].shape[:1] + (4,)))
 
     def _choose(self, obs: dict[str, np.ndarray], cost: np.ndarray) -> np.ndarray:
-        choices = route_choices(obs["heuristic"], obs["action_mask"])
+        choices = route_option_mask(obs["heuristic"], obs["action_mask"])
         score = np.where(choices[:, 1:], cost + self.rng.random(cost.shape) * 0.5, np.inf)
         actions = np.argmin(score, axis=1) + 1
         actions[choices[:, 0]] = 0  # in the goal part: head for the goal vertex
         return actions
 
 
-def route_choices(heuristic: np.ndarray, action_mask: np.ndarray) -> np.ndarray:
+def route_option_mask(heuristic: np.ndarray, action_mask: np.ndarray) -> np.ndarray:
     """(M, 5) bool: the options `ShortestRoutePolicy` picks among, from the options observation's H~
     (M, 4, k, k) and `action_mask` (M, 5): only 0 in the goal part, else the valid directions H~ marks
     at the agent's own region (every valid one where it marks none, which a valid instance never

@@ -7,27 +7,35 @@ A meta controller is any callable `(core, agents) -> directions`: for the agent 
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from .envs.core import MAPFCore
+from .regions import RegionRoutes
+
+
+class RoutedCore(Protocol):
+    """What the route rule reads of a core (`envs.core.MAPFCore`): each agent's part, the goals'
+    region routes and the env's seeded generator."""
+
+    part: np.ndarray
+    routes: RegionRoutes
+    np_random: np.random.Generator
 
 
 class MetaController(Protocol):
-    def __call__(self, core: MAPFCore, agents: np.ndarray) -> np.ndarray: ...
+    def __call__(self, core: Any, agents: np.ndarray) -> np.ndarray: ...
 
 
-def shortest_route(core: MAPFCore, agents: np.ndarray) -> np.ndarray:
+def shortest_route(core: RoutedCore, agents: np.ndarray) -> np.ndarray:
     """A direction whose next part is one hop closer to the goal part, the one whose crossings lie
     nearest the goal among those (`RegionRoutes.next_edges`' cost; random among exact ties, with the
     environment's seeded generator). The hop count drops by one at every region entry and the
     subgoal maps never leave the agent's part, so a lone agent never goes round a cycle."""
-    return route_choice(core, agents)[0]
+    return next_route_step(core, agents)[0]
 
 
-def route_choice(core: MAPFCore, agents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def next_route_step(core: RoutedCore, agents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """`shortest_route`'s directions and the part edge each one takes."""
     edges, _, cost = core.routes.next_edges(agents, core.part[agents])
     # costs are integers: the noise < 1 only breaks exact ties (missing edges stay far above)

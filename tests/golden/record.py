@@ -191,9 +191,10 @@ def options_joint(
     positions come from the options loop's hook."""
     policy = None
     if checkpoint is not None:
+        from helsa_torchrl.decision import DecisionRule
         from helsa_torchrl.models import load_helsa_policy
 
-        policy = load_helsa_policy(checkpoint, seed=seed)
+        policy = load_helsa_policy(checkpoint, seed=seed, rule=DecisionRule())  # the argmax, as recorded
         low = policy.low_level
     elif low_level == "pibt":
         low = PIBTController(seed=seed)

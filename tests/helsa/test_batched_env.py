@@ -14,6 +14,7 @@ from torchrl.envs.utils import check_env_specs
 import mapf_regions_env
 from helsa_torchrl.batched_env import BatchedMAPFEnv, BatchedOptionsEnv
 from helsa_torchrl.config import env_kwargs, load_config
+from helsa_torchrl.decision import DecisionRule
 from helsa_torchrl.envs import (
     GROUP,
     MaskedRandomPolicy,
@@ -208,7 +209,7 @@ def test_batched_low_level_drives_each_instance_as_its_own_helsa_policy_would():
         got = single.rollout(60, Replay(want[GROUP, "action"]), break_when_any_done=True)
         assert_same_leaves(got, want)
     with pytest.raises(ValueError, match="BatchedLowLevel runs without a shield"):
-        BatchedLowLevel(HELSAPolicy(actor, meta_mode="goal", shield="pibt"), b)
+        BatchedLowLevel(HELSAPolicy(actor, meta_mode="goal", rule=DecisionRule(shield="pibt")), b)
 
 
 def test_decision_rows_of_a_batched_rollout_are_each_sub_envs_first_episode_in_turn():

@@ -192,8 +192,8 @@ def test_appended_unknown_key_is_caught_by_validate():
         ("algorithm.lower.target_update", "polyak"),
         ("env.reward_mode", "selfish"),
         ("resume", "/nonexistent/last.pt"),
-        ("eval_occupied_penalty", -1.0),
-        ("eval_temperature", 0.0),
+        ("decision.occupied_penalty", -1.0),
+        ("decision.temperature", 0.0),
     ],
 )
 def test_validate_rejects_naming_field_and_value(base, key, value):
@@ -240,21 +240,25 @@ def test_validate_accepts_the_dataclass_itself():
     validate(TrainConfig())
 
 
-def test_env_yaml_schema_and_env_config_agree():
-    """One source of env defaults: the schema is EnvConfig + OptionsConfig (fields and defaults), and
-    conf/env/default.yaml holds the same values, spelling out what EnvConfig leaves to Table I."""
+def test_each_default_lives_in_the_schema_once():
+    """One source of defaults: the env schema is EnvConfig + OptionsConfig (fields and defaults); the
+    YAML tree sets no field but Table I's values for the 40x40 map where EnvConfig says null, so the
+    composed default config is the schema's with those three."""
     env = {f.name: f.default for f in (*fields(EnvConfig), *fields(OptionsConfig))}
     schema = {f.name: f.default for f in fields(EnvSchema)}
     assert schema == env
-    yaml = OmegaConf.load(conf_dir() / "env" / "default.yaml")
-    values = {k: v for k, v in OmegaConf.to_container(yaml).items() if k != "defaults"}
-    assert list(values) == list(env)  # every option, in the dataclasses' order
     resolved = EnvConfig().resolve(None)  # the None defaults: Table I's values for the default map
     table = {"map_size": resolved.map_size[0], "num_agents": 8, "max_episode_steps": 256}
     assert (resolved.num_agents, resolved.max_episode_steps) == (8, 256)
-    for name, default in env.items():
-        assert values[name] == (table[name] if default is None else default), name
-    assert OmegaConf.to_container(load_config([]).env) == values  # what the composed config holds
+    assert {name for name, default in env.items() if default is None} == set(table)
+    for group in ("env/default", "algorithm/helsa", "model/default", "config"):
+        yaml = OmegaConf.to_container(OmegaConf.load(conf_dir() / f"{group}.yaml"))
+        values = {k: v for k, v in yaml.items() if k not in ("defaults", "hydra")}
+        assert values == (table if group == "env/default" else {}), group
+    composed = OmegaConf.to_container(load_config([]))
+    expected = config_to_dict(TrainConfig())
+    expected["env"].update(table)
+    assert composed == expected
 
 
 def test_env_kwargs_build_both_levels():

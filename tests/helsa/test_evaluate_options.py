@@ -1,4 +1,4 @@
-"""`helsa_torchrl.evaluate`'s `instances=DIR` (MovingAI folders) and `shield=pibt` options.
+"""`helsa_torchrl.evaluate`'s `instances=DIR` (MovingAI folders) and `decision.shield=pibt` options.
 
 The checkpoint is an untrained smoke model saved in the test: its moves collide often, which is what
 the shield has to remove.
@@ -13,8 +13,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from omegaconf import OmegaConf
 
 from helsa_torchrl.config import load_config, validate
+from helsa_torchrl.decision import DecisionRule
 from helsa_torchrl.evaluate import evaluate_checkpoint
 from mapf_regions_env.instances import generate_instance
 from mapf_regions_env.movingai import save_movingai
@@ -81,7 +83,8 @@ def test_bad_instances_fail_before_any_work(tmp_path, make, message):
 
 def test_config_checks_shield_and_instances(tmp_path):
     cases = [
-        (["shield=cbs"], "shield = 'cbs' \\(must be one of \\['pibt'\\]\\)"),
+        (["decision.shield=cbs"], "decision.shield = 'cbs' \\(must be null or one of \\['pibt'\\]\\)"),
+        (["decision.temperature=0"], "decision.temperature = 0.0 \\(must be a finite number > 0\\)"),
         ([f"instances={tmp_path / 'missing'}"], "instances = .*missing' \\(is not a folder\\)"),
         ([f"instances={tmp_path}"], "instances = .* \\(holds no MovingAI .scen files\\)"),
         (["instances_agents=0"], "instances_agents = 0 \\(must be an int >= 1\\)"),
@@ -90,8 +93,10 @@ def test_config_checks_shield_and_instances(tmp_path):
     for overrides, message in cases:
         with pytest.raises(ValueError, match=message):
             validate(load_config(["+experiment=smoke", *overrides]))
-    with pytest.raises(ValueError, match="shield must be None or one of \\['pibt'\\], got 'cbs'"):
-        evaluate_checkpoint(tmp_path / "none.pt", [40], 1, shield="cbs", progress=False)
+    with pytest.raises(ValueError, match="shield = 'cbs' \\(must be null or one of \\['pibt'\\]\\)"):
+        DecisionRule(shield="cbs")
+    with pytest.raises(ValueError, match="rule must be a DecisionRule, got 'pibt'"):
+        evaluate_checkpoint(tmp_path / "none.pt", [40], 1, rule="pibt", progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -105,7 +110,8 @@ def crowded(tmp_path_factory) -> Path:
 
 def test_the_pibt_shield_removes_agent_collisions(checkpoint, crowded):
     plain, _ = evaluate_checkpoint(checkpoint, [], 1, instances=crowded, progress=False)
-    shielded, table = evaluate_checkpoint(checkpoint, [], 1, instances=crowded, shield="pibt", progress=False)
+    pibt = DecisionRule(shield="pibt")
+    shielded, table = evaluate_checkpoint(checkpoint, [], 1, instances=crowded, rule=pibt, progress=False)
     assert plain[0]["collisions_agents"] > 0  # unshielded, these moves collide
     assert shielded[0]["collisions_agents"] == 0 and shielded[0]["collisions_obstacles"] == 0
     assert shielded[0]["policy"] == "helsa:smoke:pibt-shielded"
@@ -117,7 +123,7 @@ def test_cli_takes_instances_and_shield(tmp_path, checkpoint):
     proc = run_evaluate(
         f"checkpoint={checkpoint}",
         f"instances={tmp_path}",
-        "shield=pibt",
+        "decision.shield=pibt",
         f"out_dir={tmp_path / 'eval'}",
         f"hydra.run.dir={tmp_path / 'hydra'}",
     )
@@ -162,23 +168,31 @@ def test_the_checkpoints_own_decision_rule_unless_the_command_line_sets_one(tmp_
     from helsa_torchrl.checkpoint import save_checkpoint
     from helsa_torchrl.models import build_models
 
-    rule = ["eval_greedy=false", "eval_temperature=1.5", "eval_occupied_penalty=6", "eval_no_return=true"]
-    smoke = load_config(["+experiment=smoke", *rule])
+    rule = ["decision.greedy=false", "decision.temperature=1.5", "decision.occupied_penalty=6"]
+    smoke = load_config(["+experiment=smoke", *rule, "decision.no_return=true"])
     torch.manual_seed(0)
     modules = build_models(smoke).modules()
     path = save_checkpoint(tmp_path / "rule.pt", modules=modules, optimizers={}, counters={}, config=smoke)
-    stored = {"greedy": False, "temperature": 1.5, "occupied_penalty": 6.0, "no_return": True}
-    assert ev.stored_decoding(path) == stored == ev.stored_decoding(path, temperature=None)
-    assert ev.stored_decoding(path, occupied_penalty=0) == {**stored, "occupied_penalty": 0.0}
-    with pytest.raises(ValueError, match=r"unknown decision-rule argument\(s\) \['temp'\]"):
-        ev.stored_decoding(path, temp=2.0)
+    stored = DecisionRule(greedy=False, temperature=1.5, occupied_penalty=6.0, no_return=True)
+    assert ev.checkpoint_rule(path) == stored == ev.checkpoint_rule(path, temperature=None)
+    assert ev.checkpoint_rule(path, occupied_penalty=0) == DecisionRule(False, 1.5, 0.0, True)
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \['temp'\]"):
+        ev.checkpoint_rule(path, temp=2.0)
     monkeypatch.setattr(ev, "_command_line_keys", lambda: {"checkpoint": str(path)})
-    assert ev._decoding(load_config([f"checkpoint={path}"])) == stored
-    _, factory = ev.checkpoint_policy(path, **stored)
-    assert factory.name == "helsa:smoke:sampled-T1.5:occupied-6:no-return" and factory.no_return
-    assert factory(seed=0).no_return
-    keys = {"eval_occupied_penalty": "0", "eval_greedy": "true", "eval_no_return": "false"}
+    assert ev._rule(load_config([f"checkpoint={path}"])) == stored
+    _, factory = ev.checkpoint_policy(path, rule=stored)
+    assert factory.name == "helsa:smoke:sampled-T1.5:occupied-6:no-return" and factory.rule == stored
+    assert factory(seed=0).rule == stored
+    keys = {"decision.occupied_penalty": "0", "decision.greedy": "true", "decision.no_return": "false"}
     monkeypatch.setattr(ev, "_command_line_keys", lambda: keys)
     given = load_config([f"checkpoint={path}", *(f"{key}={value}" for key, value in keys.items())])
-    expected = {"greedy": True, "temperature": 1.5, "occupied_penalty": 0.0, "no_return": False}
-    assert ev._decoding(given) == expected
+    assert ev._rule(given) == DecisionRule(
+        greedy=True, temperature=1.5, occupied_penalty=0.0, no_return=False
+    )
+    # a file written before the decision group keeps its rule (the root eval_* keys move into it)
+    legacy = {k: v for k, v in OmegaConf.to_container(smoke).items() if k != "decision"}
+    legacy.update(eval_greedy=False, eval_temperature=1.5, eval_occupied_penalty=6.0, eval_no_return=True)
+    legacy["shield"] = None
+    old = save_checkpoint(tmp_path / "old.pt", modules=modules, optimizers={}, counters={}, config=legacy)
+    assert ev.checkpoint_rule(old) == stored
+    assert ev.config_from_dict(legacy).decision == OmegaConf.create(stored.as_dict())

@@ -17,7 +17,8 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from helsa_torchrl import imitation
-from helsa_torchrl.config import ImitationSchema, conf_dir, env_kwargs, load_config, validate
+from helsa_torchrl.config import ImitationSchema, env_kwargs, load_config, validate
+from helsa_torchrl.decision import DecisionRule
 from helsa_torchrl.imitation import (
     AgentCountBuffers,
     collect_rollouts,
@@ -171,12 +172,12 @@ def test_rollouts_with_planted_dead_end_swaps():
 
 
 def test_dagger_driver_samples_with_the_evaluation_rule_when_asked():
-    cfg = load_config([*SMALL, "eval_occupied_penalty=6", "eval_temperature=1.5"])
+    cfg = load_config([*SMALL, "decision.occupied_penalty=6", "decision.temperature=1.5"])
     models = build_models(cfg)
     plain = sampling_low_level(cfg, models, torch.device("cpu")).__self__
     rule = sampling_low_level(cfg, models, torch.device("cpu"), eval_rule=True).__self__
-    assert (plain.occupied_penalty, plain.temperature, plain.greedy) == (0.0, 1.0, False)
-    assert (rule.occupied_penalty, rule.temperature, rule.greedy) == (6.0, 1.5, False)
+    assert plain.rule == DecisionRule(greedy=False)
+    assert rule.rule == DecisionRule(greedy=False, temperature=1.5, occupied_penalty=6.0)
     assert rule.actor is models.actor  # the training networks, not a copy
 
 
@@ -245,11 +246,13 @@ def test_imitation_raises_the_success_rate(tmp_path):
     cfg = load_config(IMITATE)
     seeds = list(range(50_000, 50_020))  # training episodes use other seeds (iteration_seed)
     torch.manual_seed(0)
-    untrained = HELSAPolicy(build_models(cfg).actor, meta_mode="shortest_route", greedy=False)
+    untrained = HELSAPolicy(
+        build_models(cfg).actor, meta_mode="shortest_route", rule=DecisionRule(greedy=False)
+    )
     before = _success(untrained.low_level, cfg, seeds)
     train(cfg, out_dir=tmp_path, progress=False)
     torch.manual_seed(0)
-    imitated = load_helsa_policy(tmp_path / "imitation.pt", greedy=False)
+    imitated = load_helsa_policy(tmp_path / "imitation.pt", rule=DecisionRule(greedy=False))
     after = _success(imitated.low_level, cfg, seeds)
     print(f"episode success, 16x16 / 4 agents: untrained {before:.2f}, imitation {after:.2f}")
     assert after >= before + 0.4, (before, after)
@@ -312,8 +315,8 @@ def test_policy_marks_given_priorities_or_tracks_its_own():
     plain, _ = _collect(env_kwargs(cfg), functools.partial(make_expert, "pibt"), [4])
     obs = _numpy_obs(plain, 0)
     prio = np.array([1.5, 3.25, 1.75, 2.0])
-    marked = HELSAPolicy(actor, meta_mode="goal", greedy=True, priority_marks=True)
-    reference = HELSAPolicy(actor, meta_mode="goal", greedy=True)
+    marked = HELSAPolicy(actor, meta_mode="goal", priority_marks=True, rule=DecisionRule(greedy=True))
+    reference = HELSAPolicy(actor, meta_mode="goal", rule=DecisionRule(greedy=True))
     seen = {**obs, "agents": priority_marks(obs["agents"], obs["position"], prio)}
     actions = marked.low_level({**obs, "priority": prio})
     np.testing.assert_array_equal(actions, reference.low_level(seen))
@@ -321,20 +324,31 @@ def test_policy_marks_given_priorities_or_tracks_its_own():
     own = PriorityTracker(np.random.default_rng(0))(obs["position"], obs["heuristic"])
     seen = {**obs, "agents": priority_marks(obs["agents"], obs["position"], own)}
     np.testing.assert_array_equal(
-        HELSAPolicy(actor, meta_mode="goal", greedy=True, priority_marks=True, seed=0).low_level(obs),
+        HELSAPolicy(
+            actor, meta_mode="goal", priority_marks=True, seed=0, rule=DecisionRule(greedy=True)
+        ).low_level(obs),
         reference.low_level(seen),
     )
     # intents: given, or each agent's first choice by its own heuristic (PIBT's ranking, own draws)
     intent = np.array([1, 0, 4, 2])
     seen = {**obs, "agents": priority_marks(obs["agents"], obs["position"], prio, intent)}
-    both = HELSAPolicy(actor, meta_mode="goal", greedy=True, priority_marks=True, intent_marks=True)
+    both = HELSAPolicy(
+        actor, meta_mode="goal", priority_marks=True, intent_marks=True, rule=DecisionRule(greedy=True)
+    )
     np.testing.assert_array_equal(
         both.low_level({**obs, "priority": prio, "intent": intent}), reference.low_level(seen)
     )
     rng = np.random.default_rng(1)
     own = rank_moves(distance_preferences(obs["heuristic"], obs["agents"]), obs["action_mask"], rng)[:, 0]
     seen = {**obs, "agents": priority_marks(obs["agents"], obs["position"], prio, own)}
-    both = HELSAPolicy(actor, meta_mode="goal", greedy=True, priority_marks=True, intent_marks=True, seed=1)
+    both = HELSAPolicy(
+        actor,
+        meta_mode="goal",
+        priority_marks=True,
+        intent_marks=True,
+        seed=1,
+        rule=DecisionRule(greedy=True),
+    )
     np.testing.assert_array_equal(both.low_level({**obs, "priority": prio}), reference.low_level(seen))
     with pytest.raises(ValueError, match="intent_marks needs priority_marks"):
         HELSAPolicy(actor, meta_mode="goal", intent_marks=True)
@@ -345,7 +359,11 @@ def test_intent_marked_dagger_rows_show_the_experts_intents():
     expert = functools.partial(make_expert, "pibt")
     torch.manual_seed(0)
     learner = HELSAPolicy(
-        build_models(cfg).actor, meta_mode="goal", greedy=False, priority_marks=True, intent_marks=True
+        build_models(cfg).actor,
+        meta_mode="goal",
+        priority_marks=True,
+        intent_marks=True,
+        rule=DecisionRule(greedy=False),
     ).low_level
     rows, _ = _collect(env_kwargs(cfg), expert, [5], learner=learner, priority_marks=(True, True))
     replay = PIBTController(seed=5)  # labels the learner's states as the expert did
@@ -533,11 +551,10 @@ def test_lacam_rows_carry_the_marks_the_policy_computes_itself():
     )
 
 
-def test_imitation_defaults_agree_between_the_schema_and_the_yaml():
-    yaml = OmegaConf.to_container(OmegaConf.load(conf_dir() / "algorithm" / "helsa.yaml"))["imitation"]
+def test_the_composed_imitation_group_is_the_schemas():
+    composed = OmegaConf.to_container(load_config([]).algorithm.imitation)
     schema = {f.name: f.default for f in fields(ImitationSchema) if f.name != "mix"}
-    assert yaml == {**schema, "mix": []}
-    assert load_config([]).algorithm.imitation.teacher_time_limit == 5.0
+    assert composed == {**schema, "mix": []} and composed["teacher_time_limit"] == 5.0
 
 
 def test_lacam_imitation_on_a_family_mix_trains_and_writes_its_checkpoint(tmp_path):

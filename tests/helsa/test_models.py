@@ -11,6 +11,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 import mapf_regions_env
 from helsa_torchrl.checkpoint import save_checkpoint
 from helsa_torchrl.config import env_kwargs, load_config
+from helsa_torchrl.decision import DecisionRule
 from helsa_torchrl.envs import GROUP, MaskedRandomPolicy, make_options_env
 from helsa_torchrl.models import (
     CheckpointPolicyFactory,
@@ -225,7 +226,7 @@ def test_no_return_replaces_a_choice_back_by_the_route(models):
     back &= learned > 0
     came[back, 0], came[back, learned[back]] = 0, 1
     obs = {**obs, "came_from": came}
-    out = HELSAPolicy(models.actor, models.qnet, no_return=True, seed=4).meta(obs)
+    out = HELSAPolicy(models.actor, models.qnet, seed=4, rule=DecisionRule(no_return=True)).meta(obs)
     route = np.asarray(ShortestRoutePolicy(4)(obs))
     assert back.sum() >= 3 and (route[back] != learned[back]).any()  # the test can tell them apart
     np.testing.assert_array_equal(out[back], route[back])
@@ -237,7 +238,7 @@ def test_helsa_policy_low_level_reencodes_only_changed_observations(models, one_
     """The kept embeddings of agents whose observation did not change give the plain actor's logits
     (up to float rounding) and, with the same torch seed, the same sampled moves; new weights (an
     in-place update, as training does) are picked up at once."""
-    policy = HELSAPolicy(models.actor, models.qnet, greedy=False)
+    policy = HELSAPolicy(models.actor, models.qnet, rule=DecisionRule(greedy=False))
     env = mapf_regions_env.PrimitiveJointEnv(map_size=40, num_agents=64, region_size=10)
     obs, _ = env.reset(seed=3)
     kept = 0
@@ -277,14 +278,14 @@ def test_the_shield_keeps_uncontested_moves_and_checks_its_name(smoke, models):
     env.reset(seed=0)
     obs = {**env.core.observe(), "position": env.core.positions()}
     for greedy in (True, False):
-        plain = HELSAPolicy(models.actor, models.qnet, greedy=greedy)
-        shielded = HELSAPolicy(models.actor, models.qnet, greedy=greedy, shield="pibt")
+        plain = HELSAPolicy(models.actor, models.qnet, rule=DecisionRule(greedy=greedy))
+        shielded = HELSAPolicy(models.actor, models.qnet, rule=DecisionRule(greedy=greedy, shield="pibt"))
         torch.manual_seed(5)
         want = plain.low_level(obs)
         torch.manual_seed(5)
         assert np.array_equal(shielded.low_level(obs), want)
-    with pytest.raises(ValueError, match="shield must be None or one of \\['pibt'\\], got 'cbs'"):
-        HELSAPolicy(models.actor, models.qnet, shield="cbs")
+    with pytest.raises(ValueError, match="shield = 'cbs' \\(must be null or one of \\['pibt'\\]\\)"):
+        HELSAPolicy(models.actor, models.qnet, rule=DecisionRule(shield="cbs"))
 
 
 def test_occupied_penalty_lowers_exactly_the_moves_into_seen_agents(models):
@@ -311,15 +312,15 @@ def test_occupied_penalty_lowers_exactly_the_moves_into_seen_agents(models):
         "action_mask": np.ones((2, 5), np.int8),
         "position": np.array([[5, 5], [20, 20]]),
     }
-    blocked = HELSAPolicy(models.actor, models.qnet, greedy=False, occupied_penalty=1e6)
+    blocked = HELSAPolicy(models.actor, models.qnet, rule=DecisionRule(greedy=False, occupied_penalty=1e6))
     torch.manual_seed(0)
     moves = np.stack([blocked.low_level(obs) for _ in range(30)])
     assert not np.isin(moves[:, 0], [1, 4]).any()  # never up or right into the seen agents
     for bad in (-1.0, float("nan"), True):
-        with pytest.raises(ValueError, match="occupied_penalty must be a finite number >= 0"):
-            HELSAPolicy(models.actor, models.qnet, occupied_penalty=bad)
-    with pytest.raises(ValueError, match="temperature must be a finite number > 0, got 0"):
-        HELSAPolicy(models.actor, models.qnet, temperature=0)
+        with pytest.raises(ValueError, match=r"occupied_penalty = .* \(must be a finite number >= 0\)"):
+            HELSAPolicy(models.actor, models.qnet, rule=DecisionRule(occupied_penalty=bad))
+    with pytest.raises(ValueError, match=r"temperature = 0 \(must be a finite number > 0\)"):
+        HELSAPolicy(models.actor, models.qnet, rule=DecisionRule(temperature=0))
 
 
 def test_occupied_penalty_with_intent_marks_covers_where_neighbours_stand_and_go(models):
@@ -344,7 +345,9 @@ def test_occupied_penalty_with_intent_marks_covers_where_neighbours_stand_and_go
     marked = priority_marks(agents, pos, obs["priority"], obs["intent"])
     assert marked[0, 4, 5] == 0 and marked[0, 3, 5] == 2  # drawn where it goes, not where it stands
     marks = {"priority_marks": True, "intent_marks": True}
-    policy = HELSAPolicy(models.actor, meta_mode="goal", greedy=False, occupied_penalty=1e6, **marks)
+    policy = HELSAPolicy(
+        models.actor, meta_mode="goal", **marks, rule=DecisionRule(greedy=False, occupied_penalty=1e6)
+    )
     torch.manual_seed(0)
     moves = np.stack([policy.low_level(obs) for _ in range(40)])
     assert not (moves[:, 0] == 1).any()  # agent 0 never moves up into agent 1

@@ -12,6 +12,7 @@ from torchrl.data import Categorical, Composite
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import MaskedCategorical
 
+from helsa_torchrl.malloc import retain_freed_memory
 from helsa_torchrl.modules import (
     CentralCritic,
     DuelingQNet,
@@ -23,7 +24,6 @@ from helsa_torchrl.modules import (
     lower_actor_module,
     lower_critic_module,
     neighbors_within,
-    retain_freed_memory,
     stack_options_obs,
     stack_primitive_obs,
     upper_qnet_module,

@@ -23,7 +23,8 @@ from omegaconf import OmegaConf
 from helsa_torchrl.checkpoint import checkpoint_info
 from helsa_torchrl.checkpoints import DIR, RENAMED, SHIPPED, resolve_checkpoint, shipped_checkpoints
 from helsa_torchrl.config import config_to_dict, load_config, validate
-from helsa_torchrl.evaluate import decoding_suffix, stored_decoding
+from helsa_torchrl.decision import DecisionRule
+from helsa_torchrl.evaluate import checkpoint_rule
 from helsa_torchrl.models import HELSAPolicy, build_models, load_helsa_policy, meta_mode
 
 REPO = Path(__file__).resolve().parents[2]
@@ -81,11 +82,11 @@ def recipe_experiment(name: str) -> str:
     return match.group(1)
 
 
-def assert_solves_fixed_cases(name: str, rule: dict[str, Any], label: str, **kwargs: Any) -> None:
+def assert_solves_fixed_cases(name: str, rule: DecisionRule, label: str, **kwargs: Any) -> None:
     """Three seeded Table I cases at 40x40/8, decided by `rule`: rows labelled `label`, all solved."""
     from helsa_torchrl.evaluate import evaluate_checkpoint
 
-    rows, _ = evaluate_checkpoint(name, [40], 3, seed=CASES_SEED, progress=False, **rule, **kwargs)
+    rows, _ = evaluate_checkpoint(name, [40], 3, seed=CASES_SEED, progress=False, rule=rule, **kwargs)
     assert {row["policy"] for row in rows} == {label}
     assert [float(row["success"]) for row in rows] == [1.0] * 3, rows
 
@@ -166,11 +167,11 @@ def test_checkpoint_pretrained_is_the_model_with_both_levels_learned():
     assert cfg["lower_checkpoint"] == "pretrained_route"  # recorded: its own controller, shipped before 0.2.0
     assert info["counters"]["upper_updates"] > 0 and info["counters"]["lower_updates"] == 0
     assert {"actor", "qnet"} <= set(info["modules"])
-    rule = stored_decoding("pretrained")
-    assert rule == {"greedy": False, "temperature": 1.0, "occupied_penalty": 6.0, "no_return": True}
-    policy = load_helsa_policy("pretrained", **rule)
+    rule = checkpoint_rule("pretrained")
+    assert rule == DecisionRule(greedy=False, temperature=1.0, occupied_penalty=6.0, no_return=True)
+    policy = load_helsa_policy("pretrained")  # its own rule
     assert policy.meta_mode == "learned" == meta_mode(load_config(["+experiment=pretrained"]))
-    assert policy.no_return
+    assert policy.rule == rule
     for key in ("checkpoint", "lower_checkpoint"):
         validate(load_config([f"{key}=pretrained", "+experiment=pretrained"]))
     assert_solves_fixed_cases("pretrained", rule, "helsa:pretrained:sampled:occupied-6:no-return")
@@ -182,10 +183,10 @@ def test_pretrained_controller_runs_alone_under_the_shortest_route():
     the learned upper level), solves the fixed cases."""
     from helsa_torchrl.evaluate import checkpoint_policy
 
-    rule = stored_decoding("pretrained")
-    _, factory = checkpoint_policy("pretrained", meta_controller="shortest_route", **rule)
+    rule = checkpoint_rule("pretrained")
+    _, factory = checkpoint_policy("pretrained", meta_controller="shortest_route", rule=rule)
     label = "helsa:pretrained:sampled:occupied-6:shortest_route"  # no-return: for a learned upper level
-    assert (factory.name, factory.no_return, factory.meta_controller) == (label, False, "shortest_route")
+    assert (factory.name, factory.rule.no_return, factory.meta_controller) == (label, False, "shortest_route")
     assert factory().meta_mode == "shortest_route"
     assert_solves_fixed_cases("pretrained", rule, label, meta_controller="shortest_route")
 
@@ -224,16 +225,16 @@ def test_reproduce_defaults_to_the_shipped_checkpoints():
         "coma_comm_attention": "pretrained",
     }
     # each by its own rule (the no-return rule of `pretrained`'s learned upper level applies to none)
-    assert {
-        decoding_suffix(**dict(stored_decoding(name), no_return=False)) for name in cfg.checkpoints.values()
-    } == {":sampled:occupied-6"}
+    assert {checkpoint_rule(name, no_return=False).label() for name in cfg.checkpoints.values()} == {
+        ":sampled:occupied-6"
+    }
     meta = {"coma": None, "coma_comm": None, "coma_comm_attention": "shortest_route"}
     assert [(job.label, job.meta_controller) for job in plan(cfg)] == [
         (f"{method}:{setting}:sampled:occupied-6", meta[key] if setting == "hierarchy" else None)
         for key, method in KEYS.items()
         for setting in ("hierarchy", "flat")
     ]
-    helsa = "helsa:pretrained" + decoding_suffix(**stored_decoding("pretrained"))
+    helsa = "helsa:pretrained" + checkpoint_rule("pretrained").label()
     assert helsa == "helsa:pretrained:sampled:occupied-6:no-return"
     first = {"table2": helsa, "fig5": "helsa:pretrained:region6:sampled:occupied-6:no-return"}
     for table, label in first.items():  # under its own (learned) upper level
@@ -242,7 +243,7 @@ def test_reproduce_defaults_to_the_shipped_checkpoints():
         assert (plan(cfg)[0].label, plan(cfg)[0].meta_controller) == (label, None)
     cfg = load_config(["table=table2", "scales=[40]", "baselines=[]"], config_name="reproduce")
     assert list(cfg.compare) == ["pretrained_flat"]
-    flat = "helsa:pretrained_flat" + decoding_suffix(**stored_decoding("pretrained_flat"))
+    flat = "helsa:pretrained_flat" + checkpoint_rule("pretrained_flat").label()
     assert [job.label for job in plan(cfg)] == [helsa, flat]
 
 

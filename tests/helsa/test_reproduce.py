@@ -16,6 +16,7 @@ import pytest
 pytest.importorskip("matplotlib")
 
 from helsa_torchrl.config import load_config  # noqa: E402
+from helsa_torchrl.decision import DecisionRule
 from helsa_torchrl.reproduce import plan, reproduce, table3_markdown  # noqa: E402
 from mapf_regions_env.instances import generate_instance  # noqa: E402
 from mapf_regions_env.movingai import save_movingai  # noqa: E402
@@ -192,28 +193,28 @@ def test_shield_adds_shielded_rows_and_unshielded_false_keeps_only_those(tmp_pat
     assert both == ["helsa:smoke:region4", "helsa:smoke:region4:pibt-shielded", "greedy:region4"]
     only = plan(config(*args, "shield=pibt", "unshielded=false"))
     assert [job.label for job in only] == ["helsa:smoke:region4:pibt-shielded", "greedy:region4"]
-    assert only[0].policy.shield == "pibt"
+    assert only[0].policy.rule.shield == "pibt"
 
 
 def test_each_checkpoint_is_decided_by_its_own_rule_unless_given(tmp_path):
     """A checkpoint evaluated after training with sampled moves at T 1.5 and occupied penalty 6 runs
-    its rows so (and says so in the label); greedy= / occupied_penalty= on the command line win."""
+    its rows so (and says so in the label); decision.* fields on the command line win."""
     import torch
 
     from helsa_torchrl.checkpoint import save_checkpoint
     from helsa_torchrl.models import build_models
 
-    rule = ["eval_greedy=false", "eval_temperature=1.5", "eval_occupied_penalty=6"]
+    rule = ["decision.greedy=false", "decision.temperature=1.5", "decision.occupied_penalty=6"]
     smoke = load_config(["+experiment=smoke", *rule])
     torch.manual_seed(0)
     modules = build_models(smoke).modules()
     path = save_checkpoint(tmp_path / "sampled.pt", modules=modules, optimizers={}, counters={}, config=smoke)
     (job,) = plan(config("table2", tmp_path / "a", f"checkpoint={path}", "baselines=[]"))
     assert job.label == "helsa:smoke:sampled-T1.5:occupied-6" == job.policy.name
-    assert (job.policy.greedy, job.policy.temperature, job.policy.occupied_penalty) == (False, 1.5, 6.0)
-    given = ("greedy=true", "occupied_penalty=0")
+    assert job.policy.rule == DecisionRule(greedy=False, temperature=1.5, occupied_penalty=6.0)
+    given = ("decision.greedy=true", "decision.occupied_penalty=0")
     (job,) = plan(config("table2", tmp_path / "b", f"checkpoint={path}", "baselines=[]", *given))
-    assert job.label == "helsa:smoke" and (job.policy.greedy, job.policy.occupied_penalty) == (True, 0.0)
+    assert job.label == "helsa:smoke" and job.policy.rule == DecisionRule(temperature=1.5)
 
 
 @pytest.mark.parametrize(
@@ -226,8 +227,11 @@ def test_each_checkpoint_is_decided_by_its_own_rule_unless_given(tmp_path):
         (["baselines=[nosuch]"], "unknown policy 'nosuch'"),
         (["shield=cbs"], "shield must be null or one of \\['pibt'\\], got 'cbs'"),
         (["unshielded=false"], "unshielded=false drops the unshielded rows: it needs shield=pibt"),
-        (["temperature=0"], "temperature must be null or a finite number > 0, got 0.0"),
-        (["occupied_penalty=-1"], "occupied_penalty must be null or a finite number >= 0, got -1.0"),
+        (["decision.temperature=0"], r"decision.temperature = 0.0 \(must be a finite number > 0\)"),
+        (
+            ["decision.occupied_penalty=-1"],
+            r"decision.occupied_penalty = -1.0 \(must be a finite number >= 0\)",
+        ),
         (["scales=[41]"], r"scales = \[41\] must be a non-empty list of Table I scales \(e.g. scales=\[40,"),
         (["table3_meta_controller=rule"], "table3_meta_controller must be null or one of"),
     ],

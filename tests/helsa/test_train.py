@@ -23,6 +23,7 @@ import torch
 import mapf_regions_env
 from helsa_torchrl.checkpoint import checkpoint_info, load_checkpoint, source_commit
 from helsa_torchrl.config import env_kwargs, load_config
+from helsa_torchrl.decision import DecisionRule
 from helsa_torchrl.evaluate import evaluate_checkpoint, subgoal_success_rate
 from helsa_torchrl.export import main as export_main
 from helsa_torchrl.models import HELSAPolicy, build_models, load_helsa_policy
@@ -246,8 +247,8 @@ def test_policy_file_is_the_networks_of_the_last_checkpoint(smoke_run, tmp_path,
     cfg = load_config(["+experiment=smoke"])
     for greedy in (True, False):
         a, b = (
-            load_helsa_policy(out / "last.pt", greedy=greedy),
-            load_helsa_policy(out / "policy.pt", greedy=greedy),
+            load_helsa_policy(out / "last.pt", rule=DecisionRule(greedy=greedy)),
+            load_helsa_policy(out / "policy.pt", rule=DecisionRule(greedy=greedy)),
         )
         env = mapf_regions_env.parallel_env(level="primitive", **env_kwargs(cfg))
         env.reset(seed=3)
@@ -262,11 +263,12 @@ def test_policy_file_is_the_networks_of_the_last_checkpoint(smoke_run, tmp_path,
 
 
 def test_sampled_evaluation_is_seeded_per_case(smoke_run, tmp_path):
-    """eval_greedy=false samples the moves; each case seeds torch itself, so 1 or 2 workers and a
+    """decision.greedy=false samples the moves; each case seeds torch itself, so 1 or 2 workers and a
     rerun give the same rows, and they are labelled apart from the greedy ones."""
     checkpoint = smoke_run[0] / "last.pt"
-    one, _ = evaluate_checkpoint(checkpoint, [40], 2, progress=False, greedy=False)
-    two, _ = evaluate_checkpoint(checkpoint, [40], 2, workers=2, progress=False, greedy=False)
+    sampled = DecisionRule(greedy=False)
+    one, _ = evaluate_checkpoint(checkpoint, [40], 2, progress=False, rule=sampled)
+    two, _ = evaluate_checkpoint(checkpoint, [40], 2, workers=2, progress=False, rule=sampled)
     keys = ("success", "average_steps", "makespan", "collisions_agents")
     assert [[r[k] for k in keys] for r in one] == [[r[k] for k in keys] for r in two]
     assert one[0]["policy"] == "helsa:smoke:sampled"

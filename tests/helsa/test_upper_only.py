@@ -115,7 +115,7 @@ def test_route_margin_labels_every_decision_with_the_routes_choices(controller, 
     """With algorithm.upper.margin_coef > 0 every stored decision carries the shortest route's choices
     (those `ShortestRoutePolicy` draws from, recomputed here from the stored observation) and the
     run logs the margin term."""
-    from mapf_regions_env.controllers import route_choices
+    from mapf_regions_env.controllers import route_option_mask
 
     path, _ = controller
     margin = ["algorithm.upper.margin_coef=1.0", "algorithm.upper.margin_decay_decisions=1000000"]
@@ -128,5 +128,5 @@ def test_route_margin_labels_every_decision_with_the_routes_choices(controller, 
     mask = data["agents", "action_mask"].flatten(0, 1).numpy()
     stored = data["agents", "route_choices"].flatten(0, 1).numpy()
     assert stored.shape == mask.shape and stored.any(axis=1).all()
-    assert (stored == route_choices(heuristic, mask)).all() and not (stored & ~mask.astype(bool)).any()
+    assert (stored == route_option_mask(heuristic, mask)).all() and not (stored & ~mask.astype(bool)).any()
     assert run.scalars["upper/loss_margin"] >= 0 and 0.99 < run.scalars["upper/margin_coef"] <= 1.0

@@ -1,6 +1,5 @@
 """Networks of both HELSA levels: residual encoder, two-stage communication, COMA critic, dueling Q."""
 
-from .allocator import retain_freed_memory
 from .comm import MeanComm, PairBiLSTM, TwoStageAttention, gather_neighbors, neighbors_within
 from .critic import CentralCritic
 from .dueling import DuelingQNet
@@ -40,7 +39,6 @@ __all__ = [
     "lower_critic_module",
     "neighbors_within",
     "primitive_encoder_module",
-    "retain_freed_memory",
     "stack_options_obs",
     "stack_primitive_obs",
     "upper_qnet_module",

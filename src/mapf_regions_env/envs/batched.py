@@ -166,7 +166,7 @@ class BatchedCore:
         ih, iw = self.cores[0].cache.interior_shape
         # per agent and part of its instance: the part edge the env's rule takes in each direction 1..4
         # (`RegionRoutes.next_edges`) and that edge's route cost (hops to the goal part, then the
-        # crossings' distance from the goal; `routing.route_choice` takes the cheapest)
+        # crossings' distance from the goal; `routing.next_route_step` takes the cheapest)
         self.choice_edge = np.full((n, c["parts"], 4), -1, dtype=np.int64)
         self.choice_cost = np.full((n, c["parts"], 4), NO_ROUTE, dtype=np.int64)
         self.part_edges = np.zeros((b, c["parts"], 5), dtype=bool)  # `Regions.part_edges` per instance
@@ -278,7 +278,7 @@ class BatchedCore:
 
     def _noise(self, inst: np.ndarray, frozen: np.ndarray | None) -> np.ndarray:
         """(k, 4) route tie-break doubles for agents of instances `inst` (ascending): each instance's
-        from its own generator, one ``random((k_i, 4))`` per step as `routing.route_choice` draws them;
+        from its own generator, one ``random((k_i, 4))`` per step as `routing.next_route_step` draws them;
         zeros for `frozen` instances (about to be reset, they draw nothing)."""
         out = np.zeros((inst.size, 4))
         starts = np.flatnonzero(np.r_[True, inst[1:] != inst[:-1]])
@@ -288,8 +288,10 @@ class BatchedCore:
                 out[start:end] = self.cores[i].np_random.random((end - start, 4))
         return out
 
-    def route_choice(self, g: np.ndarray, frozen: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """`routing.route_choice` for global agents `g` (ascending), 0 (no edge) in the goal part, as
+    def next_route_step(
+        self, g: np.ndarray, frozen: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """`routing.next_route_step` for global agents `g` (ascending), 0 (no edge) in the goal part, as
         `MAPFCore._meta_directions` with the env's rule: (directions, part edges)."""
         inst = self.inst[g]
         part = self.part[g]
@@ -366,7 +368,7 @@ class BatchedCore:
 
     def route_directions(self, g: np.ndarray) -> np.ndarray:
         """`MAPFCore.route_directions` of global agents `g` (ascending)."""
-        return self.route_choice(g)[0]
+        return self.next_route_step(g)[0]
 
     def valid_directions(self, g: np.ndarray) -> np.ndarray:
         """(k, 5) bool, `MAPFCore.valid_directions` of global agents `g`."""
@@ -404,8 +406,8 @@ class BatchedCore:
         return core
 
     def _route_subgoals(self, g: np.ndarray, frozen: np.ndarray | None) -> None:
-        """`routing.route_choice` + `MAPFCore.set_subgoals` for global agents `g` (ascending)."""
-        self._set_subgoals(g, *self.route_choice(g, frozen))
+        """`routing.next_route_step` + `MAPFCore.set_subgoals` for global agents `g` (ascending)."""
+        self._set_subgoals(g, *self.next_route_step(g, frozen))
 
     def _set_subgoals(self, g: np.ndarray, d: np.ndarray, edge: np.ndarray) -> None:
         inst, part = self.inst[g], self.part[g]

@@ -17,7 +17,7 @@ from ..instances import Instance, generate_instance
 from ..observations import FovObserver, centre_channels
 from ..regions import RegionRoutes, Regions
 from ..rewards import IntrinsicReward
-from ..routing import route_choice, shortest_route
+from ..routing import next_route_step, shortest_route
 from ..simulator import Simulator, StepEvents
 
 MetaControllerFn = Callable[["MAPFCore", np.ndarray], np.ndarray]
@@ -309,12 +309,12 @@ class MAPFCore:
         """Subgoals from the env's own rule (`routing.shortest_route`), reading the next edges once."""
         away = self.part[agents] != self.routes.goal_part[agents]
         if away.all():
-            dirs, edge = route_choice(self, agents)
+            dirs, edge = next_route_step(self, agents)
         else:
             dirs = np.zeros(agents.size, dtype=np.int64)
             edge = np.full(agents.size, -1, dtype=np.int64)
             if away.any():
-                dirs[away], edge[away] = route_choice(self, agents[away])
+                dirs[away], edge[away] = next_route_step(self, agents[away])
         self.set_subgoals(agents, dirs, check=False, edge=edge)
 
     def valid_directions(self, agents: np.ndarray) -> np.ndarray:
