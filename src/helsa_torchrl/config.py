@@ -28,7 +28,7 @@ import datetime as _dt
 import math
 import re
 import types
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields, is_dataclass, make_dataclass
 from pathlib import Path
 from typing import Any, Optional, Union, get_args, get_origin, get_type_hints
@@ -36,7 +36,8 @@ from typing import Any, Optional, Union, get_args, get_origin, get_type_hints
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
-from mapf_regions_env.config import INVALID_SUBGOAL, EnvConfig, OptionsConfig
+from mapf_regions_env.config import EnvConfig, OptionsConfig
+from mapf_regions_env.instances import TABLE_I
 
 from .checkpoints import resolve_checkpoint
 from .decision import DecisionRule
@@ -56,6 +57,90 @@ META_CONTROLLERS = ("learned", "shortest_route")
 COLLECTOR_BACKENDS = ("local", "multiprocess", "ray")  # where the lower level's collector runs
 OPTIONS_ONLY_FIELDS = tuple(f.name for f in fields(OptionsConfig))
 _DEVICE = re.compile(r"^(auto|cpu|mps|cuda(:\d+)?)$")
+
+
+# ------------------------------------------------------------------------------------ field rules
+# A rule takes a field's value and returns None (fine) or what the value must be; `checked` puts the
+# rule beside the field's default (`among`: a rule on the value and its group, for what ties it to a
+# sibling field), and `validate` applies every one.
+Rule = Callable[[Any], Optional[str]]  # noqa: UP045 (a runtime type object)
+GroupRule = Callable[[Any, Any], Optional[str]]  # noqa: UP045
+
+
+def checked(default: Any, rule: Rule | None = None, among: GroupRule | None = None) -> Any:
+    """A schema field with `default` that `validate` checks by `rule` and `among`."""
+    return field(default=default, metadata={"rule": rule, "among": among})
+
+
+def at_least(minimum: int) -> Rule:
+    return lambda v: None if _is_int(v) and v >= minimum else f"must be an int >= {minimum}"
+
+
+def positive(v: Any) -> str | None:
+    return None if _is_number(v) and math.isfinite(v) and v > 0 else "must be > 0"
+
+
+def non_negative(v: Any) -> str | None:
+    return None if _is_number(v) and math.isfinite(v) and v >= 0 else "must be a finite number >= 0"
+
+
+def within(lo: float, hi: float, lo_open: bool = False, hi_open: bool = False) -> Rule:
+    text = f"must be in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+
+    def rule(v: Any) -> str | None:
+        ok = _is_number(v) and (lo < v if lo_open else lo <= v) and (v < hi if hi_open else v <= hi)
+        return None if ok else text
+
+    return rule
+
+
+def one_of(choices: Sequence[str]) -> Rule:
+    return lambda v: None if v in choices else f"must be one of {list(choices)}"
+
+
+def matches(pattern: re.Pattern, text: str) -> Rule:
+    return lambda v: None if isinstance(v, str) and pattern.match(v) else text
+
+
+def optional(rule: Rule) -> Rule:
+    return lambda v: None if v is None else rule(v)
+
+
+def _at_most(v: Any, group: Any, other: str) -> str | None:
+    ok = not (_is_number(v) and _is_number(group[other])) or v <= group[other]
+    return None if ok else f"must be <= {other} = {group[other]}"
+
+
+def _at_least_field(v: Any, group: Any, other: str) -> str | None:
+    ok = not (_is_number(v) and _is_number(group[other])) or v >= group[other]
+    return None if ok else f"must be >= {other} = {group[other]}"
+
+
+def _multiple_of(v: Any, group: Any, other: str) -> str | None:
+    ok = not (_is_int(v) and _is_int(group[other]) and group[other] > 0) or v % group[other] == 0
+    return None if ok else f"must be a multiple of {other} = {group[other]}"
+
+
+def _divides(v: Any, group: Any, other: str) -> str | None:
+    ok = not (_is_int(v) and _is_int(group[other]) and v > 0) or group[other] % v == 0
+    return None if ok else f"must divide algorithm.upper.{other} = {group[other]}"
+
+
+def _needs(v: Any, group: Any, other: str, why: str = "") -> str | None:
+    return f"needs model.{other} = true{' ' + why if why else ''}" if v and not group[other] else None
+
+
+def suite_name(v: Any) -> str | None:
+    from mapf_regions_env.evaluate import SUITES
+
+    return one_of(tuple(SUITES))(v)
+
+
+def movingai_folder(v: Any) -> str | None:
+    folder = Path(str(v))
+    if not folder.is_dir():
+        return "is not a folder"
+    return None if any(folder.glob("*.scen")) else "holds no MovingAI .scen files"
 
 
 # --------------------------------------------------------------------------------------------- schemas
@@ -106,24 +191,28 @@ class LowerLevelSchema:
     `num_epochs` times.
     """
 
-    optimizer: str = "rmsprop"  # paper: RMSProp for actor and critic (rmsprop | adam)
-    lr: float = 1e-3  # paper
-    critic_lr: float = 1e-3  # paper
-    rmsprop_alpha: float = 0.99  # paper ("decay rate")
-    rmsprop_eps: float = 1e-5  # not in the paper
-    gamma: float = 0.99  # not in the paper for the lower level
-    td_lambda: float = 0.8  # not in the paper
-    entropy_coef: float = 0.01  # not in the paper
-    actor_loss: str = "sampled"  # COMA's -A log pi(a); "expected": all-action estimator (not in the paper)
-    critic_loss: str = "l2"  # l2 | smooth_l1 | l1
-    target_update: str = "hard"  # hard: a copy every target_update_interval critic updates; soft: Polyak
-    tau: float = 0.005
-    target_update_interval: int = 200
-    frames_per_batch: int = 1024  # 4 episodes of 256 steps
-    minibatch_size: int = 1024
-    num_epochs: int = 1
-    max_grad_norm: float = 10.0
-    critic_warmup_frames: int = 0  # frames during which only the critic learns (not in the paper)
+    # paper: RMSProp for actor and critic (rmsprop | adam)
+    optimizer: str = checked("rmsprop", one_of(OPTIMIZERS))
+    lr: float = checked(1e-3, positive)  # paper
+    critic_lr: float = checked(1e-3, positive)  # paper
+    rmsprop_alpha: float = checked(0.99, within(0, 1, hi_open=True))  # paper ("decay rate")
+    rmsprop_eps: float = checked(1e-5, positive)  # not in the paper
+    gamma: float = checked(0.99, within(0, 1, lo_open=True))  # not in the paper for the lower level
+    td_lambda: float = checked(0.8, within(0, 1))  # not in the paper
+    entropy_coef: float = checked(0.01, non_negative)  # not in the paper
+    # COMA's -A log pi(a); "expected": all-action estimator (not in the paper)
+    actor_loss: str = checked("sampled", one_of(ACTOR_LOSSES))
+    critic_loss: str = checked("l2", one_of(CRITIC_LOSSES))  # l2 | smooth_l1 | l1
+    # hard: a copy every target_update_interval critic updates; soft: Polyak
+    target_update: str = checked("hard", one_of(TARGET_UPDATES))
+    tau: float = checked(0.005, within(0, 1, lo_open=True))
+    target_update_interval: int = checked(200, at_least(1))
+    frames_per_batch: int = checked(1024, at_least(1))  # 4 episodes of 256 steps
+    minibatch_size: int = checked(1024, at_least(1), lambda v, g: _at_most(v, g, "frames_per_batch"))
+    num_epochs: int = checked(1, at_least(1))
+    max_grad_norm: float = checked(10.0, positive)
+    # frames during which only the critic learns (not in the paper)
+    critic_warmup_frames: int = checked(0, at_least(0))
 
 
 @dataclass
@@ -139,28 +228,33 @@ class UpperLevelSchema:
     every decision is labelled for (the route is known at every state, as PIBT is for the lower level).
     """
 
-    optimizer: str = "adam"  # not in the paper
-    lr: float = 5e-4  # not in the paper
-    rmsprop_alpha: float = 0.99
-    batch_size: int = 32  # paper
-    n_steps: int = 2  # paper: 2-step TD (Eq. 4)
-    gamma: float = 0.99  # paper
-    buffer_size: int = 100_000
-    learning_starts: int = 1_000
-    per_alpha: float = 0.6
-    per_beta: float = 0.4
-    eps_start: float = 1.0
-    eps_end: float = 0.05
-    eps_anneal_steps: int = 50_000  # upper-level decisions
-    target_update_interval: int = 200
+    optimizer: str = checked("adam", one_of(OPTIMIZERS))  # not in the paper
+    lr: float = checked(5e-4, positive)  # not in the paper
+    rmsprop_alpha: float = checked(0.99, within(0, 1, hi_open=True))
+    batch_size: int = checked(32, at_least(1))  # paper
+    n_steps: int = checked(2, at_least(1))  # paper: 2-step TD (Eq. 4)
+    gamma: float = checked(0.99, within(0, 1, lo_open=True))  # paper
+    buffer_size: int = checked(100_000, at_least(1), lambda v, g: _at_least_field(v, g, "batch_size"))
+    learning_starts: int = checked(1_000, at_least(0))
+    per_alpha: float = checked(0.6, non_negative)
+    per_beta: float = checked(0.4, within(0, 1))
+    eps_start: float = checked(1.0, within(0, 1))
+    eps_end: float = checked(0.05, within(0, 1), lambda v, g: _at_most(v, g, "eps_start"))
+    eps_anneal_steps: int = checked(50_000, at_least(0))  # upper-level decisions
+    target_update_interval: int = checked(200, at_least(1))
     double_dqn: bool = True
-    max_grad_norm: float = 10.0
-    episodes_per_iteration: int = 1  # options-env episodes per training iteration (not in the paper)
-    num_envs: int = 1  # options-env instances played at once (one BatchedOptionsEnv); divides the above
-    total_episodes: int = 0  # options-env episodes of an upper-only run (`lower_checkpoint`); 0: time cap
-    margin_coef: float = 0.0  # >0: DQfD's large-margin term towards the shortest route (not in the paper)
-    margin: float = 0.8  # that term's margin
-    margin_decay_decisions: int = 0  # margin_coef falls linearly to 0 over this many decisions (0: kept)
+    max_grad_norm: float = checked(10.0, positive)
+    # options-env episodes per training iteration (not in the paper)
+    episodes_per_iteration: int = checked(1, at_least(1))
+    # options-env instances played at once (one BatchedOptionsEnv); divides the above
+    num_envs: int = checked(1, at_least(1), lambda v, g: _divides(v, g, "episodes_per_iteration"))
+    # options-env episodes of an upper-only run (`lower_checkpoint`); 0: time cap
+    total_episodes: int = checked(0, at_least(0))
+    # >0: DQfD's large-margin term towards the shortest route (not in the paper)
+    margin_coef: float = checked(0.0, non_negative)
+    margin: float = checked(0.8, non_negative)  # that term's margin
+    # margin_coef falls linearly to 0 over this many decisions (0: kept)
+    margin_decay_decisions: int = checked(0, at_least(0))
 
 
 @dataclass
@@ -199,25 +293,29 @@ class ImitationSchema:
     to 0 over `kl_decay_frames` (0: no KL term).
     """
 
-    episodes: int = 0  # expert episodes; 0 = no imitation phase
-    expert: str = "pibt"  # the teacher: pibt | lacam | greedy
-    teacher_time_limit: float = 5.0  # seconds per LaCAM plan (expert = lacam)
-    epochs: float = 2.0
-    batch_size: int = 256  # frames (all agents of one step) per minibatch
-    slice_len: int = 16  # consecutive steps per slice (the critic's TD(lambda) horizon)
-    lr: float = 1e-3
+    episodes: int = checked(0, at_least(0))  # expert episodes; 0 = no imitation phase
+    expert: str = checked("pibt", one_of(EXPERTS))  # the teacher: pibt | lacam | greedy
+    teacher_time_limit: float = checked(5.0, positive)  # seconds per LaCAM plan (expert = lacam)
+    epochs: float = checked(2.0, non_negative)
+    # frames (all agents of one step) per minibatch, slices of slice_len steps
+    batch_size: int = checked(256, at_least(1), lambda v, g: _multiple_of(v, g, "slice_len"))
+    slice_len: int = checked(16, at_least(1))  # consecutive steps per slice (the critic's TD(lambda) horizon)
+    lr: float = checked(1e-3, positive)
     critic: bool = True  # pretrain the COMA critic on the same slices
-    critic_every: int = 1  # a critic update on every k-th minibatch (the critic costs ~2x BC)
-    buffer_size: int = 100_000  # frames, per agent count (one buffer each)
-    dagger_rounds: int = 0
-    dagger_episodes: int = 50
-    dagger_epochs: float = 1.0
-    dagger_driver: str = "sampled"  # sampled | eval: the driver's moves with the evaluation rule
-    dead_end_swaps: int = 0  # pairs per imitation episode planted as dead-end swaps (plant_dead_end_swaps)
+    # a critic update on every k-th minibatch (the critic costs ~2x BC)
+    critic_every: int = checked(1, at_least(1))
+    buffer_size: int = checked(100_000, at_least(1))  # frames, per agent count (one buffer each)
+    dagger_rounds: int = checked(0, at_least(0))
+    dagger_episodes: int = checked(50, at_least(1))
+    dagger_epochs: float = checked(1.0, non_negative)
+    # sampled | eval: the driver's moves with the evaluation rule
+    dagger_driver: str = checked("sampled", one_of(DAGGER_DRIVERS))
+    # pairs per imitation episode planted as dead-end swaps (plant_dead_end_swaps)
+    dead_end_swaps: int = checked(0, at_least(0))
     mix: list[MixItemSchema] = field(default_factory=list)  # family items, round robin; empty: the env's maps
-    kl_coef: float = 0.0
-    kl_decay_frames: int = 0
-    actor_lr_ramp_frames: int = 0
+    kl_coef: float = checked(0.0, non_negative)
+    kl_decay_frames: int = checked(0, at_least(0))
+    actor_lr_ramp_frames: int = checked(0, at_least(0))
 
 
 @dataclass
@@ -238,34 +336,38 @@ class ModelSchema:
     fov // 2, the field of view); max_neighbors caps K.
     """
 
-    encoder_channels: int = 16
-    encoder_blocks: int = 2
-    encoder_hidden: int = 128
+    encoder_channels: int = checked(16, at_least(1))
+    encoder_blocks: int = checked(2, at_least(0))
+    encoder_hidden: int = checked(128, at_least(1))
     comm: bool = True
-    attention: bool = True
-    comm_radius: int | None = None
-    max_neighbors: int = 8
-    gumbel_tau: float = 1.0
-    comm_merge: str = "concat"
+    attention: bool = checked(
+        True, among=lambda v, g: _needs(v, g, "comm", "(Table III has no COMA+Attention)")
+    )
+    comm_radius: int | None = checked(None, optional(at_least(1)))
+    max_neighbors: int = checked(8, at_least(1))
+    gumbel_tau: float = checked(1.0, positive)
+    comm_merge: str = checked("concat", one_of(COMM_MERGES))
     own_cell_skip: bool = False  # actor and critic: a skip from the agent's own cell (not in the paper)
     # the agents channel marks each neighbour 1 (lower PIBT priority) or 2 (higher; not in the paper)
     priority_marks: bool = False
     # with priority_marks: a higher-priority neighbour is drawn at the cell it intends (not in the paper)
-    intent_marks: bool = False
-    critic_hidden: int = 128
-    upper_encoder_channels: int = 16
-    upper_encoder_blocks: int = 1
-    upper_encoder_hidden: int = 128
-    dueling_hidden: int = 128
+    intent_marks: bool = checked(False, among=lambda v, g: _needs(v, g, "priority_marks"))
+    critic_hidden: int = checked(128, at_least(1))
+    upper_encoder_channels: int = checked(16, at_least(1))
+    upper_encoder_blocks: int = checked(1, at_least(0))
+    upper_encoder_hidden: int = checked(128, at_least(1))
+    dueling_hidden: int = checked(128, at_least(1))
 
 
 @dataclass
 class CollectorSchema:
     """Where the lower level's TorchRL collector runs (`helsa_torchrl.collection`)."""
 
-    backend: str = "local"  # local (this process) | multiprocess (MultiSyncCollector) | ray (RayCollector)
+    # local (this process) | multiprocess (MultiSyncCollector) | ray (RayCollector)
+    backend: str = checked("local", one_of(COLLECTOR_BACKENDS))
     ray_address: str | None = None  # backend=ray: null starts a local Ray instance; "auto" or host:port
-    ray_num_cpus: int | None = None  # the local Ray instance's CPUs (null: all); ignored with an address
+    # the local Ray instance's CPUs (null: all); ignored with an address
+    ray_num_cpus: int | None = checked(None, optional(at_least(1)))
 
 
 @dataclass
@@ -274,28 +376,35 @@ class TrainConfig:
 
     name: str = "default"  # names the run folder: runs/<name>/<time>
     seed: int = 0
-    total_frames: int = 1_000_000
+    total_frames: int = checked(1_000_000, at_least(0))
     hierarchy: bool = True  # False: Table III "w/o hierarchy" (see the module docstring)
-    meta_controller: str = "learned"  # with hierarchy: "learned" (IQL) or "shortest_route"
-    num_workers: int = 0  # collection processes; 0 collects in the training process
-    num_envs: int = 1  # instances per collector env: > 1 steps them as one BatchedMAPFEnv
-    device: str = "auto"  # auto | cpu | cuda | cuda:N | mps
-    logger: str = "csv"  # csv | tensorboard | wandb
-    log_interval: int = 1_000  # frames
-    checkpoint_interval: int = 50_000  # frames; 0 = only at the end
-    max_train_time_s: float | None = None  # wall-clock cap on training (then checkpoint, evaluate)
+    # with hierarchy: "learned" (IQL) or "shortest_route"
+    meta_controller: str = checked("learned", one_of(META_CONTROLLERS))
+    num_workers: int = checked(0, at_least(0))  # collection processes; 0 collects in the training process
+    # instances per collector env: > 1 steps them as one BatchedMAPFEnv
+    num_envs: int = checked(1, at_least(1))
+    # auto | cpu | cuda | cuda:N | mps
+    device: str = checked("auto", matches(_DEVICE, "must be auto, cpu, cuda, cuda:N or mps"))
+    logger: str = checked("csv", one_of(LOGGERS))  # csv | tensorboard | wandb
+    log_interval: int = checked(1_000, at_least(1))  # frames
+    checkpoint_interval: int = checked(50_000, at_least(0))  # frames; 0 = only at the end
+    # wall-clock cap on training (then checkpoint, evaluate)
+    max_train_time_s: float | None = checked(None, optional(positive))
     resume: str | None = None  # a checkpoint file to continue training from
     lower_checkpoint: str | None = None  # a trained controller, frozen: only the upper level trains
     checkpoint: str | None = None  # the checkpoint file `helsa_torchrl.evaluate` loads
     eval_after_train: bool = False
-    eval_cases: int = 100  # cases per scale (the paper: 100)
+    eval_cases: int = checked(100, at_least(1))  # cases per scale (the paper: 100)
     eval_scales: list[int] = field(default_factory=lambda: [40, 80, 160, 240, 320, 400])
     eval_seed: int = 1_000_000  # case k of a scale uses eval_seed + k, away from training seeds
-    eval_workers: int = 1  # evaluation processes (mapf_regions_env.evaluate workers)
+    eval_workers: int = checked(1, at_least(1))  # evaluation processes (mapf_regions_env.evaluate workers)
     decision: DecisionSchema = field(default_factory=DecisionSchema)  # how the learned policy decides
-    suite: str | None = None  # helsa_torchrl.evaluate: a harness benchmark suite (`dense`), not Table I
-    instances: str | None = None  # helsa_torchrl.evaluate: a MovingAI .map/.scen folder, not Table I
-    instances_agents: int | None = None  # the first k agents of each .scen (None: all of them)
+    # helsa_torchrl.evaluate: a harness benchmark suite (`dense`), not Table I
+    suite: str | None = checked(None, optional(suite_name))
+    # helsa_torchrl.evaluate: a MovingAI .map/.scen folder, not Table I
+    instances: str | None = checked(None, optional(movingai_folder))
+    # the first k agents of each .scen (None: all of them)
+    instances_agents: int | None = checked(None, optional(at_least(1)))
     out_dir: str | None = None  # None = Hydra's run folder (see `resolve_out_dir`)
     collector: CollectorSchema = field(default_factory=CollectorSchema)
     env: EnvSchema = field(default_factory=EnvSchema)
@@ -387,111 +496,58 @@ def config_from_dict(data: dict[str, Any] | DictConfig) -> DictConfig:
 def validate(cfg: DictConfig | TrainConfig) -> None:
     """Raise `ValueError` listing every bad field as `path = value (rule)`; return None if all are fine.
 
-    Env fields are checked by `mapf_regions_env.EnvConfig(...).resolve(None)` (fov odd and >= 1,
-    region_size >= 1, obstacle_density in [0, 1), agents fit the free cells, ...).
+    One pass: each field's own rules (`checked`, beside its default), the env's and the decision
+    rule's own checks (`EnvConfig.resolve`, `OptionsConfig.check`, `DecisionRule`), then the rules
+    that tie groups together.
     """
     if not isinstance(cfg, DictConfig):
         cfg = OmegaConf.structured(cfg) if is_dataclass(cfg) else OmegaConf.create(cfg)
-    errors: list[str] = [f"{key} (unknown key)" for key in _unknown_keys(cfg, TrainConfig)]
+    env, up, imi, m = cfg.env, cfg.algorithm.upper, cfg.algorithm.imitation, cfg.model
+    errors = [f"{key} (unknown key)" for key in _unknown_keys(cfg, TrainConfig)]
+    errors += _field_errors(cfg, TrainConfig)
+    env_fields = _env_config_fields(env)
+    env_errors = _errors("env", lambda: EnvConfig(**env_fields).resolve(None), env_fields)
+    env_errors += _errors("env", lambda: OptionsConfig(**{k: env[k] for k in OPTIONS_ONLY_FIELDS}).check())
+    errors += env_errors + _errors("decision", lambda: DecisionRule.of(cfg.decision))
+    for i, scale in enumerate([] if env_errors else cfg.eval_scales):  # the scale-dependent env rules
+        scaled = dict(env_fields, map_size=scale, num_agents=None, max_episode_steps=None)
+        errors += _errors(f"eval_scales[{i}]", lambda f=scaled: EnvConfig(**f).resolve(None), scaled)
+    for i, item in enumerate(imi.mix):
+        errors += _mix_item_errors(item, f"algorithm.imitation.mix[{i}]", imi.dead_end_swaps)
 
     def bad(path: str, value: Any, rule: str) -> None:
         errors.append(f"{path} = {value!r} ({rule})")
 
-    def positive(path: str, value: Any) -> None:
-        if not (_is_number(value) and math.isfinite(value) and value > 0):
-            bad(path, value, "must be > 0")
-
-    def at_least(path: str, value: Any, minimum: int) -> None:
-        if not (_is_int(value) and value >= minimum):
-            bad(path, value, f"must be an int >= {minimum}")
-
-    def within(path: str, value: Any, lo: float, hi: float, lo_open: bool, hi_open: bool) -> None:
-        ok = _is_number(value) and (lo < value if lo_open else lo <= value)
-        ok = ok and (value < hi if hi_open else value <= hi)
-        if not ok:
-            bad(path, value, f"must be in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}")
-
-    def one_of(path: str, value: Any, choices: Sequence[str]) -> None:
-        if value not in choices:
-            bad(path, value, f"must be one of {list(choices)}")
-
-    # root
-    imitation_only = _is_int(cfg.algorithm.imitation.episodes) and cfg.algorithm.imitation.episodes > 0
     upper_only = cfg.lower_checkpoint is not None
-    if cfg.total_frames == 0 and not (imitation_only or upper_only):
-        rule = "nothing would train: needs algorithm.imitation.episodes > 0 or lower_checkpoint=PATH"
-        bad("total_frames", 0, rule)
-    else:
-        at_least("total_frames", cfg.total_frames, 0)
-    at_least("num_workers", cfg.num_workers, 0)
-    at_least("num_envs", cfg.num_envs, 1)
-    one_of("collector.backend", cfg.collector.backend, COLLECTOR_BACKENDS)
-    if cfg.collector.ray_num_cpus is not None:
-        at_least("collector.ray_num_cpus", cfg.collector.ray_num_cpus, 1)
-    batched = _is_int(cfg.num_envs) and cfg.num_envs > 1
-    if cfg.collector.backend == "local" and batched and _is_int(cfg.num_workers) and cfg.num_workers > 1:
+    if cfg.total_frames == 0 and not (_is_int(imi.episodes) and imi.episodes > 0 or upper_only):
+        bad(
+            "total_frames",
+            0,
+            "nothing would train: needs algorithm.imitation.episodes > 0 or lower_checkpoint=PATH",
+        )
+    several = _is_int(cfg.num_envs) and _is_int(cfg.num_workers) and cfg.num_envs > 1 < cfg.num_workers
+    if cfg.collector.backend == "local" and several:
         bad("num_workers", cfg.num_workers, "with num_envs > 1 use collector.backend=multiprocess or ray")
-    at_least("log_interval", cfg.log_interval, 1)
-    at_least("checkpoint_interval", cfg.checkpoint_interval, 0)
-    at_least("eval_cases", cfg.eval_cases, 1)
-    at_least("eval_workers", cfg.eval_workers, 1)
-    try:
-        DecisionRule.of(cfg.decision)
-    except ValueError as err:
-        errors.append(f"decision.{err}")
-    one_of("logger", cfg.logger, LOGGERS)
-    one_of("meta_controller", cfg.meta_controller, META_CONTROLLERS)
-    if not (isinstance(cfg.device, str) and _DEVICE.match(cfg.device)):
-        bad("device", cfg.device, "must be auto, cpu, cuda, cuda:N or mps")
-    if cfg.max_train_time_s is not None:
-        positive("max_train_time_s", cfg.max_train_time_s)
     for key in ("resume", "checkpoint", "lower_checkpoint"):  # a path, or a shipped checkpoint's name
-        value = cfg[key]
-        if value is not None and not resolve_checkpoint(str(value), key).is_file():
-            bad(key, value, "no such checkpoint file")
+        if cfg[key] is not None and not resolve_checkpoint(str(cfg[key]), key).is_file():
+            bad(key, cfg[key], "no such checkpoint file")
     if upper_only:  # a frozen trained controller under the learned upper level
-        rule = "needs hierarchy=true and meta_controller=learned (only the upper level trains)"
         if not cfg.hierarchy or cfg.meta_controller != "learned":
+            rule = "needs hierarchy=true and meta_controller=learned (only the upper level trains)"
             bad("lower_checkpoint", cfg.lower_checkpoint, rule)
         if cfg.total_frames != 0:
             bad("total_frames", cfg.total_frames, "must be 0 with lower_checkpoint (a frozen controller)")
-        episodes = cfg.algorithm.imitation.episodes
-        if episodes != 0:
-            bad("algorithm.imitation.episodes", episodes, "must be 0 with lower_checkpoint")
-        if cfg.algorithm.upper.total_episodes == 0 and cfg.max_train_time_s is None:
+        if imi.episodes != 0:
+            bad("algorithm.imitation.episodes", imi.episodes, "must be 0 with lower_checkpoint")
+        if up.total_episodes == 0 and cfg.max_train_time_s is None:
             bad("algorithm.upper.total_episodes", 0, "0 needs max_train_time_s with lower_checkpoint")
-    if cfg.instances is not None:
-        folder = Path(str(cfg.instances))
-        if not folder.is_dir():
-            bad("instances", cfg.instances, "is not a folder")
-        elif not any(folder.glob("*.scen")):
-            bad("instances", cfg.instances, "holds no MovingAI .scen files")
-    if cfg.instances_agents is not None:
-        at_least("instances_agents", cfg.instances_agents, 1)
-    if cfg.suite is not None:
-        from mapf_regions_env.evaluate import SUITES
-
-        one_of("suite", cfg.suite, tuple(SUITES))
-        if cfg.instances is not None:
-            bad("suite", cfg.suite, "goes without instances (each replaces Table I)")
-    if cfg.eval_after_train:
-        from mapf_regions_env.instances import TABLE_I
-
-        if not cfg.eval_scales or not set(cfg.eval_scales) <= set(TABLE_I):
-            example = ",".join(str(side) for side in sorted(TABLE_I))
-            rule = f"must be Table I scales with eval_after_train, e.g. eval_scales=[{example}]"
-            bad("eval_scales", list(cfg.eval_scales), rule)
-
-    # env (reusing the env's own checks)
-    env = cfg.env
-    env_errors = _env_errors(_env_config_fields(env), "env")
-    errors += env_errors
-    if env.region_view < 1 or env.region_view % 2 == 0:
-        bad("env.region_view", env.region_view, "must be a positive odd int")
-    one_of("env.invalid_subgoal", env.invalid_subgoal, INVALID_SUBGOAL)
-    for key in ("extrinsic_reward", "region_progress_reward"):
-        if not (_is_number(env[key]) and math.isfinite(env[key])):
-            bad(f"env.{key}", env[key], "must be a finite number")
+    if cfg.suite is not None and cfg.instances is not None:
+        bad("suite", cfg.suite, "goes without instances (each replaces Table I)")
+    if cfg.eval_after_train and not (cfg.eval_scales and set(cfg.eval_scales) <= set(TABLE_I)):
+        rule = (
+            f"must be Table I scales with eval_after_train, e.g. eval_scales=[{','.join(map(str, TABLE_I))}]"
+        )
+        bad("eval_scales", list(cfg.eval_scales), rule)
     if (
         cfg.hierarchy
         and _is_int(env.region_size)
@@ -501,142 +557,47 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
         bad(
             "env.region_size", env.region_size, f"must be < env.map_size = {env.map_size} with hierarchy=true"
         )
-    for i, scale in enumerate([] if env_errors else cfg.eval_scales):  # the scale-dependent env rules
-        fields_ = dict(_env_config_fields(env), map_size=scale, num_agents=None, max_episode_steps=None)
-        errors += _env_errors(fields_, f"eval_scales[{i}]")
-
-    # algorithm
-    low = cfg.algorithm.lower
-    one_of("algorithm.lower.optimizer", low.optimizer, OPTIMIZERS)
-    positive("algorithm.lower.lr", low.lr)
-    positive("algorithm.lower.critic_lr", low.critic_lr)
-    within("algorithm.lower.rmsprop_alpha", low.rmsprop_alpha, 0, 1, lo_open=False, hi_open=True)
-    positive("algorithm.lower.rmsprop_eps", low.rmsprop_eps)
-    within("algorithm.lower.gamma", low.gamma, 0, 1, lo_open=True, hi_open=False)
-    within("algorithm.lower.td_lambda", low.td_lambda, 0, 1, lo_open=False, hi_open=False)
-    if not (_is_number(low.entropy_coef) and low.entropy_coef >= 0):
-        bad("algorithm.lower.entropy_coef", low.entropy_coef, "must be >= 0")
-    one_of("algorithm.lower.actor_loss", low.actor_loss, ACTOR_LOSSES)
-    one_of("algorithm.lower.critic_loss", low.critic_loss, CRITIC_LOSSES)
-    one_of("algorithm.lower.target_update", low.target_update, TARGET_UPDATES)
-    within("algorithm.lower.tau", low.tau, 0, 1, lo_open=True, hi_open=False)
-    at_least("algorithm.lower.target_update_interval", low.target_update_interval, 1)
-    at_least("algorithm.lower.frames_per_batch", low.frames_per_batch, 1)
-    at_least("algorithm.lower.minibatch_size", low.minibatch_size, 1)
-    if (
-        _is_int(low.minibatch_size)
-        and _is_int(low.frames_per_batch)
-        and low.minibatch_size > low.frames_per_batch
-    ):
-        bad(
-            "algorithm.lower.minibatch_size",
-            low.minibatch_size,
-            f"must be <= frames_per_batch = {low.frames_per_batch}",
-        )
-    at_least("algorithm.lower.num_epochs", low.num_epochs, 1)
-    positive("algorithm.lower.max_grad_norm", low.max_grad_norm)
-    at_least("algorithm.lower.critic_warmup_frames", low.critic_warmup_frames, 0)
-
-    imi = cfg.algorithm.imitation
-    at_least("algorithm.imitation.episodes", imi.episodes, 0)
-    one_of("algorithm.imitation.expert", imi.expert, EXPERTS)
-    for key in ("epochs", "dagger_epochs"):
-        if not (_is_number(imi[key]) and math.isfinite(imi[key]) and imi[key] >= 0):
-            bad(f"algorithm.imitation.{key}", imi[key], "must be >= 0")
-    at_least("algorithm.imitation.slice_len", imi.slice_len, 1)
-    at_least("algorithm.imitation.batch_size", imi.batch_size, 1)
-    if _is_int(imi.batch_size) and _is_int(imi.slice_len) and imi.batch_size % max(imi.slice_len, 1):
-        bad(
-            "algorithm.imitation.batch_size",
-            imi.batch_size,
-            f"must be a multiple of slice_len = {imi.slice_len}",
-        )
-    positive("algorithm.imitation.lr", imi.lr)
-    at_least("algorithm.imitation.buffer_size", imi.buffer_size, 1)
-    at_least("algorithm.imitation.critic_every", imi.critic_every, 1)
-    at_least("algorithm.imitation.dead_end_swaps", imi.dead_end_swaps, 0)
-    agents = cfg.env.num_agents
-    if _is_int(imi.dead_end_swaps) and _is_int(agents) and 2 * imi.dead_end_swaps > agents:
-        bad(
-            "algorithm.imitation.dead_end_swaps",
-            imi.dead_end_swaps,
-            f"needs 2 agents a pair, env.num_agents = {agents}",
-        )
-    positive("algorithm.imitation.teacher_time_limit", imi.teacher_time_limit)
-    for i, item in enumerate(imi.mix):
-        errors += _mix_item_errors(item, f"algorithm.imitation.mix[{i}]", imi.dead_end_swaps)
-    at_least("algorithm.imitation.dagger_rounds", imi.dagger_rounds, 0)
-    at_least("algorithm.imitation.dagger_episodes", imi.dagger_episodes, 1)
-    one_of("algorithm.imitation.dagger_driver", imi.dagger_driver, DAGGER_DRIVERS)
-    if not (_is_number(imi.kl_coef) and math.isfinite(imi.kl_coef) and imi.kl_coef >= 0):
-        bad("algorithm.imitation.kl_coef", imi.kl_coef, "must be >= 0")
-    at_least("algorithm.imitation.kl_decay_frames", imi.kl_decay_frames, 0)
-    at_least("algorithm.imitation.actor_lr_ramp_frames", imi.actor_lr_ramp_frames, 0)
-
-    up = cfg.algorithm.upper
-    one_of("algorithm.upper.optimizer", up.optimizer, OPTIMIZERS)
-    for key in ("margin_coef", "margin"):
-        if not (_is_number(up[key]) and math.isfinite(up[key]) and up[key] >= 0):
-            bad(f"algorithm.upper.{key}", up[key], "must be a finite number >= 0")
-    at_least("algorithm.upper.margin_decay_decisions", up.margin_decay_decisions, 0)
-    positive("algorithm.upper.lr", up.lr)
-    within("algorithm.upper.rmsprop_alpha", up.rmsprop_alpha, 0, 1, lo_open=False, hi_open=True)
-    at_least("algorithm.upper.batch_size", up.batch_size, 1)
-    at_least("algorithm.upper.n_steps", up.n_steps, 1)
-    within("algorithm.upper.gamma", up.gamma, 0, 1, lo_open=True, hi_open=False)
-    at_least("algorithm.upper.buffer_size", up.buffer_size, 1)
-    if _is_int(up.buffer_size) and _is_int(up.batch_size) and up.buffer_size < up.batch_size:
-        bad("algorithm.upper.buffer_size", up.buffer_size, f"must be >= batch_size = {up.batch_size}")
-    at_least("algorithm.upper.learning_starts", up.learning_starts, 0)
-    if not (_is_number(up.per_alpha) and up.per_alpha >= 0):
-        bad("algorithm.upper.per_alpha", up.per_alpha, "must be >= 0")
-    within("algorithm.upper.per_beta", up.per_beta, 0, 1, lo_open=False, hi_open=False)
-    within("algorithm.upper.eps_start", up.eps_start, 0, 1, lo_open=False, hi_open=False)
-    within("algorithm.upper.eps_end", up.eps_end, 0, 1, lo_open=False, hi_open=False)
-    if _is_number(up.eps_start) and _is_number(up.eps_end) and up.eps_end > up.eps_start:
-        bad("algorithm.upper.eps_end", up.eps_end, f"must be <= eps_start = {up.eps_start}")
-    at_least("algorithm.upper.eps_anneal_steps", up.eps_anneal_steps, 0)
-    at_least("algorithm.upper.target_update_interval", up.target_update_interval, 1)
-    positive("algorithm.upper.max_grad_norm", up.max_grad_norm)
-    at_least("algorithm.upper.episodes_per_iteration", up.episodes_per_iteration, 1)
-    at_least("algorithm.upper.num_envs", up.num_envs, 1)
-    if (
-        _is_int(up.num_envs)
-        and _is_int(up.episodes_per_iteration)
-        and up.episodes_per_iteration % up.num_envs
-    ):
-        bad(
-            "algorithm.upper.num_envs",
-            up.num_envs,
-            f"must divide algorithm.upper.episodes_per_iteration = {up.episodes_per_iteration}",
-        )
-    at_least("algorithm.upper.total_episodes", up.total_episodes, 0)
-
-    # model
-    m = cfg.model
-    for key in ("encoder_channels", "encoder_hidden", "critic_hidden", "max_neighbors"):
-        at_least(f"model.{key}", m[key], 1)
-    for key in ("upper_encoder_channels", "upper_encoder_hidden", "dueling_hidden"):
-        at_least(f"model.{key}", m[key], 1)
-    at_least("model.encoder_blocks", m.encoder_blocks, 0)
-    at_least("model.upper_encoder_blocks", m.upper_encoder_blocks, 0)
-    if m.comm_radius is not None:
-        at_least("model.comm_radius", m.comm_radius, 1)
-    positive("model.gumbel_tau", m.gumbel_tau)
-    one_of("model.comm_merge", m.comm_merge, COMM_MERGES)
-    if m.attention and not m.comm:
-        bad("model.attention", m.attention, "needs model.comm = true (Table III has no COMA+Attention)")
-    if m.intent_marks and not m.priority_marks:
-        bad("model.intent_marks", m.intent_marks, "needs model.priority_marks = true")
-    if m.priority_marks:  # PIBT's priorities or the policy's own; the TorchRL collector's env has none
-        if cfg.total_frames > 0:
-            bad("model.priority_marks", m.priority_marks, "needs total_frames = 0 (imitation only)")
-        if cfg.algorithm.imitation.episodes > 0 and cfg.algorithm.imitation.expert not in MARKING_EXPERTS:
-            rule = f"needs algorithm.imitation.expert in {list(MARKING_EXPERTS)}"
-            bad("model.priority_marks", m.priority_marks, rule)
-
+    if _is_int(imi.dead_end_swaps) and _is_int(env.num_agents) and 2 * imi.dead_end_swaps > env.num_agents:
+        rule = f"needs 2 agents a pair, env.num_agents = {env.num_agents}"
+        bad("algorithm.imitation.dead_end_swaps", imi.dead_end_swaps, rule)
+    if m.priority_marks and cfg.total_frames > 0:  # PIBT's priorities or the policy's own: imitation only
+        bad("model.priority_marks", m.priority_marks, "needs total_frames = 0 (imitation only)")
+    if m.priority_marks and imi.episodes > 0 and imi.expert not in MARKING_EXPERTS:
+        bad("model.priority_marks", True, f"needs algorithm.imitation.expert in {list(MARKING_EXPERTS)}")
     if errors:
         raise ValueError("invalid HELSA config:\n  " + "\n  ".join(errors))
+
+
+def _field_errors(node: DictConfig, schema: type, prefix: str = "") -> list[str]:
+    """`path = value (rule)` for every field of `schema` in `node` whose own rule (`checked`) fails."""
+    hints, out = get_type_hints(schema), []
+    for f in fields(schema):
+        if f.name not in node:
+            continue
+        value, rule, among = node[f.name], f.metadata.get("rule"), f.metadata.get("among")
+        why = rule(value) if rule is not None else None
+        if not why and among is not None:
+            why = among(value, node)
+        if why:
+            out.append(f"{prefix}{f.name} = {value!r} ({why})")
+        if is_dataclass(hints[f.name]) and isinstance(value, DictConfig):
+            out += _field_errors(value, hints[f.name], f"{prefix}{f.name}.")
+    return out
+
+
+def _errors(prefix: str, check: Callable[[], Any], names: Any = ()) -> list[str]:
+    """What `check()` raises, as one entry under `prefix` (``prefix.field ...`` when its message starts
+    with a field of `names`)."""
+    try:
+        check()
+    except ValueError as err:
+        message = str(err)
+        return [
+            f"{prefix}.{message}"
+            if message.split(" ", 1)[0] in names or not names
+            else f"{prefix}: {message}"
+        ]
+    return []
 
 
 def _mix_item_errors(item: Any, path: str, dead_end_swaps: Any) -> list[str]:
@@ -691,16 +652,6 @@ def _is_number(value: Any) -> bool:
 def _env_config_fields(env: DictConfig) -> dict[str, Any]:
     """The `mapf_regions_env.EnvConfig` keyword arguments held in the `env` group."""
     return {f.name: env[f.name] for f in fields(EnvConfig)}
-
-
-def _env_errors(kwargs: dict[str, Any], prefix: str) -> list[str]:
-    try:
-        EnvConfig(**kwargs).resolve(None)
-    except ValueError as err:
-        message = str(err)
-        first = message.split(" ", 1)[0]
-        return [f"{prefix}.{message}" if first in kwargs else f"{prefix}: {message}"]
-    return []
 
 
 # ------------------------------------------------------------------------------------------ helpers
