@@ -9,5 +9,4 @@ defaults:
 name: coma
 hierarchy: true
 model:
-  comm: false
-  attention: false
+  comm: none

@@ -9,5 +9,4 @@ defaults:
 name: coma_comm
 hierarchy: true
 model:
-  comm: true
-  attention: false
+  comm: mean

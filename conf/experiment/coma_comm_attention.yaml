@@ -9,5 +9,4 @@ defaults:
 name: coma_comm_attention
 hierarchy: true
 model:
-  comm: true
-  attention: true
+  comm: attention

@@ -12,5 +12,4 @@ defaults:
 
 name: variant_coma
 model:
-  comm: false
-  attention: false
+  comm: none

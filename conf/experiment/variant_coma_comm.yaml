@@ -12,5 +12,4 @@ defaults:
 
 name: variant_coma_comm
 model:
-  comm: true
-  attention: false
+  comm: mean

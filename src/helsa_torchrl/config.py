@@ -52,6 +52,7 @@ ACTOR_LOSSES = ("sampled", "expected")
 EXPERTS = ("pibt", "lacam", "greedy")
 MARKING_EXPERTS = ("pibt", "lacam")  # teachers whose rows carry priority marks (PIBT's, or the policy's own)
 DAGGER_DRIVERS = ("sampled", "eval")  # how the actor drives the DAgger rounds
+COMM_MODES = ("none", "mean", "attention")  # Table III: COMA, COMA+Comm, COMA+Comm+Attention (HELSA)
 COMM_MERGES = ("concat", "sum")
 META_CONTROLLERS = ("learned", "shortest_route")
 COLLECTOR_BACKENDS = ("local", "multiprocess", "ray")  # where the lower level's collector runs
@@ -126,8 +127,8 @@ def _divides(v: Any, group: Any, other: str) -> str | None:
     return None if ok else f"must divide algorithm.upper.{other} = {group[other]}"
 
 
-def _needs(v: Any, group: Any, other: str, why: str = "") -> str | None:
-    return f"needs model.{other} = true{' ' + why if why else ''}" if v and not group[other] else None
+def _needs(v: Any, group: Any, other: str) -> str | None:
+    return f"needs model.{other} = true" if v and not group[other] else None
 
 
 def suite_name(v: Any) -> str | None:
@@ -331,18 +332,15 @@ class ModelSchema:
     """Network sizes. The paper gives no channel counts; the defaults fit a 2-core CPU
     (16 channels x 2 blocks = 1.4 MMAC per agent).
 
-    comm / attention are Table III's ablations: COMA (both off), COMA+Comm (comm), COMA+Comm+Attention
-    (both; HELSA). attention needs comm. comm_radius: Chebyshev radius of the neighbourhood (None =
-    fov // 2, the field of view); max_neighbors caps K.
+    comm is Table III's lower level: ``none`` (COMA), ``mean`` (COMA+Comm: the neighbours' mean
+    message) or ``attention`` (COMA+Comm+Attention, HELSA's two-stage attention). comm_radius: Chebyshev
+    radius of the neighbourhood (None = fov // 2, the field of view); max_neighbors caps K.
     """
 
     encoder_channels: int = checked(16, at_least(1))
     encoder_blocks: int = checked(2, at_least(0))
     encoder_hidden: int = checked(128, at_least(1))
-    comm: bool = True
-    attention: bool = checked(
-        True, among=lambda v, g: _needs(v, g, "comm", "(Table III has no COMA+Attention)")
-    )
+    comm: str = checked("attention", one_of(COMM_MODES))
     comm_radius: int | None = checked(None, optional(at_least(1)))
     max_neighbors: int = checked(8, at_least(1))
     gumbel_tau: float = checked(1.0, positive)

@@ -15,15 +15,23 @@ DECISION_KEYS = {
     "shield": "shield",
 }
 REMOVED_ENV_KEYS = ("heuristic_margin",)  # env options that had no effect
+# the model's (comm, attention) switches before the one `model.comm` mode
+COMM_SWITCHES = {(False, False): "none", (True, False): "mean", (True, True): "attention"}
 
 
 def migrate_config(data: Mapping[str, Any]) -> dict[str, Any]:
     """`data` in today's keys: the decision rule's root keys moved into ``decision``, removed env
-    options dropped; a config in today's keys comes back equal."""
+    options dropped, the model's comm/attention switches made one ``comm`` mode; a config in today's
+    keys comes back equal."""
     out = dict(data)
     legacy = {new: out.pop(old) for old, new in DECISION_KEYS.items() if old in out}
     if legacy:
         out["decision"] = {**legacy, **dict(out.get("decision") or {})}
     if isinstance(out.get("env"), Mapping) and any(key in out["env"] for key in REMOVED_ENV_KEYS):
         out["env"] = {k: v for k, v in out["env"].items() if k not in REMOVED_ENV_KEYS}
+    model = out.get("model")
+    if isinstance(model, Mapping) and isinstance(model.get("comm"), bool):
+        model = dict(model)
+        switches = (model.pop("comm"), bool(model.pop("attention", True)))
+        out["model"] = {**model, "comm": COMM_SWITCHES[switches if switches[0] else (False, False)]}
     return out

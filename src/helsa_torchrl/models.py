@@ -68,7 +68,6 @@ __all__ = [
     "LearnedMetaController",
     "Models",
     "build_models",
-    "comm_mode",
     "decoding_logits",
     "load_helsa_policy",
     "masked_argmax",
@@ -102,14 +101,6 @@ def set_torch_threads(processes: int = 1) -> int:
     except RuntimeError:  # only allowed before the first parallel op in this process
         pass
     return threads
-
-
-def comm_mode(model_cfg: Any) -> str:
-    """Table III's lower level from the model switches: COMA (``none``), COMA+Comm (``mean``: messages
-    averaged over the neighbours) or COMA+Comm+Attention (``attention``: the two-stage attention)."""
-    if not model_cfg.comm:
-        return "none"
-    return "attention" if model_cfg.attention else "mean"
 
 
 def meta_mode(cfg: Any) -> str:
@@ -158,7 +149,7 @@ def build_models(cfg: DictConfig | Any) -> Models:
         max_neighbors=m.max_neighbors,
         radius=m.comm_radius,
         tau=m.gumbel_tau,
-        comm=comm_mode(m),
+        comm=m.comm,
         merge=m.comm_merge,
         own_cell_skip=m.own_cell_skip,
     )

@@ -88,15 +88,11 @@ def test_default_is_the_paper_training_setting(base):
 def test_paper_and_ablation_flags():
     paper = load_config(["+experiment=paper"])
     assert paper.eval_cases == 100 and list(paper.eval_scales) == [40, 80, 160, 240, 320, 400]
-    expected = {
-        "coma": (False, False),
-        "coma_comm": (True, False),
-        "coma_comm_attention": (True, True),
-    }
-    for name, (comm, attention) in expected.items():
+    expected = {"coma": "none", "coma_comm": "mean", "coma_comm_attention": "attention"}
+    for name, comm in expected.items():
         for suffix, hierarchy in (("", True), ("_flat", False)):
             cfg = load_config([f"+experiment={name}{suffix}"])
-            assert (cfg.model.comm, cfg.model.attention, cfg.hierarchy) == (comm, attention, hierarchy)
+            assert (cfg.model.comm, cfg.hierarchy) == (comm, hierarchy)
             assert cfg.algorithm == paper.algorithm and cfg.env == paper.env
     # the documented override gives the same config as the _flat file, name aside
     flat = load_config(["+experiment=coma_comm_flat"])
@@ -112,8 +108,8 @@ def test_smoke_is_tiny_and_in_process():
 
 
 def test_command_line_overrides_apply_on_top_of_the_experiment():
-    cfg = load_config(["+experiment=smoke", "env.region_size=4", "model.comm=false", "model.attention=false"])
-    assert (cfg.env.region_size, cfg.model.comm, cfg.env.map_size) == (4, False, 16)
+    cfg = load_config(["+experiment=smoke", "env.region_size=4", "model.comm=none"])
+    assert (cfg.env.region_size, cfg.model.comm, cfg.env.map_size) == (4, "none", 16)
 
 
 def test_region_sweep_declares_its_sweep():
@@ -209,7 +205,6 @@ def test_validate_rejects_naming_field_and_value(base, key, value):
 
 def test_validate_cross_field_rules(base):
     cases = {
-        "model.attention": with_(base, **{"model.comm": False}),  # attention without comm
         "algorithm.lower.minibatch_size": with_(base, **{"algorithm.lower.minibatch_size": 4096}),
         "algorithm.upper.buffer_size": with_(base, **{"algorithm.upper.buffer_size": 16}),
         "algorithm.upper.eps_end": with_(

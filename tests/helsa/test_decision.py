@@ -81,3 +81,26 @@ def test_removed_env_options_leave_stored_configs():
     assert config_from_dict(old).env == load_config([]).env
     with pytest.raises(ValueError, match="heuristic_margin"):
         load_config(["env.heuristic_margin=10"])
+
+
+@pytest.mark.parametrize(
+    ("comm", "attention", "mode"),
+    [(False, False, "none"), (False, True, "none"), (True, False, "mean"), (True, True, "attention")],
+)
+def test_the_comm_switches_of_before_become_one_mode(comm, attention, mode):
+    """A stored config with the boolean ``comm`` / ``attention`` pair of before 0.2.0 reads as the one
+    ``model.comm`` mode (attention without comm was rejected then: no communication); the new key is
+    the only one on the command line."""
+    old = config_to_dict(load_config(["+experiment=smoke"]))
+    old["model"] = {
+        **{k: v for k, v in old["model"].items() if k != "comm"},
+        "comm": comm,
+        "attention": attention,
+    }
+    moved = migrate_config(old)["model"]
+    assert moved["comm"] == mode and "attention" not in moved
+    assert config_from_dict(old).model == load_config(["+experiment=smoke", f"model.comm={mode}"]).model
+    with pytest.raises(ValueError, match="attention"):
+        load_config(["model.attention=false"])
+    with pytest.raises(ValueError, match="model.comm"):
+        validate(load_config(["model.comm=gossip"]))

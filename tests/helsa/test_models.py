@@ -18,7 +18,6 @@ from helsa_torchrl.models import (
     HELSAPolicy,
     LearnedMetaController,
     build_models,
-    comm_mode,
     decoding_logits,
     load_helsa_policy,
     masked_argmax,
@@ -48,13 +47,10 @@ def _names(module):
     return {type(m).__name__ for m in module.modules()}
 
 
-def test_build_models_honours_the_table_iii_switches(smoke):
-    expected = {(False, False): "none", (True, False): "mean", (True, True): "attention"}
-    for (comm, attention), mode in expected.items():
+def test_build_models_honours_the_table_iii_modes(smoke):
+    for mode in ("none", "mean", "attention"):
         cfg = smoke.copy()
-        OmegaConf.update(cfg, "model.comm", comm)
-        OmegaConf.update(cfg, "model.attention", attention)
-        assert comm_mode(cfg.model) == mode
+        OmegaConf.update(cfg, "model.comm", mode)
         names = _names(build_models(cfg).actor)
         assert (TwoStageAttention.__name__ in names) == (mode == "attention")
         assert (MeanComm.__name__ in names) == (mode == "mean")

@@ -30,12 +30,12 @@ from helsa_torchrl.models import HELSAPolicy, build_models, load_helsa_policy, m
 REPO = Path(__file__).resolve().parents[2]
 EXPERIMENT = REPO / "conf" / "experiment" / "{}.yaml"
 RECIPE = "python -m helsa_torchrl.train +experiment={}"
-# name -> (model.comm, model.attention, trained with the hierarchy)
+# name -> (model.comm, trained with the hierarchy)
 SHIPPED_MODULES = {
-    "pretrained": (True, True, True),
-    "pretrained_flat": (True, True, False),
-    "variant_coma": (False, False, True),
-    "variant_coma_comm": (True, False, True),
+    "pretrained": ("attention", True),
+    "pretrained_flat": ("attention", False),
+    "variant_coma": ("none", True),
+    "variant_coma_comm": ("mean", True),
 }
 # the run name each file records (its command is history: the experiment's name when it was made)
 RECORDED = {
@@ -138,14 +138,9 @@ def test_each_is_a_small_policy_file_made_as_recorded_and_its_recipe_composes_it
     experiment = recipe_experiment(name)
     assert experiment == name  # each recipe is named by what it makes
     composed = load_config([f"+experiment={experiment}"])
-    comm, attention, hierarchy = SHIPPED_MODULES[name]
-    assert (composed.model.comm, composed.model.attention, composed.hierarchy) == (comm, attention, hierarchy)
-    stored = info["config"]
-    assert (stored["model"]["comm"], stored["model"]["attention"], stored["hierarchy"]) == (
-        comm,
-        attention,
-        hierarchy,
-    )
+    assert (composed.model.comm, composed.hierarchy) == SHIPPED_MODULES[name]
+    stored = info["config"]  # in today's keys (`legacy.migrate_config`)
+    assert (stored["model"]["comm"], stored["hierarchy"]) == SHIPPED_MODULES[name]
     history = {"name"} | ({"lower_checkpoint"} if name == "pretrained" else set())
     wanted = config_to_dict(composed)
     wrong = {key: (at(stored, key), at(wanted, key)) for key in experiment_keys(experiment) - history}

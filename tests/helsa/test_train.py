@@ -286,8 +286,8 @@ def test_train_reports_its_time_per_phase(smoke_run):
     "overrides",
     [
         ["hierarchy=false"],  # Table III w/o hierarchy: one region, no upper level
-        ["meta_controller=shortest_route", "model.comm=false", "model.attention=false"],  # COMA
-        ["model.attention=false"],  # COMA+Comm
+        ["meta_controller=shortest_route", "model.comm=none"],  # COMA
+        ["model.comm=mean"],  # COMA+Comm
     ],
 )
 def test_other_settings_train_and_evaluate(tmp_path, overrides):
