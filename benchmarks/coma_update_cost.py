@@ -87,7 +87,7 @@ def measure(num_envs: int, repeats: int, gemm: int) -> dict:
     agents = int(cfg.env.num_agents)
     with tempfile.TemporaryDirectory() as tmp:
         run = build_run(cfg, tmp)
-        batch = next(run.batches)
+        batch = next(run.lower.batches)
         low = cfg.algorithm.lower
         chunk = max(1, int(low.minibatch_size) // max(1, batch.numel() // batch.shape[-1]))
         minibatch = batch[..., :chunk]
@@ -95,14 +95,14 @@ def measure(num_envs: int, repeats: int, gemm: int) -> dict:
         models = run.models
 
         def update() -> None:
-            loss = run.coma(minibatch)
+            loss = run.lower.loss(minibatch)
             total = loss["loss_actor"] + loss["loss_critic"] + loss.get("loss_entropy", 0.0)
             nets = [models.actor, models.critic]
-            _grad_step(total, [run.actor_opt, run.critic_opt], nets, low.max_grad_norm)
+            _grad_step(total, [run.lower.actor_opt, run.lower.critic_opt], nets, low.max_grad_norm)
 
         # counted with oneDNN off: the encoder's fused inference ops have no FLOP formula (same FLOPs)
         with torch.backends.mkldnn.flags(enabled=False), CountFlops() as counter:
-            loss = run.coma(minibatch)
+            loss = run.lower.loss(minibatch)
             (loss["loss_actor"] + loss["loss_critic"] + loss.get("loss_entropy", 0.0)).backward()
         update_flops = counter.total
         with torch.backends.mkldnn.flags(enabled=False), torch.no_grad(), CountFlops() as counter:
@@ -114,7 +114,7 @@ def measure(num_envs: int, repeats: int, gemm: int) -> dict:
             tick = time.perf_counter()
             update()
             times.append(time.perf_counter() - tick)
-        run.collector.shutdown()
+        run.lower.collector.shutdown()
     best = min(times)
     peak = gemm_gflops(gemm)
     per_step = (update_flops + actor_flops) / agent_steps

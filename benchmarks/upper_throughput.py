@@ -51,7 +51,7 @@ def run_variant(num_envs: int, episodes: int, overrides: list[str]) -> dict:
             upper_phase(run, 0, float(cfg.algorithm.upper.eps_start))
         finally:
             run.close()
-    c, seconds = run.counters, run.timing["upper_rollout_s"]
+    c, seconds = run.counters, run.stats.timing["upper_rollout_s"]
     agents = int(cfg.env.num_agents)
     return {
         "num_envs": num_envs,

@@ -1,8 +1,9 @@
 """`python -m helsa_torchrl.train +experiment=NAME`: HELSA's two levels trained together (Algorithm 1).
 
-`train` reads top to bottom: `build_run` (networks, losses, optimisers, envs, collector, logger; a
-resumed run's state), the optional `imitation_phase`, then a loop of `lower_phase` and `upper_phase`
-one iteration at a time, then the checkpoint (``last.pt``; ``policy.pt``, its networks only, for
+`train` reads top to bottom: `build_run` (the networks, then the two levels, `build_lower` and
+`build_upper`, each owning its loss, target, optimisers, envs and collector or buffer; counters,
+logger and a resumed run's state), the optional `imitation_phase`, then a loop of `lower_phase` and
+`upper_phase` one iteration at a time, then the checkpoint (``last.pt``; ``policy.pt``, its networks only, for
 inference) and the evaluation. Every checkpoint records the command line that made the run and the
 source's git commit (`checkpoint_info`).
 
@@ -122,8 +123,13 @@ from .objectives import (
 from .schedules import epsilon_at
 
 __all__ = [
+    "LowerLevel",
     "Run",
+    "Stats",
+    "UpperLevel",
+    "build_lower",
     "build_run",
+    "build_upper",
     "decision_spec",
     "decision_transitions",
     "epsilon_at",
@@ -277,85 +283,179 @@ def load_controller(models: Any, path: str | Path, device: torch.device) -> None
 
 # ------------------------------------------------------------------------------------------ the run
 @dataclass
+class LowerLevel:
+    """COMA on the primitive env: the loss and its target critic, the actor's and critic's optimisers,
+    the collector (and the env it steps in this process, None for the remote backends), the learned
+    meta controller that sets the collected episodes' subgoals, and the frozen warm-start actor."""
+
+    loss: COMALoss
+    target: HardUpdate | SoftUpdate
+    actor_opt: torch.optim.Optimizer
+    critic_opt: torch.optim.Optimizer
+    env: Any
+    collector: Any  # a TorchRL collector (helsa_torchrl.collection)
+    batches: Iterator[TensorDictBase]
+    meta: LearnedMetaController | None
+    reference: nn.Module | None  # the warm-start actor (logits), frozen, for the fine-tuning KL term
+
+    def close(self) -> None:
+        self.collector.shutdown()
+
+
+@dataclass
+class UpperLevel:
+    """IQL on the options env: the loss, its target network, the optimiser and the PER buffer; the
+    options env and its epsilon-greedy policy when the upper level learns (None otherwise)."""
+
+    loss: IQLLoss
+    target: HardUpdate
+    opt: torch.optim.Optimizer
+    rb: Any
+    env: Any
+    policy: Any
+    egreedy: Any
+
+    def close(self) -> None:
+        if self.env is not None:
+            self.env.close()
+
+
+@dataclass
+class Stats:
+    """What the run reports: the last scalars, seconds per phase, the episode SR's moving average and
+    the imitation phase's last round."""
+
+    scalars: dict[str, float] = field(default_factory=dict)
+    timing: dict[str, float] = field(default_factory=dict)
+    success_ema: float | None = None
+    imitation: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
 class Run:
-    """Everything one training run holds: config, networks, losses, optimisers, envs, counters, logger."""
+    """One training run: its config and output folder, the networks, the two levels, counters, stats,
+    logger and provenance (the command line and the source's commit, stored in every checkpoint)."""
 
     cfg: DictConfig
     out: Path
     device: torch.device
     models: Any
-    coma: COMALoss
-    coma_target: HardUpdate | SoftUpdate
-    actor_opt: torch.optim.Optimizer
-    critic_opt: torch.optim.Optimizer
-    iql: IQLLoss
-    iql_target: HardUpdate
-    upper_opt: torch.optim.Optimizer
-    rb: Any
-    meta: LearnedMetaController | None
-    env: Any  # the env the collector steps in this process (None for the remote backends)
-    collector: Any  # a TorchRL collector (helsa_torchrl.collection)
-    batches: Iterator[TensorDictBase]
-    options_env: Any
-    upper_policy: Any
-    egreedy: Any
-    reference: nn.Module | None  # the warm-start actor (logits), frozen, for the fine-tuning KL term
+    lower: LowerLevel
+    upper: UpperLevel
     counters: dict[str, int]
-    modules: dict[str, nn.Module]
-    optimizers: dict[str, torch.optim.Optimizer]
+    stats: Stats
     logger: Any
-    scalars: dict[str, float] = field(default_factory=dict)
-    timing: dict[str, float] = field(default_factory=dict)
-    success_ema: float | None = None
-    imitation: dict[str, float] = field(default_factory=dict)  # the imitation phase's last round
-    command: str | None = None  # the command line that made the run (`run_command`)
-    git_commit: str | None = None  # the source's commit (`source_commit`)
+    provenance: dict[str, str | None]
 
     @property
     def learn_upper(self) -> bool:
         return bool(self.cfg.hierarchy) and self.cfg.meta_controller == "learned"
 
+    @property
+    def modules(self) -> dict[str, nn.Module]:
+        """What a checkpoint stores and `resume` restores, by name."""
+        out = {**self.models.modules(), "coma_loss": self.lower.loss, "iql_loss": self.upper.loss}
+        if self.lower.reference is not None:
+            out["reference_actor"] = self.lower.reference
+        return out
+
+    @property
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"actor": self.lower.actor_opt, "critic": self.lower.critic_opt, "qnet": self.upper.opt}
+
     def log(self, step: int, scalars: dict[str, float] | None = None) -> None:
         if self.logger is not None:
-            for key, value in (self.scalars if scalars is None else scalars).items():
+            for key, value in (self.stats.scalars if scalars is None else scalars).items():
                 self.logger.log_scalar(key, value, step=step)
 
     def save(self, path: Path) -> Path:
-        self.counters["coma_target_counter"] = int(getattr(self.coma_target, "counter", 0))
-        self.counters["iql_target_counter"] = int(self.iql_target.counter)
+        self.counters["coma_target_counter"] = int(getattr(self.lower.target, "counter", 0))
+        self.counters["iql_target_counter"] = int(self.upper.target.counter)
         return save_checkpoint(
             path,
             modules=self.modules,
             optimizers=self.optimizers,
             counters=self.counters,
-            replay_buffers={"upper": self.rb} if self.learn_upper else None,
+            replay_buffers={"upper": self.upper.rb} if self.learn_upper else None,
             config=self.cfg,
-            command=self.command,
-            git_commit=self.git_commit,
+            **self.provenance,
         )
 
+    def restore(self, path: str | Path) -> None:
+        """The state of the checkpoint at `path` (``resume``): networks, optimisers, buffer, counters."""
+        buffers = {"upper": self.upper.rb} if self.learn_upper else None
+        self.counters.update(load_checkpoint(path, self.modules, self.optimizers, buffers)["counters"])
+        if isinstance(self.lower.target, HardUpdate):
+            self.lower.target.counter = self.counters["coma_target_counter"]
+        self.upper.target.counter = self.counters["iql_target_counter"]
+
     def close(self) -> None:
-        self.collector.shutdown()
-        if self.options_env is not None:
-            self.options_env.close()
+        self.lower.close()
+        self.upper.close()
+
+
+COUNTERS = (
+    "frames",
+    "iterations",
+    "episodes",
+    "lower_updates",
+    "upper_updates",
+    "decisions",
+    "upper_episodes",
+    "upper_frames",
+    "train_ms",
+    "coma_target_counter",
+    "iql_target_counter",
+    "imitation_done",
+    "imitation_frames",
+    "imitation_updates",
+)
+TIMING = ("collect_s", "lower_update_s", "upper_rollout_s", "upper_update_s")
 
 
 def build_run(cfg: DictConfig, out_dir: str | Path | None) -> Run:
-    """Networks, losses, optimisers, envs, collector and logger for `cfg`; restores ``cfg.resume``."""
+    """Networks, both levels, counters and logger for `cfg`; restores ``cfg.resume``."""
     retain_freed_memory()
-    workers = int(cfg.num_workers)
-    set_torch_threads(max(1, workers))
+    set_torch_threads(max(1, int(cfg.num_workers)))
     device = torch.device(resolve_device(cfg.device))
     out = Path(out_dir) if out_dir is not None else resolve_out_dir(cfg)
     seed_everything(int(cfg.seed))
-    low, up, imi = cfg.algorithm.lower, cfg.algorithm.upper, cfg.algorithm.imitation
-    learn_upper = bool(cfg.hierarchy) and cfg.meta_controller == "learned"
     models = build_models(cfg).to(device)
     if cfg.lower_checkpoint:  # before anything is written: a checkpoint that does not fit fails first
         load_controller(models, cfg.lower_checkpoint, device)
     out.mkdir(parents=True, exist_ok=True)
+    up = cfg.algorithm.upper
+    epsilon = epsilon_at(0, up.eps_start, up.eps_end, up.eps_anneal_steps)
+    lower = build_lower(cfg, models, device, epsilon)
+    upper = build_upper(cfg, models, device, epsilon)
+    run = Run(
+        cfg=cfg,
+        out=out,
+        device=device,
+        models=models,
+        lower=lower,
+        upper=upper,
+        counters=dict.fromkeys(COUNTERS, 0),
+        stats=Stats(timing=dict.fromkeys(TIMING, 0.0)),
+        logger=get_logger(
+            cfg.logger,
+            logger_name=str(out),
+            experiment_name="logs",
+            wandb_kwargs={"project": "helsa", "name": str(cfg.name), "config": config_to_dict(cfg)},
+        ),
+        provenance={"command": run_command(), "git_commit": source_commit()},
+    )
+    if cfg.resume:  # after everything that draws random numbers at construction: the RNG states match
+        run.restore(cfg.resume)
+    return run
 
-    # lower level: COMA with RMSProp on actor and critic, target critic
+
+def build_lower(cfg: DictConfig, models: Models, device: torch.device, epsilon: float) -> LowerLevel:
+    """The lower level: COMA with TD(lambda) targets and its target critic, RMSProp (or Adam) on actor
+    and critic, the primitive env's collector (with the learned meta controller where it sets the
+    collected episodes' subgoals; `helsa_torchrl.collection`) and, with imitation, the warm-start
+    actor (filled after the imitation phase)."""
+    low = cfg.algorithm.lower
     coma = COMALoss(
         models.actor_logits,
         models.critic,
@@ -366,114 +466,50 @@ def build_run(cfg: DictConfig, out_dir: str | Path | None) -> Run:
     )
     coma.make_value_estimator(ValueEstimators.TDLambda, gamma=low.gamma, lmbda=low.td_lambda)
     if low.target_update == "soft":
-        coma_target: HardUpdate | SoftUpdate = SoftUpdate(coma, tau=low.tau)
+        target: HardUpdate | SoftUpdate = SoftUpdate(coma, tau=low.tau)
     else:
-        coma_target = make_target_updater(coma, low.target_update_interval)  # type: ignore[arg-type]
-    actor_opt = make_optimizer(
-        low.optimizer, models.actor.parameters(), low.lr, low.rmsprop_alpha, low.rmsprop_eps
-    )
-    critic_opt = make_optimizer(
-        low.optimizer, models.critic.parameters(), low.critic_lr, low.rmsprop_alpha, low.rmsprop_eps
+        target = make_target_updater(coma, low.target_update_interval)  # type: ignore[arg-type]
+    opt = functools.partial(make_optimizer, low.optimizer, alpha=low.rmsprop_alpha, eps=low.rmsprop_eps)
+    meta = None
+    if learned_subgoals(cfg):  # one env: the env's generator explores; B envs: its own, per iteration
+        rng = None if int(cfg.num_envs) == 1 else int(cfg.seed)
+        meta = LearnedMetaController(models.qnet, epsilon, rng=rng, view=cfg.env.region_view)
+    env, collector = make_collector(cfg, models.actor, device, meta)
+    reference = None
+    if int(cfg.algorithm.imitation.episodes) > 0:
+        reference = copy.deepcopy(models.actor_logits).requires_grad_(False)
+    return LowerLevel(
+        coma,
+        target,
+        opt(models.actor.parameters(), low.lr),
+        opt(models.critic.parameters(), low.critic_lr),
+        env=env,
+        collector=collector,
+        batches=iter(collector),
+        meta=meta,
+        reference=reference,
     )
 
-    # upper level: dueling IQL on options, PER with 2-step SMDP targets, periodic target copies
+
+def build_upper(cfg: DictConfig, models: Models, device: torch.device, epsilon: float) -> UpperLevel:
+    """The upper level: dueling IQL on options, PER with 2-step SMDP targets, periodic target copies;
+    when it learns, the options env (`make_upper_env`) and its epsilon-greedy Q policy."""
+    up = cfg.algorithm.upper
     iql = IQLLoss(
         upper_qvalue_actor(decision_spec(), models.qnet),
         gamma=up.gamma,
         double_dqn=up.double_dqn,
         margin=up.margin,
     )
-    iql_target = make_target_updater(iql, up.target_update_interval)
-    upper_opt = make_optimizer(up.optimizer, models.qnet.parameters(), up.lr, up.rmsprop_alpha)
+    target = make_target_updater(iql, up.target_update_interval)
+    opt = make_optimizer(up.optimizer, models.qnet.parameters(), up.lr, up.rmsprop_alpha)
     rb = make_replay_buffer(up.buffer_size, up.batch_size, up.per_alpha, up.per_beta, up.n_steps, up.gamma)
-    epsilon = epsilon_at(0, up.eps_start, up.eps_end, up.eps_anneal_steps)
-
-    # the primitive env (with the learned meta controller when it sets the collected episodes' subgoals)
-    # and its collector (helsa_torchrl.collection: num_envs, collector.backend)
-    meta = None
-    if learned_subgoals(cfg):  # one env: the env's generator explores; B envs: its own, per iteration
-        rng = None if int(cfg.num_envs) == 1 else int(cfg.seed)
-        meta = LearnedMetaController(models.qnet, epsilon, rng=rng, view=cfg.env.region_view)
-    env, collector = make_collector(cfg, models.actor, device, meta)
-    options_env = upper_policy = egreedy = None
-    if learn_upper:
-        options_env = make_upper_env(cfg, models, device)
-        egreedy = make_egreedy(
-            options_env.full_action_spec,
-            epsilon=epsilon,
-            action_mask_key=(GROUP, "action_mask"),
-        )
-        upper_policy = TensorDictSequential(
-            upper_qvalue_actor(options_env.full_action_spec, models.qnet), egreedy
-        )
-    reference = None
-    if int(imi.episodes) > 0:  # the warm-start policy, filled after the imitation phase
-        reference = copy.deepcopy(models.actor_logits).requires_grad_(False)
-
-    counters = dict.fromkeys(
-        (
-            "frames",
-            "iterations",
-            "episodes",
-            "lower_updates",
-            "upper_updates",
-            "decisions",
-            "upper_episodes",
-            "upper_frames",
-            "train_ms",
-            "coma_target_counter",
-            "iql_target_counter",
-            "imitation_done",
-            "imitation_frames",
-            "imitation_updates",
-        ),
-        0,
-    )
-    modules = {**models.modules(), "coma_loss": coma, "iql_loss": iql}
-    if reference is not None:
-        modules["reference_actor"] = reference
-    optimizers = {"actor": actor_opt, "critic": critic_opt, "qnet": upper_opt}
-    if cfg.resume:  # after everything that draws random numbers at construction: the RNG states match
-        restored = load_checkpoint(cfg.resume, modules, optimizers, {"upper": rb} if learn_upper else None)
-        counters.update(restored["counters"])
-        if isinstance(coma_target, HardUpdate):
-            coma_target.counter = counters["coma_target_counter"]
-        iql_target.counter = counters["iql_target_counter"]
-    logger = get_logger(
-        cfg.logger,
-        logger_name=str(out),
-        experiment_name="logs",
-        wandb_kwargs={"project": "helsa", "name": str(cfg.name), "config": config_to_dict(cfg)},
-    )
-    return Run(
-        cfg=cfg,
-        out=out,
-        device=device,
-        models=models,
-        coma=coma,
-        coma_target=coma_target,
-        actor_opt=actor_opt,
-        critic_opt=critic_opt,
-        iql=iql,
-        iql_target=iql_target,
-        upper_opt=upper_opt,
-        rb=rb,
-        meta=meta,
-        env=env,
-        collector=collector,
-        batches=iter(collector),
-        options_env=options_env,
-        upper_policy=upper_policy,
-        egreedy=egreedy,
-        reference=reference,
-        counters=counters,
-        modules=modules,
-        optimizers=optimizers,
-        logger=logger,
-        timing=dict.fromkeys(("collect_s", "lower_update_s", "upper_rollout_s", "upper_update_s"), 0.0),
-        command=run_command(),
-        git_commit=source_commit(),
-    )
+    env = policy = egreedy = None
+    if bool(cfg.hierarchy) and cfg.meta_controller == "learned":
+        env = make_upper_env(cfg, models, device)
+        egreedy = make_egreedy(env.full_action_spec, epsilon=epsilon, action_mask_key=(GROUP, "action_mask"))
+        policy = TensorDictSequential(upper_qvalue_actor(env.full_action_spec, models.qnet), egreedy)
+    return UpperLevel(iql, target, opt, rb, env, policy, egreedy)
 
 
 def sampling_low_level(cfg: DictConfig, models: Models, device: torch.device, eval_rule: bool = False) -> Any:
@@ -532,7 +568,7 @@ def imitation_phase(run: Run, progress: bool = True, deadline: float | None = No
     learner = sampling_low_level(cfg, models, run.device, eval_rule=imi.dagger_driver == "eval")
     rounds = [(int(imi.episodes), float(imi.epochs), None)]
     rounds += [(int(imi.dagger_episodes), float(imi.dagger_epochs), learner)] * int(imi.dagger_rounds)
-    run.timing.update(imitation_collect_s=0.0, imitation_update_s=0.0)
+    run.stats.timing.update(imitation_collect_s=0.0, imitation_update_s=0.0)
     episodes = 0
     for k, (count, epochs, driver) in enumerate(rounds):
         tick = time.perf_counter()
@@ -556,7 +592,7 @@ def imitation_phase(run: Run, progress: bool = True, deadline: float | None = No
         for part in rows.values():
             rb.extend(part)
         run.counters["imitation_frames"] += stats["frames"]
-        run.timing["imitation_collect_s"] += time.perf_counter() - tick
+        run.stats.timing["imitation_collect_s"] += time.perf_counter() - tick
         tick = time.perf_counter()
         updates = max(1, round(epochs * len(rb) / int(imi.batch_size)))
         fitted = fit(
@@ -566,18 +602,18 @@ def imitation_phase(run: Run, progress: bool = True, deadline: float | None = No
             bc_opt,
             models.actor,
             int(imi.slice_len),
-            run.coma if imi.critic else None,
-            run.critic_opt,
+            run.lower.loss if imi.critic else None,
+            run.lower.critic_opt,
             models.critic,
-            run.coma_target,
+            run.lower.target,
             float(cfg.algorithm.lower.max_grad_norm),
             int(imi.critic_every),
         )
         run.counters["imitation_updates"] += updates
-        run.timing["imitation_update_s"] += time.perf_counter() - tick
+        run.stats.timing["imitation_update_s"] += time.perf_counter() - tick
         name = "expert" if driver is None else f"dagger{k}"
         driven = behaviour_scalars(_agent_steps(rows))  # the driver's moves: stays off the subgoal, conflicts
-        run.imitation = {
+        run.stats.imitation = {
             "imitation/round": float(k),
             "imitation/driver_success": stats["success"],  # the teacher's (round 0) or the actor's SR
             "imitation/driver_stay_share": driven["lower/stay_share"],
@@ -586,7 +622,7 @@ def imitation_phase(run: Run, progress: bool = True, deadline: float | None = No
             "imitation/buffer": float(len(rb)),
             **{f"imitation/{key}": value for key, value in fitted.items()},
         }
-        run.log(run.counters["imitation_updates"], run.imitation)
+        run.log(run.counters["imitation_updates"], run.stats.imitation)
         if progress:
             print(
                 f"imitation {name}: {count} episodes (driver SR {stats['success']:.2f}, no teacher plan "
@@ -594,8 +630,8 @@ def imitation_phase(run: Run, progress: bool = True, deadline: float | None = No
                 f"{updates} updates: BC loss {fitted['loss_bc']:.3f} accuracy {fitted['accuracy']:.3f}",
                 file=sys.stderr,
             )
-    if run.reference is not None:
-        run.reference.load_state_dict(models.actor_logits.state_dict())
+    if run.lower.reference is not None:
+        run.lower.reference.load_state_dict(models.actor_logits.state_dict())
     run.counters["imitation_done"] = 1
     run.save(run.out / IMITATION_CHECKPOINT_NAME)
 
@@ -619,10 +655,10 @@ def _fine_tuning(run: Run) -> tuple[bool, float]:
     actor_learns = frames > low.critic_warmup_frames  # the critic ranks actions first
     ramp = int(imi.actor_lr_ramp_frames)
     scale = min(1.0, (frames - low.critic_warmup_frames) / ramp) if ramp else 1.0
-    for group in run.actor_opt.param_groups:
+    for group in run.lower.actor_opt.param_groups:
         group["lr"] = float(low.lr) * max(scale, 0.0)
     kl = 0.0
-    if run.reference is not None and int(imi.kl_decay_frames) > 0:
+    if run.lower.reference is not None and int(imi.kl_decay_frames) > 0:
         kl = float(imi.kl_coef) * max(0.0, 1.0 - frames / int(imi.kl_decay_frames))
     return actor_learns, kl
 
@@ -630,13 +666,15 @@ def _fine_tuning(run: Run) -> tuple[bool, float]:
 def lower_phase(run: Run, iteration: int) -> TensorDictBase:
     """Collect ``frames_per_batch`` frames with the current actor, then COMA updates on time slices."""
     cfg, low, models = run.cfg, run.cfg.algorithm.lower, run.models
-    run.collector.set_seed(iteration_seed(int(cfg.seed), iteration, 0))  # this iteration's episodes
-    if run.meta is not None and run.meta.rng is not None:  # over B envs: its exploration, likewise
-        run.meta.seed(iteration_seed(int(cfg.seed), iteration, 3))
+    run.lower.collector.set_seed(iteration_seed(int(cfg.seed), iteration, 0))  # this iteration's episodes
+    if (
+        run.lower.meta is not None and run.lower.meta.rng is not None
+    ):  # over B envs: its exploration, likewise
+        run.lower.meta.seed(iteration_seed(int(cfg.seed), iteration, 3))
     tick = time.perf_counter()
-    batch = next(run.batches)
+    batch = next(run.lower.batches)
     collect_s = time.perf_counter() - tick
-    run.timing["collect_s"] += collect_s
+    run.stats.timing["collect_s"] += collect_s
     run.counters["frames"] += batch.numel()
     lower = episode_metrics(batch)
     run.counters["episodes"] += int(lower.get("episodes", 0))
@@ -647,7 +685,7 @@ def lower_phase(run: Run, iteration: int) -> TensorDictBase:
     for _ in range(int(low.num_epochs)):
         for start in range(0, time_len, chunk):
             minibatch = batch[..., start : start + chunk]
-            loss = run.coma(minibatch)
+            loss = run.lower.loss(minibatch)
             if actor_learns:
                 total = loss["loss_actor"] + loss["loss_critic"] + loss.get("loss_entropy", 0.0)
                 if kl_coef > 0:
@@ -655,24 +693,27 @@ def lower_phase(run: Run, iteration: int) -> TensorDictBase:
                     total = total + kl_coef * kl
                     kl_sum += float(kl.detach())
                 _grad_step(
-                    total, [run.actor_opt, run.critic_opt], [models.actor, models.critic], low.max_grad_norm
+                    total,
+                    [run.lower.actor_opt, run.lower.critic_opt],
+                    [models.actor, models.critic],
+                    low.max_grad_norm,
                 )
             else:
-                _grad_step(loss["loss_critic"], [run.critic_opt], [models.critic], low.max_grad_norm)
-            run.coma_target.step()
+                _grad_step(loss["loss_critic"], [run.lower.critic_opt], [models.critic], low.max_grad_norm)
+            run.lower.target.step()
             run.counters["lower_updates"] += 1
-    run.timing["lower_update_s"] += time.perf_counter() - tick - collect_s
-    s = run.scalars
+    run.stats.timing["lower_update_s"] += time.perf_counter() - tick - collect_s
+    s = run.stats.scalars
     for key in ("loss_actor", "loss_critic", "entropy", "advantage_std"):
         s[f"lower/{key}"] = float(loss[key].detach())
     s.update(behaviour_scalars(batch))
     s["lower/kl_coef"] = kl_coef
     s["lower/kl"] = kl_sum / max(1, int(low.num_epochs) * math.ceil(time_len / chunk))
-    s["lower/actor_lr"] = float(run.actor_opt.param_groups[0]["lr"]) if actor_learns else 0.0
+    s["lower/actor_lr"] = float(run.lower.actor_opt.param_groups[0]["lr"]) if actor_learns else 0.0
     s.update({f"lower/episode_{k}": v for k, v in lower.items() if k != "episodes"})
     if "success" in lower:
-        ema = run.success_ema
-        run.success_ema = lower["success"] if ema is None else 0.9 * ema + 0.1 * lower["success"]
+        ema = run.stats.success_ema
+        run.stats.success_ema = lower["success"] if ema is None else 0.9 * ema + 0.1 * lower["success"]
     s["fps"] = batch.numel() / max(collect_s, 1e-9)
     return batch
 
@@ -682,7 +723,7 @@ def reference_kl(run: Run, minibatch: TensorDictBase) -> torch.Tensor:
     keys = [*run.models.actor_logits.in_keys]
     td = minibatch.select(*keys, strict=False)
     with torch.no_grad():
-        ref = run.reference(td.clone(False)).get((GROUP, "logits"))
+        ref = run.lower.reference(td.clone(False)).get((GROUP, "logits"))
     cur = run.models.actor_logits(td.clone(False)).get((GROUP, "logits"))
     return policy_kl(ref, cur, minibatch.get((GROUP, "action_mask")))
 
@@ -712,17 +753,17 @@ def behaviour_scalars(batch: TensorDictBase) -> dict[str, float]:
 def upper_phase(run: Run, iteration: int, epsilon: float) -> None:
     """Options-env episodes with the current actor below, IQL on the decisions (one update per row)."""
     cfg, up, counters = run.cfg, run.cfg.algorithm.upper, run.counters
-    run.egreedy.set_epsilon(epsilon)
-    run.options_env.set_seed(iteration_seed(int(cfg.seed), iteration, 1))
+    run.upper.egreedy.set_epsilon(epsilon)
+    run.upper.env.set_seed(iteration_seed(int(cfg.seed), iteration, 1))
     upper_losses: list[float] = []
     margin_losses: list[float] = []
     b = int(up.num_envs)
     for _ in range(int(up.episodes_per_iteration) // b):  # b episodes per rollout
         tick = time.perf_counter()
         with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
-            traj = run.options_env.rollout(
+            traj = run.upper.env.rollout(
                 int(cfg.env.max_episode_steps),
-                run.upper_policy,
+                run.upper.policy,
                 auto_reset=True,
                 break_when_any_done=b == 1,
                 break_when_all_done=b > 1,  # [B, T]: each sub-env's first episode, then it rests
@@ -736,43 +777,43 @@ def upper_phase(run: Run, iteration: int, epsilon: float) -> None:
         if b > 1:  # [B, T]: each sub-env's first episode
             first = first_episode(traj)
             reward = reward * first[..., None, None]
-        run.scalars["upper/episode_return"] = float(reward.sum(-3).mean())
+        run.stats.scalars["upper/episode_return"] = float(reward.sum(-3).mean())
         counters["upper_episodes"] += b
         counters["upper_frames"] += int(steps[..., -1, 0].sum())  # the last row holds each episode's end
         counters["decisions"] += rows.numel()
-        run.scalars.update(
+        run.stats.scalars.update(
             {
                 f"upper/episode_{k}": v
                 for k, v in episode_metrics(traj, first=first).items()
                 if k != "episodes"
             }
         )
-        run.rb.extend(rows)
-        run.timing["upper_rollout_s"] += time.perf_counter() - tick
-        if len(run.rb) < max(int(up.learning_starts), int(up.batch_size)):
+        run.upper.rb.extend(rows)
+        run.stats.timing["upper_rollout_s"] += time.perf_counter() - tick
+        if len(run.upper.rb) < max(int(up.learning_starts), int(up.batch_size)):
             continue
         tick = time.perf_counter()
         for _ in range(rows.numel()):  # Algorithm 1: one update per stored decision
-            run.iql.margin_coef = margin_coef_at(counters["decisions"], up)
-            sample = run.rb.sample()
-            out_iql = run.iql(sample)
+            run.upper.loss.margin_coef = margin_coef_at(counters["decisions"], up)
+            sample = run.upper.rb.sample()
+            out_iql = run.upper.loss(sample)
             margin = out_iql.get("loss_margin", None)
             loss = out_iql["loss"] if margin is None else out_iql["loss"] + margin
-            _grad_step(loss, [run.upper_opt], [run.models.qnet], up.max_grad_norm)
-            run.rb.update_tensordict_priority(sample)
-            run.iql_target.step()
+            _grad_step(loss, [run.upper.opt], [run.models.qnet], up.max_grad_norm)
+            run.upper.rb.update_tensordict_priority(sample)
+            run.upper.target.step()
             counters["upper_updates"] += 1
             upper_losses.append(float(out_iql["loss"].detach()))
             if margin is not None:
                 margin_losses.append(float(margin.detach()))
-        run.timing["upper_update_s"] += time.perf_counter() - tick
+        run.stats.timing["upper_update_s"] += time.perf_counter() - tick
     if upper_losses:
-        run.scalars["upper/loss"] = float(np.mean(upper_losses))
+        run.stats.scalars["upper/loss"] = float(np.mean(upper_losses))
     if margin_losses:
-        run.scalars["upper/loss_margin"] = float(np.mean(margin_losses))
-        run.scalars["upper/margin_coef"] = run.iql.margin_coef
-    run.scalars["upper/epsilon"] = epsilon
-    run.scalars["upper/buffer"] = float(len(run.rb))
+        run.stats.scalars["upper/loss_margin"] = float(np.mean(margin_losses))
+        run.stats.scalars["upper/margin_coef"] = run.upper.loss.margin_coef
+    run.stats.scalars["upper/epsilon"] = epsilon
+    run.stats.scalars["upper/buffer"] = float(len(run.upper.rb))
 
 
 def margin_coef_at(decisions: int, up: Any) -> float:
@@ -797,9 +838,9 @@ def upper_only_phase(run: Run, started: float, progress: bool = True) -> None:
         upper_phase(run, counters["iterations"], epsilon)
         counters["iterations"] += 1
         elapsed = time.perf_counter() - started
-        run.scalars["upper_frames"] = float(counters["upper_frames"])
+        run.stats.scalars["upper_frames"] = float(counters["upper_frames"])
         bar.update(counters["upper_episodes"] - before)
-        s = run.scalars
+        s = run.stats.scalars
         bar.set_postfix(
             SR=f"{s.get('upper/episode_success', float('nan')):.2f}",
             ret=f"{s.get('upper/episode_return', float('nan')):.2f}",
@@ -829,13 +870,13 @@ def end_of_iteration(run: Run, before: int, now: int, elapsed: float) -> bool:
 
 def _set_meta_epsilon(run: Run, epsilon: float) -> None:
     """The learned meta controller's epsilon (and, in worker processes, its weights)."""
-    if run.meta is None:
+    if run.lower.meta is None:
         return
     if int(run.cfg.num_workers) > 1:  # the workers hold copies of the meta controller
-        run.env.core.meta_controller.load_state_dict(run.models.qnet.state_dict())
-        run.env.core.meta_controller.set_epsilon(epsilon)
+        run.lower.env.core.meta_controller.load_state_dict(run.models.qnet.state_dict())
+        run.lower.env.core.meta_controller.set_epsilon(epsilon)
     else:
-        run.meta.set_epsilon(epsilon)
+        run.lower.meta.set_epsilon(epsilon)
 
 
 # --------------------------------------------------------------------------------------------- train
@@ -869,13 +910,13 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
         counters["iterations"] += 1
         elapsed = time.perf_counter() - started
         m = batch.get((GROUP, "action")).shape[-1]
-        run.scalars["frames"] = float(counters["frames"])
-        run.scalars["agent_steps_per_s"] = counters["frames"] * m / max(elapsed, 1e-9)
+        run.stats.scalars["frames"] = float(counters["frames"])
+        run.stats.scalars["agent_steps_per_s"] = counters["frames"] * m / max(elapsed, 1e-9)
         bar.update(batch.numel())
         bar.set_postfix(
-            SR=f"{run.success_ema:.2f}" if run.success_ema is not None else "-",
-            stay=f"{run.scalars['lower/stay_share']:.2f}",
-            conflicts=f"{run.scalars['lower/conflict_rate']:.3f}",
+            SR=f"{run.stats.success_ema:.2f}" if run.stats.success_ema is not None else "-",
+            stay=f"{run.stats.scalars['lower/stay_share']:.2f}",
+            conflicts=f"{run.stats.scalars['lower/conflict_rate']:.3f}",
             eps=f"{epsilon:.2f}",
         )
         if end_of_iteration(run, frames_before, counters["frames"], elapsed):
@@ -889,11 +930,11 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None, progress: bool = T
     policy_path = export_policy(checkpoint_path, run.out / POLICY_NAME)
     result: dict[str, Any] = {
         "counters": dict(counters),
-        "scalars": dict(run.scalars),
-        "imitation": dict(run.imitation),
+        "scalars": dict(run.stats.scalars),
+        "imitation": dict(run.stats.imitation),
         "checkpoint": checkpoint_path,
         "policy": policy_path,
-        "timing": run.timing,  # seconds of this call (not of a resumed run's earlier part), per phase
+        "timing": run.stats.timing,  # seconds of this call (not of a resumed run's earlier part), per phase
     }
     if cfg.eval_after_train:
         from .evaluate import evaluate_checkpoint

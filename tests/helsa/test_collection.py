@@ -58,8 +58,10 @@ def test_paper_collects_whole_episodes_on_one_batched_env_in_process(experiment,
     assert learned_subgoals(cfg) == bool(cfg.hierarchy)
     run = build_run(cfg, tmp_path)
     try:
-        assert isinstance(run.env, BatchedMAPFEnv) and tuple(run.env.batch_size) == (b,)
-        assert (run.env.core.meta_controller is run.meta) and ((run.meta is None) != bool(cfg.hierarchy))
+        assert isinstance(run.lower.env, BatchedMAPFEnv) and tuple(run.lower.env.batch_size) == (b,)
+        assert (run.lower.env.core.meta_controller is run.lower.meta) and (
+            (run.lower.meta is None) != bool(cfg.hierarchy)
+        )
     finally:
         run.close()
 
@@ -74,9 +76,9 @@ def test_batched_collector_batch_is_envs_by_time_under_the_learned_upper_level(t
         run = build_run(load_config([*four, f"meta_controller={rule}"]), tmp_path / rule)
         try:
             if rule == "learned":
-                assert run.env.core.meta_controller is run.meta and run.meta.rng is not None
+                assert run.lower.env.core.meta_controller is run.lower.meta and run.lower.meta.rng is not None
             else:
-                assert run.meta is None and run.env.core.meta_controller is None
+                assert run.lower.meta is None and run.lower.env.core.meta_controller is None
             batches[rule] = batch = lower_phase(run, 0)
         finally:
             run.close()
@@ -85,7 +87,9 @@ def test_batched_collector_batch_is_envs_by_time_under_the_learned_upper_level(t
     assert batch.batch_size == torch.Size([4, 16])
     assert batch.get((GROUP, "action")).shape == (4, 16, 4)  # B x T x M agents
     assert run.counters["frames"] == 64 and run.counters["lower_updates"] == 1
-    assert math.isfinite(run.scalars["lower/loss_critic"]) and math.isfinite(run.scalars["lower/loss_actor"])
+    assert math.isfinite(run.stats.scalars["lower/loss_critic"]) and math.isfinite(
+        run.stats.scalars["lower/loss_actor"]
+    )
 
 
 def test_ray_backend_collects_and_syncs_weights(tmp_path):
@@ -97,7 +101,7 @@ def test_ray_backend_collects_and_syncs_weights(tmp_path):
     try:
         batch = lower_phase(run, 0)
         assert batch.batch_size == torch.Size([1, 2, 32])  # 1 Ray actor x 2 instances x 32 steps
-        assert run.counters["frames"] == 64 and math.isfinite(run.scalars["lower/loss_critic"])
+        assert run.counters["frames"] == 64 and math.isfinite(run.stats.scalars["lower/loss_critic"])
         head = [m for m in run.models.actor.modules() if isinstance(m, nn.Linear) and m.out_features == 5]
         with torch.no_grad():  # logits 0: once updated, the worker samples uniformly among allowed moves
             head[-1].weight.zero_()

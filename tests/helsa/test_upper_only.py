@@ -49,7 +49,7 @@ def test_the_controller_loads_frozen_and_only_the_upper_level_learns(controller,
     upper_only_phase(run, time.perf_counter(), progress=False)
     run.close()
 
-    counters, scalars = run.counters, run.scalars
+    counters, scalars = run.counters, run.stats.scalars
     assert counters["frames"] == 0 and counters["lower_updates"] == 0  # no COMA, no collection
     assert counters["upper_episodes"] == 1 and counters["upper_updates"] > 0
     assert {"upper/loss", "upper/epsilon", "upper/episode_return"} <= set(scalars)
@@ -69,12 +69,14 @@ def test_upper_phase_plays_num_envs_episodes_at_once(controller, tmp_path, one_t
     two = ["algorithm.upper.num_envs=2", "algorithm.upper.episodes_per_iteration=2"]
     cfg = load_config([*SMOKE, *UPPER, f"lower_checkpoint={path}", *two])
     run = build_run(cfg, tmp_path)
-    assert isinstance(run.options_env, BatchedOptionsEnv) and run.options_env.batch_size == (2,)
+    assert isinstance(run.upper.env, BatchedOptionsEnv) and run.upper.env.batch_size == (2,)
     upper_only_phase(run, time.perf_counter(), progress=False)
     run.close()
-    counters, scalars = run.counters, run.scalars
+    counters, scalars = run.counters, run.stats.scalars
     assert counters["upper_episodes"] == 2 and counters["upper_updates"] > 0
-    assert counters["decisions"] == len(run.rb) >= 2 * cfg.env.num_agents  # each agent decides at least once
+    assert (
+        counters["decisions"] == len(run.upper.rb) >= 2 * cfg.env.num_agents
+    )  # each agent decides at least once
     assert 2 <= counters["upper_frames"] <= 2 * cfg.env.max_episode_steps
     assert 0.0 <= scalars["upper/episode_success"] <= 1.0 and torch.isfinite(
         torch.tensor(scalars["upper/loss"])
@@ -123,10 +125,12 @@ def test_route_margin_labels_every_decision_with_the_routes_choices(controller, 
     run = build_run(cfg, tmp_path)
     upper_only_phase(run, time.perf_counter(), progress=False)
     run.close()
-    data = run.rb[: len(run.rb)]
+    data = run.upper.rb[: len(run.upper.rb)]
     heuristic = data["agents", "observation", "heuristic"].flatten(0, 1).numpy()
     mask = data["agents", "action_mask"].flatten(0, 1).numpy()
     stored = data["agents", "route_choices"].flatten(0, 1).numpy()
     assert stored.shape == mask.shape and stored.any(axis=1).all()
     assert (stored == route_option_mask(heuristic, mask)).all() and not (stored & ~mask.astype(bool)).any()
-    assert run.scalars["upper/loss_margin"] >= 0 and 0.99 < run.scalars["upper/margin_coef"] <= 1.0
+    assert (
+        run.stats.scalars["upper/loss_margin"] >= 0 and 0.99 < run.stats.scalars["upper/margin_coef"] <= 1.0
+    )
