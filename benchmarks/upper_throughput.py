@@ -8,7 +8,7 @@ Run from the repository root with the project's venv::
 Each row builds the upper-only run of ``+experiment=pretrained`` (the shipped ``pretrained``'s
 controller frozen below, 80x80 / 32 agents, moves sampled as evaluated) with
 ``algorithm.upper.num_envs=B``. It then plays ``--episodes`` options-env episodes through the training
-loop's own `upper_phase`: B = 1 is one `make_options_env`, and B > 1 is one `BatchedOptionsEnv`
+loop's own `upper_phase`: B instances are one `BatchedOptionsEnv`
 whose `BatchedLowLevel` moves all B x 32 agents in one actor call. ``learning_starts`` is set out of
 reach, so no IQL update runs and the time is collection alone (``upper_rollout_s``).
 

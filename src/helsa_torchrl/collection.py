@@ -1,11 +1,14 @@
 """The lower level's TorchRL collector: which env it steps (``num_envs``) and where (``collector.backend``).
 
-* ``num_envs = 1``, ``collector.backend = local``: the PettingZoo-based primitive env
-  (`envs.make_primitive_env`; with ``num_workers > 1`` a `ParallelEnv` of them), which carries the
-  learned meta controller when the upper level learns, so the collected episodes follow its subgoals.
-* ``num_envs = B > 1``, local: one `BatchedMAPFEnv` of B instances (batch [B]), stepped by one
-  vectorised call, so the actor and the critic see B x M agents per step; it carries the learned meta
-  controller too (one for the whole batch).
+Every backend steps `envs.BatchedMAPFEnv`, the one TorchRL bridge:
+
+* ``collector.backend = local``: one `BatchedMAPFEnv` of ``num_envs`` = B instances in the training
+  process (batch [B]; B = 1 plays one episode at a time), stepped by one vectorised call, so the
+  actor and the critic see B x M agents per step. It carries the learned meta controller when the
+  upper level learns, so the collected episodes follow its subgoals (with B = 1 it explores with
+  the env's generator, with B > 1 with its own rng, reseeded every iteration). With
+  ``num_workers > 1`` (and B = 1) a TorchRL `ParallelEnv` of ``num_workers`` of them, each worker
+  with its own copy of the meta controller.
 * ``collector.backend = multiprocess`` / ``ray``: ``num_workers`` (at least 1) `MultiSyncCollector`
   processes or `RayCollector` actors, each stepping a `BatchedMAPFEnv` of ``num_envs`` instances. Their
   episodes follow the env's own region route (the workers hold no copy of the Q network; the upper
@@ -14,9 +17,9 @@
   instance (``collector.ray_address = null``, ``collector.ray_num_cpus``, no dashboard) or joins the
   cluster at the address (``auto`` or ``host:port``); every worker needs one free Ray CPU.
 
-A batch is [W, B, T] for the remote backends, [B, T] locally (B = 1 keeps [T] with the PettingZoo env,
-[workers, T] with its `ParallelEnv`), time last; ``frames_per_batch`` is rounded up to a multiple of
-the envs stepped together (`collector_frames`).
+A batch is [B, T] locally, [W, B, T] with worker processes (``ParallelEnv`` or the remote backends),
+time last; ``frames_per_batch`` is rounded up to a multiple of the envs stepped together
+(`collector_frames`).
 """
 
 from __future__ import annotations
@@ -29,11 +32,11 @@ import torch
 from omegaconf import DictConfig
 from torchrl.collectors import BaseCollector, Collector, MultiSyncCollector
 from torchrl.envs import EnvBase
+from torchrl.envs import ParallelEnv as TorchRLParallelEnv
 from torchrl.envs.utils import ExplorationType
 
-from .batched_env import BatchedMAPFEnv
 from .config import COLLECTOR_BACKENDS, env_kwargs
-from .envs import make_batched_env, make_primitive_env
+from .envs import BatchedMAPFEnv
 
 __all__ = ["collector_frames", "collector_workers", "learned_subgoals", "make_collector"]
 
@@ -75,16 +78,13 @@ def make_collector(
     )
     local = dict(auto_register_policy_transforms=False)  # a feed-forward policy: no InitTracker needed
     if backend == "local":
-        if int(cfg.num_envs) > 1:
-            env: EnvBase = BatchedMAPFEnv(
-                int(cfg.num_envs), options, seed=seed, meta_controller=meta_controller
-            )
-        else:
-            if meta_controller is not None:
-                options["meta_controller"] = meta_controller
-            factory = functools.partial(make_primitive_env, options)
-            workers = int(cfg.num_workers)
-            env = make_batched_env(factory, workers, seed=seed) if workers > 1 else factory(seed=seed)
+        workers = int(cfg.num_workers)
+        make = functools.partial(BatchedMAPFEnv, int(cfg.num_envs), options, meta_controller=meta_controller)
+        if workers <= 1:
+            env: EnvBase = make(seed=seed)
+        else:  # num_envs = 1 (validate): one BatchedMAPFEnv(1) per worker process
+            env = TorchRLParallelEnv(workers, make)
+            env.set_seed(seed)
         return env, Collector(env, policy, total_frames=-1, **common, **local)
     workers = collector_workers(cfg)
     factories = [

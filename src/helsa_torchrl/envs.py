@@ -1,379 +1,377 @@
-"""TorchRL environments for both HELSA levels, built on TorchRL's own `PettingZooWrapper`.
+"""The TorchRL bridge of both HELSA levels: B instances as one `EnvBase`, batch size [B], for every B
+(B = 1 is one episode at a time), in training, evaluation and TorchRL's worker processes.
 
-`mapf_regions_env` stays torch-free; this module is the only bridge. Each factory wraps a
-`mapf_regions_env.parallel_env(...)` in a thin PettingZoo adapter (`TorchRLInfoAdapter`, see there for
-why) and then in `torchrl.envs.PettingZooWrapper` with every agent in one group named ``"agents"``,
-``done_on_any=False`` (the episode ends only when all agents are done; in our env they end together),
-categorical actions and the global state. A `TransformedEnv` finally casts the info entries back to
-their real dtypes. The tensordict of one environment step (M agents, FoV side l, map H x W):
+`BatchedMAPFEnv` is the primitive level (over `BatchedCore`), `BatchedOptionsEnv` the options level
+(over `BatchedOptionsCore`). No PettingZoo, no per-agent code and no transforms sit between the
+env's stacked arrays and the tensordict: each step copies every key once. A step's tensordict (B
+instances, M agents, FoV side l, map H x W):
 
 ======================================================  ==================  ========
 key                                                     shape               dtype
 ======================================================  ==================  ========
-``("agents", "observation", "agents" | "obstacles")``   (M, l, l)           uint8
-``("agents", "observation", "heuristic")``              (M, 4, l, l)        uint8
-``("agents", "action_mask")``                           (M, 5)              bool
-``("agents", "info", "region" | "subgoal_region")``     (M,)                int64
-``("agents", "info", "subgoal_direction")``             (M,)                int64
-``("agents", "info", "collided")``                      (M,)                bool
-``("agents", "info", "metrics_<name>")``                (M,)                float32
-``("agents", "position")``                              (M, 2)              int64
-``"state"``                                             (3, H, W)           uint8
-``("agents", "action")``                                (M,)                int64
-``("next", "agents", "reward")``                        (M, 1)              float32
-``("next", "agents", "done" | "terminated" | ...)``     (M, 1)              bool
-``("next", "done" | "terminated" | "truncated")``       (1,)                bool
+``("agents", "observation", "agents" | "obstacles")``   (B, M, l, l)        uint8
+``("agents", "observation", "heuristic")``              (B, M, 4, l, l)     uint8
+``("agents", "action_mask")``                           (B, M, 5)           bool
+``("agents", "info", "region" | "subgoal_region")``     (B, M)              int64
+``("agents", "info", "subgoal_direction")``             (B, M)              int64
+``("agents", "info", "row" | "col")``                   (B, M)              int64
+``("agents", "info", "collided")``                      (B, M)              bool
+``("agents", "info", "metrics_<name>")``                (B, M)              float32
+``("agents", "position")``                              (B, M, 2)           int64
+``"state"``                                             (B, 3, H, W)        uint8
+``("agents", "action")``                                (B, M)              int64
+``("next", "agents", "reward")``                        (B, M, 1)           float32
+``("next", "agents", "done" | "terminated" | ...)``     (B, M, 1)           bool
+``("next", "done" | "terminated" | "truncated")``       (B, 1)              bool
 ======================================================  ==================  ========
 
-The options level observes ``agents``/``targets`` (M, v, v) int32, ``heuristic`` (M, 4, v, v) uint8,
-``off_map`` (M, v, v) uint8 and ``came_from`` (M, 5) int8 (v = ``region_view``), and its info adds
-``needs_subgoal`` (bool), ``duration`` (int64) and ``invalid_subgoal`` (bool). Read the decision mask
-from ``("agents", "info", "needs_subgoal")`` at time t (whose actions the env applies) and an option's
-length from ``("next", "agents", "info", "duration")`` where the next ``needs_subgoal`` or ``done`` is
-set: that is the N of the SMDP target ``F + gamma ** N * max Q``.
+The options level observes ``agents``/``targets`` (B, M, v, v) int32, ``heuristic`` (B, M, 4, v, v)
+uint8, ``off_map`` (B, M, v, v) uint8 and ``came_from`` (B, M, 5) int8 (v = ``region_view``), and its
+info adds ``needs_subgoal`` (bool), ``duration`` (int64) and ``invalid_subgoal`` (bool). Read the
+decision mask from ``("agents", "info", "needs_subgoal")`` at time t (whose actions the env applies)
+and an option's length from ``("next", "agents", "info", "duration")`` where the next
+``needs_subgoal`` or ``done`` is set: that is the N of the SMDP target ``F + gamma ** N * max Q``.
 
 ``metrics_<name>`` are the paper's metrics of the episode so far (``env.metrics()``: ``success``,
 ``average_steps``, ``makespan``, ``collisions_agents``, ...), the same for every agent; on a done step
-they are the episode's final metrics. Pass ``metrics=False`` to leave them out.
+they are the episode's final metrics (``metrics=False`` leaves them out). ``("agents", "position")``
+holds each agent's (row, col) cell, which the communication modules and the COMA critic read to find
+neighbours (``position=False`` leaves it out).
 
-``("agents", "position")`` holds each agent's (row, col) cell, which the communication modules and the
-COMA critic read to find neighbours; `PositionTransform` builds it from the ``row`` / ``col`` infos at
-reset and at every step (``position=False`` in the factories leaves it out).
-
-Speed: the stock `PettingZooWrapper` works agent by agent in Python (spec indexing, encoding, one
-``torch.tensor`` per agent and info value), which costs far more than the env's own step. The
-factories therefore build `StackedPettingZooWrapper`, a subclass that fills the same tensordict from
-the env's stacked arrays (``reset_arrays`` / ``step_arrays``), one copy per key, with identical
-output (tested leaf by leaf against the stock wrapper).
+Sub-env i of ``set_seed(s)`` (or ``reset(seed=s)``) starts the episode of ``parallel_env(...).reset(
+seed=s + i)`` and plays it exactly as the PettingZoo env does under the same actions; a partial reset
+(``"_reset"`` (B, 1)) starts the next instance of each sub-env's own stream, as the single env's
+unseeded reset does. Done sub-envs are not stepped again until reset. The action spec carries the
+current ``action_mask``, so ``rand_action()`` takes allowed actions. For worker processes, wrap a
+factory in TorchRL's `ParallelEnv` (batch [W, B]).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 import torch
-from pettingzoo.utils.env import ParallelEnv
-from pettingzoo.utils.wrappers import BaseParallelWrapper
-from tensordict import TensorDictBase
-from torchrl.data import Composite, Unbounded
-from torchrl.envs import (
-    ActionMask,
-    Compose,
-    DTypeCastTransform,
-    EnvBase,
-    SerialEnv,
-    Transform,
-    TransformedEnv,
-)
-from torchrl.envs import ParallelEnv as TorchRLParallelEnv
-from torchrl.envs.libs.pettingzoo import PettingZooWrapper
-from torchrl.envs.utils import MarlGroupMapType
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
 
-import mapf_regions_env
+from mapf_regions_env.envs.batched import BatchedCore
+from mapf_regions_env.envs.batched_options import BatchedLowLevelFn, BatchedOptionsCore
+from mapf_regions_env.envs.options import make_options_core
+from mapf_regions_env.envs.primitive import make_core
+from mapf_regions_env.simulator import LIFELONG_METRIC_NAMES, METRIC_NAMES
 
-__all__ = [
-    "GROUP",
-    "MaskedRandomPolicy",
-    "PartialResetActionMask",
-    "PositionTransform",
-    "StackedPettingZooWrapper",
-    "TorchRLInfoAdapter",
-    "make_batched_env",
-    "make_options_env",
-    "make_primitive_env",
-    "wrap_parallel_env",
-]
+__all__ = ["GROUP", "BatchedMAPFEnv", "BatchedOptionsEnv", "MaskedRandomPolicy"]
 
-GROUP = "agents"  # the one agent group (MarlGroupMapType.ALL_IN_ONE_GROUP names it so)
+GROUP = "agents"  # the one agent group (TorchRL's MarlGroupMapType.ALL_IN_ONE_GROUP names it so)
 METRICS_PREFIX = "metrics_"
+INFO_DTYPES = {
+    "row": torch.int64,
+    "col": torch.int64,
+    "region": torch.int64,
+    "subgoal_region": torch.int64,
+    "subgoal_direction": torch.int64,
+    "collided": torch.bool,
+}
+OPTIONS_INFO_DTYPES = {
+    **INFO_DTYPES,
+    "needs_subgoal": torch.bool,
+    "duration": torch.int64,
+    "invalid_subgoal": torch.bool,
+}
+OBS_KEYS = ("agents", "heuristic", "obstacles")
+OPTIONS_OBS_KEYS = ("agents", "came_from", "heuristic", "off_map", "targets")
 
 
-class TorchRLInfoAdapter(BaseParallelWrapper):
-    """A PettingZoo ParallelEnv wrapper that makes our infos and terminal step readable by TorchRL.
+def _env_options(
+    env_options: Mapping[str, Any] | None, cls: str, argument: str
+) -> tuple[dict[str, Any], int | None]:
+    """(`env_options` without ``max_cycles``, ``max_cycles``); a ValueError for what a batch cannot take
+    (`argument`: the controller `cls` takes as its own argument instead)."""
+    options = dict(env_options or {})
+    for name in ("instance", "meta_controller", "render_mode", "low_level"):
+        if options.get(name) is not None:
+            if name == argument:
+                raise ValueError(f"{name}: pass it as {cls}({name}=...), not among the env options")
+            raise ValueError(f"{name}: {cls} draws its own instances with the env's own rule")
+        options.pop(name, None)
+    return options, options.pop("max_cycles", None)
 
-    TorchRL 0.14.1's `PettingZooWrapper` builds its info spec from the infos returned by ``reset``
-    (one float32 ``Unbounded`` leaf per key) and writes every step's info value with ``torch.tensor``,
-    so the keys must never change and the values must be flat numbers (our envs' infos are). With
-    ``metrics=True`` this adapter adds the running `env.metrics()` to every info as flat floats
-    ``metrics_<name>`` on *every* step; the last episode's final metrics are kept in `last_metrics`.
 
-    It also reports `agents` as the agents of the last returned observation. PettingZoo empties
-    ``env.agents`` on the final step, and TorchRL reads ``agents`` as "who is alive": it would then
-    write an all-True ``action_mask`` instead of the env's (and an all-False ``mask`` with
-    ``use_mask=True``) into the terminal ``next`` observation, which truncated episodes bootstrap from.
-    Use this adapter under TorchRL only: a plain PettingZoo loop ``while env.agents`` never ends on it.
+class _BatchedLevelEnv(EnvBase):
+    """What both batched levels share: batch size [B], the agent group, info, done and reward specs,
+    seeding and partial resets, and one copy per key from the core's arrays to the tensordict."""
 
-    `info_kinds` maps each info key to "bool", "int" or "float" (from the reset infos), so the factories
-    can cast TorchRL's float32 info leaves back to bool / int64.
-    """
+    info_dtypes: Mapping[str, torch.dtype] = INFO_DTYPES
+    obs_keys: tuple[str, ...] = OBS_KEYS
 
-    def __init__(self, env: ParallelEnv, metrics: bool = True):
-        super().__init__(env)
-        self.include_metrics = metrics
-        self.last_metrics: dict[str, float] | None = None
-        self.info_kinds: dict[str, str] = {}
-        self._agents: list[str] = []
+    def __init__(
+        self, core: Any, device: str | torch.device, seed: int | None, metrics: bool, position: bool
+    ):
+        self.core = core
+        super().__init__(device=device, batch_size=torch.Size([core.num_envs]))
+        self.metrics = metrics
+        self.position = position
+        self._make_specs()
+        self._seed: int | None = None
+        self.core.reset()
+        if seed is not None:
+            self.set_seed(seed)
 
     @property
-    def agents(self) -> list[str]:  # type: ignore[override]
-        return self._agents
+    def sim(self) -> BatchedCore:
+        """The batched simulator (positions, state, map size)."""
+        return self.core
 
-    @agents.setter
-    def agents(self, value: list[str]) -> None:
-        self._agents = list(value)
+    def _observation_spec(self) -> Composite:
+        """The (B, M) spec of ``(GROUP, "observation")``."""
+        raise NotImplementedError
 
-    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
-        obs, infos = self.env.reset(seed=seed, options=options)
-        self._agents = list(obs)
-        infos = self._flatten(infos, None)
-        first = next(iter(infos.values()), {})
-        self.info_kinds = {key: _kind(value) for key, value in first.items()}
-        return obs, infos
+    def _observe(self) -> dict[str, np.ndarray]:
+        """The core's (B, M, ...) observations, ``action_mask`` among them."""
+        return self.core.observe()
 
-    def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
-        obs, rewards, terminations, truncations, infos = self.env.step(actions)
-        self._agents = list(obs)
-        final = None
-        if any(terminations.values()) or any(truncations.values()):
-            final = self.last_metrics = self.env.metrics()
-        return obs, rewards, terminations, truncations, self._flatten(infos, final)
-
-    def _flatten(
-        self, infos: dict[str, dict[str, Any]], final: Mapping[str, float] | None
-    ) -> dict[str, dict[str, Any]]:
-        if self.include_metrics:
-            values = final if final is not None else self.env.metrics()
-            flat = {METRICS_PREFIX + key: float(value) for key, value in values.items()}
-            for info in infos.values():
-                info.update(flat)
-        return infos
-
-    # Stacked-array twins of reset/step (our envs' `reset_arrays` / `step_arrays`), same keys and values.
-    @property
-    def has_arrays(self) -> bool:
-        return hasattr(self.env, "step_arrays")
-
-    def reset_arrays(
-        self, seed: int | None = None, options: dict | None = None
-    ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-        obs, infos = self.env.reset_arrays(seed)
-        self._agents = list(self.env.possible_agents)
-        infos = self._flatten_arrays(infos, None)
-        self.info_kinds = {key: _kind(value) for key, value in infos.items()}
-        return obs, infos
-
-    def step_arrays(
-        self, actions: np.ndarray
-    ) -> tuple[dict[str, np.ndarray], np.ndarray, bool, bool, dict[str, np.ndarray]]:
-        obs, rewards, term, trunc, infos = self.env.step_arrays(actions)
-        final = None
-        if term or trunc:
-            final = self.last_metrics = self.env.metrics()
-        return obs, rewards, term, trunc, self._flatten_arrays(infos, final)
-
-    def _flatten_arrays(
-        self, infos: dict[str, np.ndarray], final: Mapping[str, float] | None
-    ) -> dict[str, np.ndarray]:
-        if self.include_metrics:
-            m = len(self.env.possible_agents)
-            values = final if final is not None else self.env.metrics()
-            for key, value in values.items():
-                infos[METRICS_PREFIX + key] = np.full(m, value, dtype=np.float32)
-        return infos
-
-
-def _kind(value: Any) -> str:
-    kind = np.asarray(value).dtype.kind
-    return "bool" if kind == "b" else "int" if kind in "iu" else "float"
-
-
-class StackedPettingZooWrapper(PettingZooWrapper):
-    """`PettingZooWrapper` that moves whole (M, ...) arrays instead of one agent at a time.
-
-    The stock wrapper encodes every agent's observation through its spec, deep-copies the observation
-    dicts and builds one ``torch.tensor`` per agent and info value, far more work than our env's own
-    step. When the env offers ``reset_arrays`` / ``step_arrays``
-    (`TorchRLInfoAdapter` over our envs), every agent sits in one group in the env's order and no agent
-    leaves early (``use_mask=False``), this class fills the same output tensordict from the stacked
-    arrays with one copy per key; the specs, keys, dtypes and values are the stock wrapper's (tested
-    against it), and every other case falls back to the stock per-agent code.
-    """
-
-    def _init_env(self):
-        super()._init_env()
-        env = self._env
-        groups = list(self.group_map.items())
-        self._stacked = (
-            self.parallel
-            and getattr(env, "has_arrays", False)
-            and not self.use_mask
-            and self.categorical_actions
-            and len(groups) == 1
-            and list(groups[0][1]) == list(env.possible_agents)
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self) -> None:
+        b, m = self.core.num_envs, self.core.num_agents
+        h, w = self.sim.height, self.sim.width
+        dev = self.device
+        info = {
+            key: Unbounded(shape=(b, m), dtype=dtype, device=dev) for key, dtype in self.info_dtypes.items()
+        }
+        if self.metrics:
+            for name in (*METRIC_NAMES, *LIFELONG_METRIC_NAMES):  # every key of the core's metrics()
+                info[METRICS_PREFIX + name] = Unbounded(shape=(b, m), dtype=torch.float32, device=dev)
+        group = {
+            "observation": self._observation_spec(),
+            "action_mask": Categorical(n=2, shape=(b, m, 5), dtype=torch.bool, device=dev),
+            "info": Composite(info, shape=(b, m), device=dev),
+        }
+        if self.position:
+            group["position"] = Unbounded(shape=(b, m, 2), dtype=torch.int64, device=dev)
+        self.observation_spec = Composite(
+            {
+                GROUP: Composite(group, shape=(b, m), device=dev),
+                "state": Bounded(low=0, high=1, shape=(b, 3, h, w), dtype=torch.uint8, device=dev),
+            },
+            shape=(b,),
+            device=dev,
         )
-        if self._stacked:
-            group = self._group = groups[0][0]
-            obs_spec = self.observation_spec[group, "observation"]
-            self._obs_dtypes = {key: obs_spec[key].dtype for key in obs_spec.keys()}
-            self._action_leaf = self.input_spec["full_action_spec", group, "action"]
+        self.action_spec = Composite(
+            {
+                GROUP: Composite(
+                    action=Categorical(n=5, shape=(b, m), dtype=torch.int64, device=dev), shape=(b, m)
+                )
+            },
+            shape=(b,),
+            device=dev,
+        )
+        self.reward_spec = Composite(
+            {
+                GROUP: Composite(
+                    reward=Unbounded(shape=(b, m, 1), dtype=torch.float32, device=dev), shape=(b, m)
+                )
+            },
+            shape=(b,),
+            device=dev,
+        )
+        flag = Categorical(n=2, shape=(b, 1), dtype=torch.bool, device=dev)
+        agent_flag = Categorical(n=2, shape=(b, m, 1), dtype=torch.bool, device=dev)
+        self.done_spec = Composite(
+            done=flag,
+            terminated=flag.clone(),
+            truncated=flag.clone(),
+            **{
+                GROUP: Composite(
+                    done=agent_flag, terminated=agent_flag.clone(), truncated=agent_flag.clone(), shape=(b, m)
+                )
+            },
+            shape=(b,),
+            device=dev,
+        )
 
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        if not self._stacked:
-            return super()._reset(tensordict, **kwargs)
+    # ---------------------------------------------------------------- TorchRL
+    def _set_seed(self, seed: int | None) -> None:
+        self._seed = seed
+        self.reset(seed=seed)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        seed = kwargs.get("seed")
+        mask = None
         if tensordict is not None:
             reset = tensordict.get("_reset", None)
-            if reset is not None and not reset.all():
-                raise RuntimeError(f"{type(self).__name__} resets whole episodes only, got _reset={reset}")
-        obs, infos = self._env.reset_arrays(**kwargs)
-        return self._fill(self.cached_reset_output_zero.clone(), obs, infos)
+            if reset is None:
+                reset = tensordict.get((GROUP, "_reset"), None)
+            if reset is not None:
+                mask = reset.reshape(self.core.num_envs, -1).any(-1).cpu().numpy()
+        if seed is not None or mask is None:
+            self.core.reset(seed)
+        elif mask.any():
+            self.core.reset(envs=mask)
+        falses = np.zeros(self.core.num_envs, dtype=bool)
+        return self._output(falses, falses, None)
+
+    def _output(self, term: np.ndarray, trunc: np.ndarray, rewards: np.ndarray | None) -> TensorDictBase:
+        core, dev = self.core, self.device
+        b, m = core.num_envs, core.num_agents
+        obs = self._observe()
+        mask = torch.from_numpy(np.asarray(obs["action_mask"])).to(dev, torch.bool)
+        info = {key: torch.from_numpy(value).to(dev) for key, value in core.agent_info().items()}
+        if self.metrics:
+            for name, value in core.metrics().items():
+                info[METRICS_PREFIX + name] = (
+                    torch.from_numpy(value.astype(np.float32))[:, None].expand(b, m).to(dev).clone()
+                )
+        group: dict[str, Any] = {
+            "observation": TensorDict(
+                {key: torch.from_numpy(obs[key]).to(dev) for key in self.obs_keys},
+                batch_size=(b, m),
+                device=dev,
+            ),
+            "action_mask": mask,
+            "info": TensorDict(info, batch_size=(b, m), device=dev),
+        }
+        if self.position:
+            group["position"] = torch.from_numpy(self.sim.positions()).to(dev)
+        term_t = torch.from_numpy(np.ascontiguousarray(term)).to(dev)[:, None]
+        trunc_t = torch.from_numpy(np.ascontiguousarray(trunc)).to(dev)[:, None]
+        done_t = term_t | trunc_t
+        group["done"] = done_t[:, None].expand(b, m, 1).clone()
+        group["terminated"] = term_t[:, None].expand(b, m, 1).clone()
+        group["truncated"] = trunc_t[:, None].expand(b, m, 1).clone()
+        if rewards is not None:
+            group["reward"] = torch.from_numpy(rewards.astype(np.float32)).to(dev)[..., None]
+        self.action_spec[GROUP, "action"].update_mask(mask)
+        return TensorDict(
+            {
+                GROUP: TensorDict(group, batch_size=(b, m), device=dev),
+                "state": torch.from_numpy(self.sim.state()).to(dev),
+                "done": done_t,
+                "terminated": term_t,
+                "truncated": trunc_t,
+            },
+            batch_size=(b,),
+            device=dev,
+        )
+
+
+class BatchedMAPFEnv(_BatchedLevelEnv):
+    """`num_envs` primitive-level MAPF instances stepped by one vectorised call (see the module doc).
+
+    `env_options`: `mapf_regions_env.parallel_env` keywords (``map_size``, ``num_agents``, ``fov``,
+    ``max_cycles``, ...; no ``instance``). `meta_controller`: None (the env's region route) or one
+    for every sub-env (`BatchedCore`'s, e.g. `helsa_torchrl.models.LearnedMetaController` with its own
+    ``rng``, or drawing from each instance's generator); sub-env i plays the episodes of
+    ``parallel_env(meta_controller=...)`` seeded s + i. `metrics` / `position`: see the module doc.
+    """
+
+    def __init__(
+        self,
+        num_envs: int,
+        env_options: Mapping[str, Any] | None = None,
+        device: str | torch.device = "cpu",
+        seed: int | None = None,
+        metrics: bool = True,
+        position: bool = True,
+        meta_controller: Any = None,
+    ):
+        options, max_cycles = _env_options(env_options, "BatchedMAPFEnv", "meta_controller")
+        config = make_core(None, None, max_cycles, options).config
+        core = BatchedCore(config, num_envs, meta_controller=meta_controller)
+        super().__init__(core, device, seed, metrics, position)
+
+    def _observation_spec(self) -> Composite:
+        b, m, fov = self.core.num_envs, self.core.num_agents, self.core.fov
+        dev = self.device
+
+        def box(*shape):
+            return Bounded(low=0, high=1, shape=(b, m, *shape), dtype=torch.uint8, device=dev)
+
+        return Composite(
+            agents=box(fov, fov),
+            heuristic=box(4, fov, fov),
+            obstacles=box(fov, fov),
+            shape=(b, m),
+            device=dev,
+        )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if not self._stacked:
-            return super()._step(tensordict)
-        action = tensordict.get((self._group, "action")).cpu().numpy()
-        obs, rewards, term, trunc, infos = self._env.step_arrays(action)
-        out = self._fill(self.cached_step_output_zero.clone(), obs, infos)
-        group = out.get(self._group)
-        m = rewards.shape[0]
-        group.set("reward", torch.tensor(rewards, dtype=torch.float32, device=self.device).reshape(m, 1))
-        for key, value in (("done", term or trunc), ("terminated", term), ("truncated", trunc)):
-            group.set(key, torch.full((m, 1), bool(value), dtype=torch.bool, device=self.device))
-            out.set(key, torch.tensor([bool(value)], device=self.device))
-        return out
-
-    def _fill(
-        self, out: TensorDictBase, obs: dict[str, np.ndarray], infos: dict[str, np.ndarray]
-    ) -> TensorDictBase:
-        """Observations, action mask, infos (float32, as the stock info spec) and state into `out`."""
-        device = self.device
-        group = out.get(self._group)
-        observation = group.get("observation")
-        for key, value in obs.items():
-            if key == "action_mask":
-                mask = torch.tensor(value, dtype=torch.bool, device=device)
-                group.set("action_mask", mask)
-                self._action_leaf.update_mask(mask.clone())
-            else:  # torch.tensor copies: the env may reuse its buffers
-                observation.set(key, torch.tensor(value, dtype=self._obs_dtypes[key], device=device))
-        info = group.get("info", None)
-        if info is not None:
-            for key, value in infos.items():
-                info.set(key, torch.tensor(value, dtype=torch.float32, device=device))
-        if self.return_state:
-            out.set("state", torch.tensor(self.state(), device=device))
-        return out
+        core = self.core
+        action = tensordict.get((GROUP, "action"))
+        actions = action.detach().cpu().numpy().astype(np.int64, copy=False)
+        rewards = core.step(core.check_actions(actions))
+        return self._output(core.terminated, core.truncated, rewards)
 
 
-def wrap_parallel_env(
-    env: ParallelEnv,
-    device: str | torch.device = "cpu",
-    metrics: bool = True,
-    position: bool = True,
-    **wrapper_kwargs: Any,
-) -> TransformedEnv:
-    """Wrap one of our PettingZoo ParallelEnvs (either level) for TorchRL.
+class BatchedOptionsEnv(_BatchedLevelEnv):
+    """`num_envs` options-level instances as one TorchRL env over `BatchedOptionsCore`: batch size [B],
+    the options level's keys of the module doc.
 
-    `wrapper_kwargs` override the `PettingZooWrapper` defaults used here: ``group_map`` all agents in
-    one group ``"agents"``, ``use_mask=False`` (nobody leaves early; ``True`` adds an all-True
-    ``("agents", "mask")``), ``done_on_any=False``, ``categorical_actions=True``, ``return_state=True``
-    (``"state"``, for a centralised critic). Info entries are cast back from TorchRL's float32 to
-    bool / int64 by `DTypeCastTransform`s. With `position` (default), `PositionTransform` adds
-    ``(group, "position")`` from the ``row`` / ``col`` infos.
-    """
-    adapter = TorchRLInfoAdapter(env, metrics=metrics)
-    kwargs: dict[str, Any] = {
-        "group_map": MarlGroupMapType.ALL_IN_ONE_GROUP,
-        "use_mask": False,
-        "done_on_any": False,
-        "categorical_actions": True,
-        "return_state": True,
-        **wrapper_kwargs,
-    }
-    base = StackedPettingZooWrapper(adapter, device=device, **kwargs)  # resets once to read the infos
-    groups = list(base.group_map)
-    casts = []
-    for kind, dtype in (("bool", torch.bool), ("int", torch.int64)):
-        keys = [
-            (group, "info", key)
-            for group in groups
-            for key, k in adapter.info_kinds.items()
-            if k == kind and (group, "info", key) in base.observation_spec.keys(True, True)
-        ]
-        if keys:
-            casts.append(DTypeCastTransform(torch.float32, dtype, in_keys=keys))
-    positions = [
-        PositionTransform(group)
-        for group in groups
-        if position and (group, "info", "row") in base.observation_spec.keys(True, True)
-    ]
-    return TransformedEnv(base, Compose(*casts, *positions, *_action_masks(base)))
-
-
-class PartialResetActionMask(ActionMask):
-    """`ActionMask` that, on a partial reset of a batched env, updates only the rows being reset.
-
-    In TorchRL 0.14.1 a `TransformedEnv` over a `SerialEnv`/`ParallelEnv` hands ``_reset`` a tensordict
-    whose rows for the workers *not* being reset are stale; the stock `ActionMask` copies them into the
-    spec mask, and ``rand_action()`` then picks actions the env forbids. Whole resets behave as before.
+    Each step gives the deciding agents of every sub-env their subgoals, then that sub-env's low level
+    drives it until one of its options ends (the primitive steps of all sub-envs still running are one
+    vectorised call). `low_level`: a batched low level ((B, M, ...) primitive observations,
+    ``position`` and ``active`` -> (B, M) moves, e.g. `helsa_torchrl.models.BatchedLowLevel`); None is
+    one seeded `GreedyController` per sub-env. Sub-env i of ``set_seed(s)`` starts the episode of
+    ``parallel_env(level="options", ...).reset(seed=s + i)``. Done sub-envs, and those a partial step
+    (``"_step"``, as `rollout(break_when_all_done=True)` sends) leaves out, rest until reset.
     """
 
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        reset = None if tensordict is None else tensordict.get("_reset", None)
-        spec = self.action_spec
-        if reset is None or bool(reset.all()) or spec.mask is None:
-            return self._call(tensordict_reset)
-        new = tensordict_reset.get(self.in_keys[1]).to(spec.device)
-        rows = reset.reshape(*reset.shape[:-1], *([1] * (new.ndim - reset.ndim + 1)))
-        spec.update_mask(torch.where(rows.to(new.device), new, spec.mask))
-        return tensordict_reset
+    info_dtypes = OPTIONS_INFO_DTYPES
+    obs_keys = OPTIONS_OBS_KEYS
 
+    @property
+    def sim(self) -> BatchedCore:
+        return self.core.core
 
-def _action_masks(env: EnvBase) -> list[ActionMask]:
-    """`ActionMask` transforms keeping each group's action spec masked by its ``action_mask`` entry, so
-    that ``env.rand_action()`` (and `check_env_specs`) only take allowed actions."""
-    keys = env.observation_spec.keys(True, True)
-    return [
-        PartialResetActionMask(action_key=(*key[:-1], "action"), mask_key=key)
-        for key in keys
-        if isinstance(key, tuple) and key[-1] == "action_mask"
-    ]
+    def __init__(
+        self,
+        num_envs: int,
+        env_options: Mapping[str, Any] | None = None,
+        low_level: BatchedLowLevelFn | None = None,
+        device: str | torch.device = "cpu",
+        seed: int | None = None,
+        metrics: bool = True,
+        position: bool = True,
+    ):
+        options, max_cycles = _env_options(env_options, "BatchedOptionsEnv", "low_level")
+        single = make_options_core(None, None, max_cycles, options)  # bad options raise here
+        self.view = single.config.region_view
+        core = BatchedOptionsCore(single.core.config, single.config, num_envs, low_level)
+        super().__init__(core, device, seed, metrics, position)
 
+    def _observation_spec(self) -> Composite:
+        b, m, v = self.core.num_envs, self.core.num_agents, self.view
+        dev = self.device
 
-class PositionTransform(Transform):
-    """Writes ``(group, "position")`` (..., M, 2) int64 = the agents' (row, col) cells, at reset and step.
+        def grid(dtype, *shape, high=1):
+            return Bounded(low=0, high=high, shape=(b, m, *shape), dtype=dtype, device=dev)
 
-    PettingZoo observations carry no positions, but the lower level's neighbour search (communication
-    range, critic neighbours) needs them; the env reports them as the ``row`` / ``col`` infos, which
-    this transform stacks (after the `DTypeCastTransform` that makes them int64).
-    """
-
-    def __init__(self, group: str = GROUP):
-        self.group = group
-        super().__init__(
-            in_keys=[(group, "info", "row"), (group, "info", "col")], out_keys=[(group, "position")]
+        return Composite(
+            agents=grid(torch.int32, v, v, high=m),
+            targets=grid(torch.int32, v, v, high=m),
+            heuristic=grid(torch.uint8, 4, v, v),
+            off_map=grid(torch.uint8, v, v),
+            came_from=grid(torch.int8, 5),
+            shape=(b, m),
+            device=dev,
         )
 
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        row = next_tensordict.get(self.in_keys[0])
-        col = next_tensordict.get(self.in_keys[1])
-        next_tensordict.set(self.out_keys[0], torch.stack([row, col], dim=-1).to(torch.int64))
-        return next_tensordict
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return self._call(tensordict_reset)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:  # e.g. on replay-buffer samples
-        return self._call(tensordict)
-
-    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        row = observation_spec[self.in_keys[0]]
-        group_spec = observation_spec[self.group]
-        group_spec[self.out_keys[0][-1]] = Unbounded(
-            shape=(*row.shape, 2), dtype=torch.int64, device=row.device
-        )
-        return observation_spec
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        core = self.core
+        active = ~(core.terminated | core.truncated)
+        partial = tensordict.get("_step", None)
+        # rollout(break_when_all_done=True) writes "_neg_step" beside every done key but pops only the
+        # root one; the group's would reach the stacked rows (only those after a sub-env ended: KeyError)
+        tensordict.pop((GROUP, "_neg_step"), None)
+        if partial is not None:
+            active &= partial.reshape(-1).cpu().numpy()
+        actions = tensordict.get((GROUP, "action")).detach().cpu().numpy().astype(np.int64, copy=False)
+        rewards = np.zeros((core.num_envs, core.num_agents))
+        if active.any():
+            rewards, _ = core.step(actions, active=active)
+        return self._output(core.terminated, core.truncated, rewards)
 
 
 class MaskedRandomPolicy:
@@ -398,88 +396,3 @@ class MaskedRandomPolicy:
         action = torch.multinomial(flat.cpu(), 1, generator=self.generator).reshape(mask.shape[:-1])
         td.set((self.group, "action"), action.to(mask.device))
         return td
-
-
-def make_primitive_env(
-    env_options: Mapping[str, Any] | None = None,
-    device: str | torch.device = "cpu",
-    seed: int | None = None,
-    metrics: bool = True,
-    position: bool = True,
-    **wrapper_kwargs: Any,
-) -> TransformedEnv:
-    """The primitive level (one move per agent per step) as a TorchRL env.
-
-    `env_options` are `mapf_regions_env.parallel_env` keywords (``map_size``, ``num_agents``, ``fov``,
-    ...). With `seed`, `set_seed(seed)` is called: the env is reset with it, and later resets draw the
-    following instances of that seeded stream. ``env.reset(seed=s)`` starts exactly the episode of
-    ``parallel_env(...).reset(seed=s)``. `position` adds ``("agents", "position")`` (the networks read
-    it). See the module docstring for the tensordict keys.
-    """
-    env = mapf_regions_env.parallel_env(level="primitive", **dict(env_options or {}))
-    out = wrap_parallel_env(env, device=device, metrics=metrics, position=position, **wrapper_kwargs)
-    if seed is not None:
-        out.set_seed(seed)
-    return out
-
-
-def make_options_env(
-    env_options: Mapping[str, Any] | None = None,
-    low_level: Callable[[dict], Any] | None = None,
-    device: str | torch.device = "cpu",
-    seed: int | None = None,
-    metrics: bool = True,
-    position: bool = True,
-    **wrapper_kwargs: Any,
-) -> TransformedEnv:
-    """The options level (one region subgoal per decision, `low_level` moving the agents in between).
-
-    `low_level` is the primitive controller (stacked primitive observations -> (M,) moves); None is the
-    env's built-in `GreedyController`, reseeded by ``reset(seed=...)``. For a multi-process
-    `make_batched_env` it must be picklable. TorchRL sends an action for every agent each step; the env
-    applies only those of agents whose ``needs_subgoal`` was set, so only those actions must respect
-    ``("agents", "action_mask")``. Other arguments as in `make_primitive_env`.
-    """
-    options = dict(env_options or {})
-    if low_level is not None:
-        options["low_level"] = low_level
-    env = mapf_regions_env.parallel_env(level="options", **options)
-    out = wrap_parallel_env(env, device=device, metrics=metrics, position=position, **wrapper_kwargs)
-    if seed is not None:
-        out.set_seed(seed)
-    return out
-
-
-def make_batched_env(
-    factory: Callable[[], EnvBase],
-    num_envs: int,
-    serial: bool = False,
-    seed: int | None = None,
-    action_mask: bool = True,
-    **batched_kwargs: Any,
-) -> EnvBase:
-    """`num_envs` copies of ``factory()`` batched by TorchRL: `SerialEnv` (one process) when `serial`,
-    else `ParallelEnv` (one worker process each; `factory` must be picklable, e.g. a
-    `functools.partial` of `make_primitive_env`; startup takes tens of seconds on a small machine).
-
-    With `seed`, ``set_seed(seed)`` seeds worker 0 with `seed` and worker i + 1 with TorchRL's
-    ``seed_generator`` of worker i's seed, so workers draw different instances and two batched envs with
-    the same `seed` run identical episodes under identical actions. To start given instances,
-    ``env.reset(list_of_kwargs=[{"seed": s} for s in seeds])``. `batched_kwargs` go to the batched
-    class (``device``, ``mp_start_method``, ...). Batch dims lead: ``("agents", "action")`` is (B, M).
-
-    With `action_mask` (default) the batched env is wrapped in a `TransformedEnv` with an `ActionMask`
-    per group: the workers' masked action specs do not reach the batched spec, so without it
-    ``rand_action()`` on the batch ignores the masks (and fails at the options level).
-    """
-    if num_envs < 1:
-        raise ValueError(f"num_envs must be >= 1, got {num_envs!r}")
-    cls = SerialEnv if serial else TorchRLParallelEnv
-    env: EnvBase = cls(num_envs, factory, **batched_kwargs)
-    if action_mask:
-        masks = _action_masks(env)
-        if masks:
-            env = TransformedEnv(env, Compose(*masks))
-    if seed is not None:
-        env.set_seed(seed)
-    return env

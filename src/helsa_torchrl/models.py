@@ -219,11 +219,11 @@ class LearnedMetaController:
     in the options env, and takes ``argmax`` of the masked Q values, or with probability `epsilon` (the
     value of `helsa_torchrl.schedules.LinearEpsilon` the trainer sets) a uniformly random allowed
     direction, drawn from `rng` (a Generator or a seed); ``rng=None`` draws from the env's own seeded
-    generator ``core.np_random``, as the built-in ``shortest_route`` does, so that seeding the env (per
-    worker, per episode) seeds the exploration too. Over a `BatchedCore` (`BatchedMAPFEnv`'s
-    ``meta_controller``) it needs its own `rng`. Picklable (it is built into env factories); in
+    generator ``core.np_random`` (over a `BatchedCore`, each instance's own), as the built-in
+    ``shortest_route`` does, so that seeding the env (per worker, per episode) seeds the exploration
+    too. Picklable (it is built into env factories); in
     worker processes update it with `load_state_dict` / `set_epsilon` / `seed` (through TorchRL's
-    dispatch, e.g. ``batched_env.core.meta_controller.load_state_dict(sd)``).
+    dispatch, e.g. ``parallel_env.core.meta_controller.load_state_dict(sd)``).
 
     With ``record=True`` every call appends a `Decision` to `records` (call `clear_records`); the
     trainer itself learns from the options env, see `helsa_torchrl.train`.
@@ -247,19 +247,15 @@ class LearnedMetaController:
 
     def __call__(self, core: Any, agents: np.ndarray) -> np.ndarray:
         agents = np.asarray(agents, dtype=np.int64)
-        if self.rng is None and not hasattr(core, "np_random"):
-            raise ValueError(
-                "rng: a LearnedMetaController over a BatchedCore draws from its own rng (rng=seed)"
-            )
         obs = self.observe(core, agents)
         mask = obs["action_mask"].astype(bool)
         greedy = masked_argmax(q_values(self.qnet, obs), torch.from_numpy(mask)).numpy()
         actions = greedy.copy()
-        rng = core.np_random if self.rng is None else self.rng
-        explore = rng.random(agents.size) < self.epsilon
-        if explore.any():
-            scores = np.where(mask[explore], rng.random((int(explore.sum()), mask.shape[1])), -1.0)
-            actions[explore] = scores.argmax(axis=1)
+        for rows, rng in self._generators(core, agents):
+            explore = rows[rng.random(rows.size) < self.epsilon]
+            if explore.size:
+                scores = np.where(mask[explore], rng.random((explore.size, mask.shape[1])), -1.0)
+                actions[explore] = scores.argmax(axis=1)
         bad = ~mask[np.arange(agents.size), actions]
         if bad.any():  # no allowed direction at all (cannot happen on a connected map): the env's route
             from mapf_regions_env.routing import shortest_route
@@ -272,6 +268,17 @@ class LearnedMetaController:
             t = int(core.sim.t) if hasattr(core, "sim") else -1  # a batch has a clock per instance
             self.records.append(Decision(t, agents.copy(), obs, actions.copy(), greedy))
         return actions.astype(np.int64)
+
+    def _generators(self, core: Any, agents: np.ndarray) -> list[tuple[np.ndarray, np.random.Generator]]:
+        """(rows of `agents`, the generator they explore with): all rows with `rng`; else each
+        instance's rows with that instance's own generator (one instance for a `MAPFCore`)."""
+        rows = np.arange(agents.size)
+        if self.rng is not None:
+            return [(rows, self.rng)]
+        if not hasattr(core, "instance_core"):
+            return [(rows, core.np_random)]
+        inst = agents // core.num_agents
+        return [(rows[inst == i], core.cores[int(i)].np_random) for i in np.unique(inst)]
 
     def observe(self, core: Any, agents: np.ndarray) -> dict[str, np.ndarray]:
         """The options-level observation of `agents` (rows of `options_observation` of ``core``): a

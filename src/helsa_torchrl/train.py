@@ -94,12 +94,11 @@ from tqdm import tqdm
 from mapf_regions_env.controllers import route_option_mask
 
 from . import cli
-from .batched_env import BatchedOptionsEnv
 from .checkpoint import command_line, export_policy, load_checkpoint, save_checkpoint, source_commit
 from .collection import learned_subgoals, make_collector
 from .config import conf_dir, config_to_dict, env_kwargs, resolve_device, resolve_out_dir, validate
 from .decision import DecisionRule
-from .envs import GROUP, make_options_env
+from .envs import GROUP, BatchedOptionsEnv
 from .imitation import AgentCountBuffers, collect_rollouts, fit, make_expert
 from .malloc import retain_freed_memory
 from .models import (
@@ -543,8 +542,6 @@ def make_upper_env(cfg: DictConfig, models: Models, device: torch.device) -> Env
     one batch)."""
     b, options, seed = int(cfg.algorithm.upper.num_envs), env_kwargs(cfg, "options"), int(cfg.seed)
     policy = sampling_policy(cfg, models, device, eval_rule=True)  # moves as evaluated
-    if b == 1:
-        return make_options_env(options, low_level=policy.low_level, seed=seed)
     return BatchedOptionsEnv(b, options, low_level=BatchedLowLevel(policy, b, seed), seed=seed)
 
 
@@ -765,18 +762,16 @@ def upper_phase(run: Run, iteration: int, epsilon: float) -> None:
                 int(cfg.env.max_episode_steps),
                 run.upper.policy,
                 auto_reset=True,
-                break_when_any_done=b == 1,
-                break_when_all_done=b > 1,  # [B, T]: each sub-env's first episode, then it rests
+                break_when_any_done=False,
+                break_when_all_done=True,  # [B, T]: each sub-env's first episode, then it rests
             )
         rows = decision_transitions(traj)
         reward, steps = (
             traj.get(("next", GROUP, "reward")),
             traj.get(("next", GROUP, "info", "metrics_steps")),
         )
-        first = None
-        if b > 1:  # [B, T]: each sub-env's first episode
-            first = first_episode(traj)
-            reward = reward * first[..., None, None]
+        first = first_episode(traj)  # [B, T]: each sub-env's first episode
+        reward = reward * first[..., None, None]
         run.stats.scalars["upper/episode_return"] = float(reward.sum(-3).mean())
         counters["upper_episodes"] += b
         counters["upper_frames"] += int(steps[..., -1, 0].sum())  # the last row holds each episode's end

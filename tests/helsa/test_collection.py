@@ -9,10 +9,9 @@ import pytest
 import torch
 from torch import nn
 
-from helsa_torchrl.batched_env import BatchedMAPFEnv
 from helsa_torchrl.collection import collector_frames, learned_subgoals
 from helsa_torchrl.config import load_config, validate
-from helsa_torchrl.envs import GROUP
+from helsa_torchrl.envs import GROUP, BatchedMAPFEnv
 from helsa_torchrl.train import build_run, lower_phase, train
 
 QUIET = ["eval_after_train=false", "checkpoint_interval=0", "max_train_time_s=null"]

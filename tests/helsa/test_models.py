@@ -12,7 +12,7 @@ import mapf_regions_env
 from helsa_torchrl.checkpoint import save_checkpoint
 from helsa_torchrl.config import env_kwargs, load_config
 from helsa_torchrl.decision import DecisionRule
-from helsa_torchrl.envs import GROUP, MaskedRandomPolicy, make_options_env
+from helsa_torchrl.envs import GROUP, BatchedOptionsEnv, MaskedRandomPolicy
 from helsa_torchrl.models import (
     CheckpointPolicyFactory,
     HELSAPolicy,
@@ -384,8 +384,8 @@ def test_epsilon_schedule():
 
 
 def test_decision_transitions_from_an_options_rollout(smoke, models):
-    env = make_options_env(env_kwargs(smoke, "options"), seed=0)
-    traj = env.rollout(200, MaskedRandomPolicy(seed=0), break_when_any_done=True)
+    env = BatchedOptionsEnv(1, env_kwargs(smoke, "options"), seed=0)
+    traj = env.rollout(200, MaskedRandomPolicy(seed=0), break_when_any_done=True)[0]
     assert traj["next", "done"][-1].all()
     rows = decision_transitions(traj)
     m = smoke.env.num_agents

@@ -63,7 +63,7 @@ def test_upper_phase_plays_num_envs_episodes_at_once(controller, tmp_path, one_t
     """`algorithm.upper.num_envs=2`: one `BatchedOptionsEnv` plays both episodes of an iteration (the
     frozen actor moving both instances' agents in one batch); every decision of both is stored and
     learned from, and the logged episode metrics are those of the two episodes."""
-    from helsa_torchrl.batched_env import BatchedOptionsEnv
+    from helsa_torchrl.envs import BatchedOptionsEnv
 
     path, _ = controller
     two = ["algorithm.upper.num_envs=2", "algorithm.upper.episodes_per_iteration=2"]

@@ -18,12 +18,12 @@ from torch import nn
 from torchrl.modules import MaskedCategorical, ProbabilisticActor, QValueModule
 
 from ..config import COMM_MODES
+from ..envs import GROUP
 from .comm import MeanComm, TwoStageAttention, neighbors_within
 from .critic import CentralCritic
 from .dueling import DuelingQNet
 from .encoder import PRIMITIVE_CHANNELS, ResidualEncoder, stack_options_obs, stack_primitive_obs
 
-GROUP = "agents"
 PRIMITIVE_OBS = ("agents", "obstacles", "heuristic")
 OPTIONS_OBS = ("agents", "targets", "heuristic", "off_map")  # the image <N, T, H~> (+ off_map)
 UPPER_QNET_OBS = (*OPTIONS_OBS, "came_from")  # what the upper Q network reads
