@@ -32,6 +32,10 @@ Our APIs:
   map_size=side)``; ``env.step(actions[i])`` with (B, M) int64 actions; agent-steps count B x M per
   step; sub-envs reset themselves (NEXT_STEP autoreset), counted in ``timed_resets``.
 
+``--on-goal restart`` measures lifelong episodes: our envs get ``on_goal="restart"`` (an agent that
+reaches its goal gets the next of its seeded stream, its heuristic maps with it) and POGEMA
+``on_target="restart"``; both keep the full views (ours: the triad with the 4-channel heuristic).
+
 If an episode ends (terminated or truncated) during warm-up or timing, the env is reset with the
 same seed and stepping goes on; that reset's time is included, and the number of such resets in
 the timed loop is recorded as ``timed_resets`` (summed over repeats). With random actions at the
@@ -72,7 +76,9 @@ from machine import cpu_model  # noqa: E402
 from pogema_throughput import SCALES, WARMUP_STEPS, _peak_rss_mb  # noqa: E402
 
 
-def measure_once(map_size: int, api: str, steps: int, seed: int, num_envs: int = 1) -> dict:
+def measure_once(
+    map_size: int, api: str, steps: int, seed: int, num_envs: int = 1, on_goal: str = "stay"
+) -> dict:
     """Measure one scale with one of our APIs in the current process."""
     import numpy as np
 
@@ -83,15 +89,19 @@ def measure_once(map_size: int, api: str, steps: int, seed: int, num_envs: int =
 
     t0 = time.perf_counter()
     if api == "pettingzoo":
-        env = m.parallel_env(map_size=map_size)
+        env = m.parallel_env(map_size=map_size, on_goal=on_goal)
     elif api == "joint":
-        env = m.PrimitiveJointEnv(map_size=map_size)
+        env = m.PrimitiveJointEnv(map_size=map_size, on_goal=on_goal)
     elif api == "vector":
         env = gymnasium.make_vec(
-            GYM_ID, num_envs=num_envs, vectorization_mode="vector_entry_point", map_size=map_size
+            GYM_ID,
+            num_envs=num_envs,
+            vectorization_mode="vector_entry_point",
+            map_size=map_size,
+            on_goal=on_goal,
         )
     else:
-        env = gymnasium.make(GYM_ID, map_size=map_size, disable_env_checker=True)
+        env = gymnasium.make(GYM_ID, map_size=map_size, disable_env_checker=True, on_goal=on_goal)
     construct_s = time.perf_counter() - t0
 
     core = env.unwrapped.core if api == "gymnasium-make" else env.core
@@ -156,13 +166,16 @@ def measure_once(map_size: int, api: str, steps: int, seed: int, num_envs: int =
         "construct_s": construct_s,
         "reset_s": reset_s,
         "num_envs": batch,
+        "on_goal": on_goal,
         "agent_steps_per_s": batch * num_agents * steps / elapsed,
         "peak_rss_mb": _peak_rss_mb(),
         "timed_resets": resets,
     }
 
 
-def run_in_subprocess(map_size: int, api: str, steps: int, seed: int, num_envs: int = 1) -> dict:
+def run_in_subprocess(
+    map_size: int, api: str, steps: int, seed: int, num_envs: int = 1, on_goal: str = "stay"
+) -> dict:
     cmd = [
         sys.executable,
         os.path.abspath(__file__),
@@ -177,6 +190,8 @@ def run_in_subprocess(map_size: int, api: str, steps: int, seed: int, num_envs: 
         str(seed),
         "--num-envs",
         str(num_envs),
+        "--on-goal",
+        on_goal,
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
@@ -199,7 +214,9 @@ def aggregate(runs: list[dict], steps: int) -> dict:
     return row
 
 
-def run_pogema(python: str, map_size: int, repeats: int, steps: int, seed: int) -> list[dict] | None:
+def run_pogema(
+    python: str, map_size: int, repeats: int, steps: int, seed: int, on_goal: str = "stay"
+) -> list[dict] | None:
     """Both POGEMA APIs at one scale via pogema_throughput.py; None (with a note) if it fails."""
     fd, tmp = tempfile.mkstemp(prefix=f"pogema_{map_size}_", suffix=".json")
     os.close(fd)
@@ -216,6 +233,8 @@ def run_pogema(python: str, map_size: int, repeats: int, steps: int, seed: int) 
         str(steps),
         "--seed",
         str(seed),
+        "--on-target",
+        "restart" if on_goal == "restart" else "nothing",
     ]
     try:
         # stdout is its markdown table (we print our own); its stderr progress lines pass through.
@@ -348,6 +367,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help=f"comma-separated subset of {','.join(APIS)} (default: {','.join(DEFAULT_APIS)})",
     )
     p.add_argument("--num-envs", type=int, default=64, help="instances of the `vector` API")
+    p.add_argument(
+        "--on-goal", choices=("stay", "restart"), default="stay", help="restart: lifelong episodes"
+    )
     p.add_argument("--seed", type=int, default=0, help="base seed (repeat r uses seed+r)")
     p.add_argument(
         "--pogema-python",
@@ -396,7 +418,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     if args.worker:
-        print(json.dumps(measure_once(args.scales[0], args.api, args.steps, args.seed, args.num_envs)))
+        row = measure_once(args.scales[0], args.api, args.steps, args.seed, args.num_envs, args.on_goal)
+        print(json.dumps(row))
         return
 
     date = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
@@ -410,7 +433,9 @@ def main(argv: list[str] | None = None) -> None:
         for api in args.apis:
             runs = []
             for r in range(args.repeats):
-                runs.append(run_in_subprocess(map_size, api, args.steps, args.seed + r, args.num_envs))
+                runs.append(
+                    run_in_subprocess(map_size, api, args.steps, args.seed + r, args.num_envs, args.on_goal)
+                )
                 last = runs[-1]
                 print(
                     f"{map_size}/{last['num_agents']} {api} repeat {r + 1}/{args.repeats}: "
@@ -422,7 +447,10 @@ def main(argv: list[str] | None = None) -> None:
         pogema = []
         if args.pogema_python:
             print(f"{map_size}: POGEMA (benchmarks/pogema_throughput.py)", file=sys.stderr, flush=True)
-            pogema = run_pogema(args.pogema_python, map_size, args.repeats, args.steps, args.seed) or []
+            pogema = (
+                run_pogema(args.pogema_python, map_size, args.repeats, args.steps, args.seed, args.on_goal)
+                or []
+            )
         add_ratios(ours, pogema)
         rows.extend(ours)
         rows.extend(pogema)

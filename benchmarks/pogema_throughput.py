@@ -7,7 +7,8 @@ Runs only under the separate POGEMA venv (it does not import our package)::
         --json benchmarks/results/pogema.json
 
 For every scale (map side / agents / max_episode_steps) it builds a random map
-(obstacle density 0.2, obs_radius 5 i.e. 11x11 views, ``on_target="nothing"``)
+(obstacle density 0.2, obs_radius 5 i.e. 11x11 views, ``on_target="nothing"``, or ``"restart"``
+with ``--on-target restart``: lifelong, a new goal on arrival)
 and, with uniformly random actions, measures:
 
 * ``reset_s``: wall time of the first ``reset()`` (map and task generation);
@@ -54,7 +55,7 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def measure_once(map_size: int, api: str, steps: int, seed: int) -> dict:
+def measure_once(map_size: int, api: str, steps: int, seed: int, on_target: str = "nothing") -> dict:
     """Measure one scale with one API in the current process."""
     import numpy as np
     from pogema import GridConfig, pogema_v0
@@ -65,7 +66,7 @@ def measure_once(map_size: int, api: str, steps: int, seed: int) -> dict:
         num_agents=num_agents,
         density=DENSITY,
         obs_radius=OBS_RADIUS,
-        on_target="nothing",
+        on_target=on_target,
         max_episode_steps=max_episode_steps,
         seed=seed,
         integration="PettingZoo" if api == "pettingzoo" else None,
@@ -106,13 +107,14 @@ def measure_once(map_size: int, api: str, steps: int, seed: int) -> dict:
         "api": api,
         "map_size": map_size,
         "num_agents": num_agents,
+        "on_target": on_target,
         "reset_s": reset_s,
         "agent_steps_per_s": num_agents * steps / elapsed,
         "peak_rss_mb": _peak_rss_mb(),
     }
 
 
-def run_in_subprocess(map_size: int, api: str, steps: int, seed: int) -> dict:
+def run_in_subprocess(map_size: int, api: str, steps: int, seed: int, on_target: str = "nothing") -> dict:
     cmd = [
         sys.executable,
         os.path.abspath(__file__),
@@ -125,6 +127,8 @@ def run_in_subprocess(map_size: int, api: str, steps: int, seed: int) -> dict:
         str(steps),
         "--seed",
         str(seed),
+        "--on-target",
+        on_target,
     ]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])
@@ -170,6 +174,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--apis", default=",".join(APIS), help="comma-separated: native,pettingzoo")
     p.add_argument("--seed", type=int, default=0, help="base seed (repeat r uses seed+r)")
+    p.add_argument("--on-target", choices=("nothing", "restart"), default="nothing", help="restart: lifelong")
     p.add_argument("--json", dest="json_path", default=None, help="write results here")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--api", default="native", help=argparse.SUPPRESS)
@@ -187,7 +192,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     if args.worker:
-        print(json.dumps(measure_once(args.scales[0], args.api, args.steps, args.seed)))
+        print(json.dumps(measure_once(args.scales[0], args.api, args.steps, args.seed, args.on_target)))
         return
 
     rows = []
@@ -198,7 +203,7 @@ def main(argv: list[str] | None = None) -> None:
         for api in args.apis:
             runs = []
             for r in range(repeats):
-                runs.append(run_in_subprocess(map_size, api, args.steps, args.seed + r))
+                runs.append(run_in_subprocess(map_size, api, args.steps, args.seed + r, args.on_target))
                 last = runs[-1]
                 print(
                     f"{map_size}/{last['num_agents']} {api} "
