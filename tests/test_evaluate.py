@@ -200,7 +200,7 @@ def test_callable_policy_factory_with_workers():
         (["--map-size", "50"], "--map-size needs --num-agents"),
         (["--instances", "/nonexistent/folder"], "is not a folder"),
         (["--scales", "40,80", "--cases", "1,2,3"], "3 counts for 2 scales"),
-        (["--suite", "dense", "--instances", "/tmp"], "give --suite or --instances, not both"),
+        (["--suite", "dense", "--instances", "/tmp"], "give one of --suite, --instances, not several"),
         (["--suite", "dense", "--cases", "0"], "cases must be a positive int, got 0"),
         (["--policy", "lacam", "--time-limit", "0"], "--time-limit must be > 0, got 0.0"),
         (["--reference", "/tmp/x.csv"], "--reference goes with --suite"),

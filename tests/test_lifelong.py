@@ -20,6 +20,7 @@ from mapf_regions_env.evaluate import main as evaluate_main
 from mapf_regions_env.goal_files import GoalSequences, read_goal_file, write_goal_file
 from mapf_regions_env.goal_streams import SeededGoals
 from mapf_regions_env.instances import Instance, generate_instance
+from mapf_regions_env.movingai import save_movingai
 from mapf_regions_env.observations import RegionObserver
 
 GOLDEN = Path(__file__).parent / "golden"
@@ -337,3 +338,53 @@ def test_harness_writes_lifelong_rows_and_a_throughput_summary(tmp_path):
     assert f"| 20x20/6 | pibt | 2 | 40 | {mean:.3f} |" in summary
     header = (tmp_path / "results.csv").read_text().splitlines()[0]
     assert "throughput_per_agent" in header and "goals_per_agent" in header
+
+
+def test_harness_replays_a_goal_file_on_its_map(tmp_path, capsys):
+    """``--goal-file F --map M``: one lifelong case whose agents start where F says and get F's goals
+    in turn; two agents on an open 8x8 map with three goals each reach all six, then stay. A goal on a
+    blocked cell, or a file without its map, fails before any episode with a one-line error."""
+    free = np.zeros((8, 8), dtype=bool)
+    seq = GoalSequences(
+        8,
+        8,
+        np.array([[0, 0], [7, 0]]),
+        (np.array([[0, 7], [0, 0], [3, 3]]), np.array([[7, 7], [7, 0], [4, 4]])),
+    )
+    save_movingai(seq.instance(free), tmp_path / "open.map", tmp_path / "unused.scen")
+    write_goal_file(tmp_path / "tasks.txt", seq)
+    args = [
+        "--policy",
+        "pibt",
+        "--map",
+        str(tmp_path / "open.map"),
+        "--goal-file",
+        str(tmp_path / "tasks.txt"),
+    ]
+    rows = evaluate_main(
+        [*args, "--max-episode-steps", "60", "--out", str(tmp_path / "run"), "--no-progress"]
+    )
+    assert len(rows) == 1 and rows[0]["scale"] == "open/2" and rows[0]["steps"] == 60.0
+    assert rows[0]["goals_reached"] == 6 and rows[0]["throughput"] == 6 / 60
+    assert (
+        (tmp_path / "run" / "summary.md")
+        .read_text()
+        .startswith("| scale | model | cases | steps | throughput |")
+    )
+    blocked = free.copy()
+    blocked[3, 3] = True
+    save_movingai(
+        Instance(blocked, seq.starts, np.array([[0, 7], [7, 7]])), tmp_path / "wall.map", tmp_path / "w.scen"
+    )
+    for argv, message in (
+        (
+            ["--map", str(tmp_path / "wall.map"), "--goal-file", str(tmp_path / "tasks.txt")],
+            "agent 0 goal 3 (x=3, y=3) is blocked",
+        ),
+        (["--goal-file", str(tmp_path / "tasks.txt")], "--goal-file and --map go together"),
+        (["--map", str(tmp_path / "open.map"), "--goal-file", str(tmp_path / "nope.txt")], "is not a file"),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            evaluate_main([*argv, "--out", str(tmp_path / "bad")])
+        assert exc.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()

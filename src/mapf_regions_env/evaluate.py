@@ -42,8 +42,9 @@ from .animation import EpisodeRecorder
 from .config import ON_GOAL, EnvConfig
 from .controllers import CongestionAwarePolicy, GreedyController, ShortestRoutePolicy
 from .envs.options import OptionsJointEnv
+from .goal_files import read_goal_file
 from .instances import TABLE_I, Instance, family_instance, generate_instance
-from .movingai import load_movingai, read_scen
+from .movingai import load_movingai, read_map, read_scen
 from .planners import LaCAMController, PIBTController
 from .simulator import LIFELONG_METRIC_NAMES, METRIC_NAMES
 
@@ -127,8 +128,9 @@ BENCHMARK_SCEN = re.compile(r"^(?P<map>.+)-(?:random|even)-\d+$")
 @dataclass(frozen=True)
 class Case:
     """One evaluation episode: a generated Table I-style instance (seed), an instance of a map family
-    (`family`, seed) or a MovingAI file pair. `scale` is the summary's group: `HxW/M` (map size and
-    agents), `<family>-HxW/M` for a family, or `<map>/M` for a MovingAI benchmark map."""
+    (`family`, seed), a MovingAI file pair, or a MovingAI map with a goal-sequence file (`goal_path`:
+    a lifelong episode replaying its tasks). `scale` is the summary's group: `HxW/M` (map size and
+    agents), `<family>-HxW/M` for a family, or `<map>/M` for a MovingAI benchmark map or a goal file."""
 
     scale: str
     map_size: tuple[int, int]
@@ -138,13 +140,18 @@ class Case:
     map_path: str | None = None
     scen_path: str | None = None
     family: str | None = None
+    goal_path: str | None = None
 
     @property
     def name(self) -> str:
-        return Path(self.scen_path).stem if self.scen_path else f"seed{self.seed}"
+        path = self.scen_path or self.goal_path
+        return Path(path).stem if path else f"seed{self.seed}"
 
     def instance(self) -> Instance:
         """The case's instance, drawn or read the same way every time."""
+        if self.goal_path:
+            obstacles = read_map(self.map_path)
+            return read_goal_file(self.goal_path, obstacles).instance(obstacles, name=self.name)
         if self.scen_path:
             return load_movingai(self.map_path, self.scen_path, num_agents=self.num_agents)
         if self.family:
@@ -253,6 +260,18 @@ def movingai_cases(folder: str | Path, num_agents: int | None, seed: int) -> lis
     return out
 
 
+def goal_file_case(map_path: str | Path, goal_path: str | Path, seed: int) -> Case:
+    """The lifelong case of a goal-sequence file on its MovingAI map (checked against each other now:
+    a bad file fails before any episode runs)."""
+    for flag, path in (("--map", map_path), ("--goal-file", goal_path)):
+        if not Path(path).is_file():
+            raise ValueError(f"{flag} {str(path)!r} is not a file")
+    obstacles = read_map(map_path)
+    m = read_goal_file(goal_path, obstacles).num_agents
+    h, w = obstacles.shape
+    return Case(f"{Path(map_path).stem}/{m}", (h, w), m, None, seed, str(map_path), goal_path=str(goal_path))
+
+
 def run_case(
     case: Case, policy_spec: PolicySpec, env_options: dict[str, Any], record: Path | None = None
 ) -> dict[str, Any]:
@@ -264,6 +283,8 @@ def run_case(
         options["region_size"] = instance.shape
     if case.max_episode_steps is not None:
         options.setdefault("max_episode_steps", case.max_episode_steps)
+    if case.goal_path:  # its tasks, one after another
+        options.update(on_goal="restart", goal_sequences=case.goal_path)
     policy = load_policy(policy_spec)(seed=case.seed)
     bind = getattr(policy, "bind", None)
     if bind is not None:
@@ -522,6 +543,12 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         default=LACAM_TIME_LIMIT,
         help="seconds of planning per case for --policy lacam",
     )
+    parser.add_argument(
+        "--goal-file",
+        type=Path,
+        help="a goal-sequence file (docs/env.md) on the MovingAI --map: one lifelong case of its tasks",
+    )
+    parser.add_argument("--map", type=Path, help="the MovingAI .map of --goal-file")
     parser.add_argument("--map-size", type=int, help="a custom square scale (with --num-agents)")
     parser.add_argument("--num-agents", type=int, help="agents for --map-size, or the first k of each .scen")
     parser.add_argument("--max-episode-steps", type=int)
@@ -555,8 +582,12 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         load_policy(args.policy)
         if not args.time_limit > 0:
             raise ValueError(f"--time-limit must be > 0, got {args.time_limit}")
-        if args.suite is not None and args.instances is not None:
-            raise ValueError("give --suite or --instances, not both")
+        given = {"--suite": args.suite, "--instances": args.instances, "--goal-file": args.goal_file}
+        sources = [flag for flag, value in given.items() if value is not None]
+        if len(sources) > 1:
+            raise ValueError(f"give one of {', '.join(sources)}, not several")
+        if (args.goal_file is None) != (args.map is None):
+            raise ValueError("--goal-file and --map go together")
         if args.families is not None and args.suite is None:
             raise ValueError("--families goes with --suite")
         reference = None
@@ -572,6 +603,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
             cases = suite_cases(args.suite, count, args.seed, args.families)
         elif args.instances is not None:
             cases = movingai_cases(args.instances, args.num_agents, args.seed)
+        elif args.goal_file is not None:
+            cases = [goal_file_case(args.map, args.goal_file, args.seed)]
         else:
             custom = None
             if args.map_size is not None:
@@ -608,7 +641,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         progress=not args.no_progress,
     )
     write_csv(rows, args.out / "results.csv")
-    if args.on_goal == "restart":
+    if args.on_goal == "restart" or args.goal_file is not None:
         table = lifelong_summary_markdown(rows)
     else:
         table = suite_summary_markdown(rows, reference) if args.suite else summary_markdown(rows)
