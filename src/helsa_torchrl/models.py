@@ -140,29 +140,19 @@ class Models:
 def build_models(cfg: DictConfig | Any) -> Models:
     """The networks that `cfg` describes (``cfg.env.fov`` / ``region_view`` fix the input sizes)."""
     m, env = cfg.model, cfg.env
+    lower = dict(  # what the actor and the critic share: the encoder, the actions, the neighbourhood
+        fov=env.fov,
+        channels=m.encoder_channels,
+        blocks=m.encoder_blocks,
+        n_actions=N_ACTIONS,
+        max_neighbors=m.max_neighbors,
+        radius=m.comm_radius,
+        own_cell_skip=m.own_cell_skip,
+    )
     logits = lower_actor_module(
-        fov=env.fov,
-        channels=m.encoder_channels,
-        blocks=m.encoder_blocks,
-        hidden=m.encoder_hidden,
-        n_actions=N_ACTIONS,
-        max_neighbors=m.max_neighbors,
-        radius=m.comm_radius,
-        tau=m.gumbel_tau,
-        comm=m.comm,
-        merge=m.comm_merge,
-        own_cell_skip=m.own_cell_skip,
+        **lower, hidden=m.encoder_hidden, tau=m.gumbel_tau, comm=m.comm, merge=m.comm_merge
     )
-    critic = lower_critic_module(
-        fov=env.fov,
-        channels=m.encoder_channels,
-        blocks=m.encoder_blocks,
-        hidden=m.critic_hidden,
-        n_actions=N_ACTIONS,
-        max_neighbors=m.max_neighbors,
-        radius=m.comm_radius,
-        own_cell_skip=m.own_cell_skip,
-    )
+    critic = lower_critic_module(**lower, hidden=m.critic_hidden)
     qnet = upper_qnet_module(
         view=env.region_view,
         n_actions=N_ACTIONS,

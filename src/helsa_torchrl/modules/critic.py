@@ -50,16 +50,10 @@ class CentralCritic(nn.Module):
             nn.Linear(hidden, n_actions),
         )
 
-    def forward(
-        self,
-        features: torch.Tensor,
-        actions: torch.Tensor,
-        neighbors: torch.Tensor | None = None,
-        agent_mask: torch.Tensor | None = None,
-        state: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """features (..., n, D), actions (..., n) / (..., n, 1) indices or float one-hot -> Q (..., n, A)."""
-        return self.net(self.critic_inputs(features, actions, neighbors, agent_mask, state))
+    def forward(self, *inputs: torch.Tensor | None) -> torch.Tensor:
+        """`critic_inputs`' arguments (features (..., n, D), actions (..., n) / (..., n, 1) indices or
+        float one-hot, then neighbours, agent mask, state) -> Q (..., n, A)."""
+        return self.net(self.critic_inputs(*inputs))
 
     def critic_inputs(
         self,

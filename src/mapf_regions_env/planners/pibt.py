@@ -486,7 +486,20 @@ def distance_preferences(heuristic: np.ndarray, agents: np.ndarray | None = None
     return prefs
 
 
-class PIBTController:
+class _Prioritised:
+    """What `PIBTController` and `PIBTShield` share: the seeded tie-break rng, the swap switch and the
+    priorities kept across calls (`PriorityTracker`; `reset()` starts a new episode's)."""
+
+    def __init__(self, seed: int | None = 0, swap: bool = True):
+        self.rng = np.random.default_rng(seed)
+        self.swap = swap
+        self._priorities = PriorityTracker(self.rng)
+
+    def reset(self) -> None:
+        self._priorities.reset()
+
+
+class PIBTController(_Prioritised):
     """Decentralised low-level controller: PIBT over each agent's own heuristic channels.
 
     Reads the stacked primitive observations plus `obs["position"]` (M, 2), as the options level
@@ -496,14 +509,6 @@ class PIBTController:
     `priority` and `intent` hold the (M,) priorities and first choices of the last call
     (`priority_marks` shows them to the agents). `swap` (on by default) runs the swap operation
     when the observations hold `obstacles` and the view is at least 5 wide (`pibt_moves`)."""
-
-    def __init__(self, seed: int | None = 0, swap: bool = True):
-        self.rng = np.random.default_rng(seed)
-        self.swap = swap
-        self._priorities = PriorityTracker(self.rng)
-
-    def reset(self) -> None:
-        self._priorities.reset()
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         pos, heuristic, mask = _check_obs(obs)
@@ -526,20 +531,12 @@ def _swap_views(obs: dict[str, np.ndarray], heuristic: np.ndarray) -> tuple[np.n
     return heuristic, np.asarray(obs["obstacles"])
 
 
-class PIBTShield:
+class PIBTShield(_Prioritised):
     """One-step collision shield: any policy's per-agent action preferences (probabilities, logits)
     become conflict-free moves with `pibt_moves`, priorities as in `PIBTController` (so `obs` needs
     `position`, `heuristic` and `action_mask`; one call per env step), with the swap operation where
     `obs` holds `obstacles` (`swap`). An agent's top preference is kept whenever no other agent can
     contest its cell and the swap operation does not turn it back."""
-
-    def __init__(self, seed: int | None = 0, swap: bool = True):
-        self.rng = np.random.default_rng(seed)
-        self.swap = swap
-        self._priorities = PriorityTracker(self.rng)
-
-    def reset(self) -> None:
-        self._priorities.reset()
 
     def __call__(self, preferences: np.ndarray, obs: dict[str, np.ndarray]) -> np.ndarray:
         pos, heuristic, mask = _check_obs(obs)
