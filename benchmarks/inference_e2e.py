@@ -1,6 +1,6 @@
 """Per-primitive-step time of a HELSA checkpoint on the evaluation path, end to end, before and after.
 
-Run from the repository root with the project's venv, on a checkpoint trained with ``hierarchy=false``
+Run from the repository root with the project's venv, on a checkpoint trained with ``meta_controller=goal``
 (e.g. ``python -m helsa_torchrl.train +experiment=quickstart``'s)::
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/inference_e2e.py --checkpoint PATH \
@@ -12,8 +12,8 @@ loads its `HELSAPolicy`) driven by `mapf_regions_env.evaluate.run_case` on Table
 ``python -m helsa_torchrl.evaluate`` runs a case (``retain_freed_memory``, ``set_torch_threads(1)``:
 2 torch threads on 2 cores, sampled moves with torch seeded per case, no shield). Two policies:
 
-* **flat**: ``--checkpoint`` as trained (``hierarchy=false``: the whole map is one region, meta = goal);
-* **hier**: the same checkpoint's networks with ``hierarchy=true`` (10x10 regions; the upper level's Q
+* **flat**: ``--checkpoint`` as trained (``meta_controller=goal``: the whole map is one region, meta = goal);
+* **hier**: the same checkpoint's networks, ``meta_controller=learned`` (10x10 regions; the upper level's Q
   network picks the subgoals of the deciding agents every options step; written to a temporary
   checkpoint first, so it loads through the same factory).
 
@@ -115,13 +115,13 @@ def measure(args) -> dict:
 
 
 def hierarchical_checkpoint(checkpoint: str, folder: str) -> str:
-    """`checkpoint`'s networks under ``hierarchy=true`` (learned upper level), saved into `folder`."""
+    """`checkpoint`'s networks under ``meta_controller=learned``, saved into `folder`."""
     sys.path.insert(0, os.path.join(ROOT, "src"))
     from helsa_torchrl.checkpoint import checkpoint_info, load_checkpoint, save_checkpoint
     from helsa_torchrl.config import config_from_dict
     from helsa_torchrl.models import build_models
 
-    stored = dict(checkpoint_info(checkpoint)["config"], hierarchy=True, meta_controller="learned")
+    stored = dict(checkpoint_info(checkpoint)["config"], meta_controller="learned")
     models = build_models(config_from_dict(stored))
     # the policy's networks only: a policy file (the shipped one) holds no critic
     modules = {"actor": models.actor, "qnet": models.qnet}
@@ -209,7 +209,7 @@ def markdown(rows: list[dict]) -> str:
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument(
-        "--checkpoint", required=True, help="a flat (hierarchy=false) checkpoint, e.g. the quickstart's"
+        "--checkpoint", required=True, help="a flat (meta_controller=goal) checkpoint, e.g. the quickstart's"
     )
     p.add_argument("--scales", default="40,160,400", help="comma-separated Table I map sides")
     p.add_argument("--policies", default="flat,hier", help="subset of flat,hier")

@@ -7,4 +7,4 @@ defaults:
   - _self_
 
 name: coma_comm_flat
-hierarchy: false
+meta_controller: goal

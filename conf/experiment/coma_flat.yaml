@@ -7,4 +7,4 @@ defaults:
   - _self_
 
 name: coma_flat
-hierarchy: false
+meta_controller: goal

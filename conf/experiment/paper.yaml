@@ -9,7 +9,6 @@
 name: paper
 seed: 0
 total_frames: 10000000
-hierarchy: true
 meta_controller: learned
 num_workers: 0
 num_envs: 32            # one BatchedMAPFEnv of 32 instances (benchmarks/train_throughput.py: the fastest B)

@@ -16,7 +16,6 @@ defaults:
   - _self_
 
 name: pretrained_controller
-hierarchy: true
 meta_controller: shortest_route
 algorithm:
   imitation:

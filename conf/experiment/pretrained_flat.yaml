@@ -16,7 +16,7 @@
 name: pretrained_flat
 seed: 0
 total_frames: 0                 # no COMA fine-tuning (docs/experiments.md)
-hierarchy: false
+meta_controller: goal
 num_workers: 0
 device: auto
 log_interval: 256

@@ -15,7 +15,7 @@
 # Departures from the paper (docs/reproduction.md), all chosen from measurements (docs/experiments.md):
 # - the controller is behaviour cloning of PIBT, with DAgger rounds (PIBT labels the states the
 #   sampling actor visits);
-# - flat (hierarchy=false, Table III's "w/o hierarchy": every subgoal is the goal vertex, no upper
+# - flat (meta_controller=goal, Table III's "w/o hierarchy": every subgoal is the goal vertex, no upper
 #   level): imitation under the region route reached SR 0.70 at 80x80/32 where flat reached 0.90;
 # - collisions cost only the agents involved, -0.5 each (reward_mode=individual), instead of -5 for
 #   the whole team, so "stay" is not the optimal move (the critic learns these rewards);
@@ -34,7 +34,7 @@
 name: quickstart
 seed: 0
 total_frames: 0                 # COMA fine-tuning frames after imitation (see above)
-hierarchy: false
+meta_controller: goal
 num_workers: 0
 device: auto
 log_interval: 256

@@ -15,7 +15,6 @@ name: upper
 seed: 0
 lower_checkpoint: null          # required: lower_checkpoint=PATH (a trained controller)
 total_frames: 0
-hierarchy: true
 meta_controller: learned
 num_workers: 0
 device: auto

@@ -50,8 +50,7 @@ def collector_workers(cfg: DictConfig) -> int:
 
 def learned_subgoals(cfg: DictConfig) -> bool:
     """Whether the collected episodes follow the learned upper level's subgoals (see the module doc)."""
-    learned = bool(cfg.hierarchy) and cfg.meta_controller == "learned"
-    return learned and cfg.collector.backend == "local"
+    return cfg.meta_controller == "learned" and cfg.collector.backend == "local"
 
 
 def collector_frames(cfg: DictConfig) -> int:

@@ -9,13 +9,12 @@ every bad field and its value.
 Units: a *frame* is one step of the primitive (lower-level) environment, all agents together, as in
 TorchRL collectors. Upper-level counters (`algorithm.upper.*_steps`) count upper-level decisions.
 
-`hierarchy: false` is Table III's "w/o hierarchy": no upper level at all; the lower-level controller
-alone is trained and evaluated with its **goal vertex as the subgoal everywhere**. `env_kwargs` builds
-that environment by making the whole map one region (`region_size` = the map side), so the env's
+`meta_controller` picks the upper level: `learned` (IQL, trained together with the lower level),
+`shortest_route` (the env's built-in region-graph BFS route, nothing learned above the controller) or
+`goal`, Table III's "w/o hierarchy": no upper level at all; the lower-level controller alone is
+trained and evaluated with its **goal vertex as the subgoal everywhere**. `env_kwargs` builds that
+environment by making the whole map one region (`region_size` = the map side), so the env's
 heuristic channels and subgoal rewards point at the goal vertex; `env.region_size` is then ignored.
-With `hierarchy: true`, `meta_controller` picks the upper level: `learned` (IQL, trained together with
-the lower level) or `shortest_route` (the env's built-in region-graph BFS route, nothing learned
-above the controller).
 
 This module imports neither torch nor torchrl (config loading works in a torch-free install), and it
 never imports `torchrl.trainers.algorithms.configs`, whose import registers its own `env`, `model`
@@ -54,7 +53,8 @@ MARKING_EXPERTS = ("pibt", "lacam")  # teachers whose rows carry priority marks 
 DAGGER_DRIVERS = ("sampled", "eval")  # how the actor drives the DAgger rounds
 COMM_MODES = ("none", "mean", "attention")  # Table III: COMA, COMA+Comm, COMA+Comm+Attention (HELSA)
 COMM_MERGES = ("concat", "sum")
-META_CONTROLLERS = ("learned", "shortest_route")
+META_CONTROLLERS = ("learned", "shortest_route", "goal")  # "goal": no upper level (flat)
+HIERARCHICAL = ("learned", "shortest_route")  # the upper levels above regions
 COLLECTOR_BACKENDS = ("local", "multiprocess", "ray")  # where the lower level's collector runs
 OPTIONS_ONLY_FIELDS = tuple(f.name for f in fields(OptionsConfig))
 _DEVICE = re.compile(r"^(auto|cpu|mps|cuda(:\d+)?)$")
@@ -375,8 +375,7 @@ class TrainConfig:
     name: str = "default"  # names the run folder: runs/<name>/<time>
     seed: int = 0
     total_frames: int = checked(1_000_000, at_least(0))
-    hierarchy: bool = True  # False: Table III "w/o hierarchy" (see the module docstring)
-    # with hierarchy: "learned" (IQL) or "shortest_route"
+    # the upper level: "learned" (IQL), "shortest_route" or "goal" (Table III "w/o hierarchy", flat)
     meta_controller: str = checked("learned", one_of(META_CONTROLLERS))
     num_workers: int = checked(0, at_least(0))  # collection processes; 0 collects in the training process
     # instances per collector env: > 1 steps them as one BatchedMAPFEnv
@@ -530,8 +529,8 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
         if cfg[key] is not None and not resolve_checkpoint(str(cfg[key]), key).is_file():
             bad(key, cfg[key], "no such checkpoint file")
     if upper_only:  # a frozen trained controller under the learned upper level
-        if not cfg.hierarchy or cfg.meta_controller != "learned":
-            rule = "needs hierarchy=true and meta_controller=learned (only the upper level trains)"
+        if cfg.meta_controller != "learned":
+            rule = "needs meta_controller=learned (only the upper level trains)"
             bad("lower_checkpoint", cfg.lower_checkpoint, rule)
         if cfg.total_frames != 0:
             bad("total_frames", cfg.total_frames, "must be 0 with lower_checkpoint (a frozen controller)")
@@ -546,15 +545,10 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
             f"must be Table I scales with eval_after_train, e.g. eval_scales=[{','.join(map(str, TABLE_I))}]"
         )
         bad("eval_scales", list(cfg.eval_scales), rule)
-    if (
-        cfg.hierarchy
-        and _is_int(env.region_size)
-        and _is_int(env.map_size)
-        and env.region_size >= env.map_size
-    ):
-        bad(
-            "env.region_size", env.region_size, f"must be < env.map_size = {env.map_size} with hierarchy=true"
-        )
+    regions = cfg.meta_controller != "goal" and _is_int(env.region_size) and _is_int(env.map_size)
+    if regions and env.region_size >= env.map_size:
+        rule = f"must be < env.map_size = {env.map_size} under an upper level (meta_controller=goal: flat)"
+        bad("env.region_size", env.region_size, rule)
     if _is_int(imi.dead_end_swaps) and _is_int(env.num_agents) and 2 * imi.dead_end_swaps > env.num_agents:
         rule = f"needs 2 agents a pair, env.num_agents = {env.num_agents}"
         bad("algorithm.imitation.dead_end_swaps", imi.dead_end_swaps, rule)
@@ -657,18 +651,27 @@ def env_kwargs(cfg: DictConfig, level: str = "primitive", map_size: int | None =
     """Keyword arguments for `mapf_regions_env.parallel_env(level=level, **kwargs)` (or gymnasium.make).
 
     `map_size` given (an evaluation scale): Table I's agent count and episode limit for that side.
-    `cfg.hierarchy = False`: the whole map is one region, so every subgoal is the goal vertex.
+    ``meta_controller=goal``: the whole map is one region, so every subgoal is the goal vertex.
     """
     if level not in ("primitive", "options"):
         raise ValueError(f"level must be 'primitive' or 'options', got {level!r}")
     kwargs = _env_config_fields(cfg.env)
     if map_size is not None:
         kwargs.update(map_size=int(map_size), num_agents=None, max_episode_steps=None)
-    if not cfg.hierarchy:
+    if cfg.meta_controller == "goal":
         kwargs["region_size"] = max(EnvConfig(**kwargs).resolve(None).map_size)
     if level == "options":
         kwargs.update({key: cfg.env[key] for key in OPTIONS_ONLY_FIELDS})
     return kwargs
+
+
+def check_meta_controller(
+    value: Any, choices: Sequence[str] = META_CONTROLLERS, key: str = "meta_controller"
+) -> str:
+    """`value` if it is one of `choices`, else a ValueError naming `key` and the choices."""
+    if value not in choices:
+        raise ValueError(f"{key} must be one of {list(choices)}, got {value!r}")
+    return str(value)
 
 
 def resolve_device(device: str) -> str:

@@ -35,7 +35,7 @@ the suite's summary (CSR, ISR, the published figures beside each row).
 (`HELSAPolicy`); the policy column then ends in `:pibt-shielded`, so shielded and unshielded rows
 stand apart.
 
-A checkpoint trained with `hierarchy=false` is evaluated flat as well: the whole map is one region at
+A checkpoint trained with `meta_controller=goal` is evaluated flat as well: the whole map is one region at
 every scale, so its cases run scale by scale with `region_size` = the map side. `meta_controller=...`
 on the command line runs any checkpoint under the hierarchy with that upper level (a flat one with
 `meta_controller=shortest_route`: its controller follows the region route's subgoals, regions of the
@@ -62,7 +62,7 @@ from mapf_regions_env import evaluate as harness
 
 from . import cli
 from .checkpoints import is_name, resolve_checkpoint
-from .config import META_CONTROLLERS, conf_dir, config_from_dict, env_kwargs, resolve_out_dir, validate
+from .config import check_meta_controller, conf_dir, config_from_dict, env_kwargs, resolve_out_dir, validate
 from .decision import DecisionRule, stored_rule
 
 __all__ = [
@@ -145,16 +145,16 @@ def checkpoint_policy(
     env_overrides: Mapping[str, Any] | None = None,
     rule: DecisionRule | None = None,
     workers: int = 1,
-    flat: bool = False,
     meta_controller: str | None = None,
 ) -> tuple[DictConfig, Any]:
     """(the checkpoint's config with `env_overrides` applied, its picklable policy factory); `rule`
     decides (None: the checkpoint's own), its ``no_return`` under a learned upper level only (off, and
-    not in the label, under any other); `flat` evaluates a hierarchical checkpoint with the whole map
-    as one region (Table III, w/o hierarchy), `meta_controller` any checkpoint under the hierarchy with
-    that upper level. Reads only the checkpoint's config; the networks load in the factory."""
+    not in the label, under any other); `meta_controller` runs the checkpoint under that upper level
+    (``goal``: flat, the whole map one region, Table III's w/o hierarchy; ``learned`` /
+    ``shortest_route``: over regions, a flat checkpoint too). Reads only the checkpoint's config; the
+    networks load in the factory."""
     from .checkpoint import checkpoint_info
-    from .models import CheckpointPolicyFactory, meta_mode
+    from .models import CheckpointPolicyFactory
 
     if rule is not None and not isinstance(rule, DecisionRule):
         raise ValueError(f"rule must be a DecisionRule, got {rule!r}")
@@ -169,14 +169,9 @@ def checkpoint_policy(
         for key, value in env_overrides.items():
             cfg.env[key] = value
     if meta_controller is not None:
-        if meta_controller not in META_CONTROLLERS:
-            choices = list(META_CONTROLLERS)
-            raise ValueError(f"meta_controller must be one of {choices}, got {meta_controller!r}")
-        cfg.hierarchy, cfg.meta_controller = True, meta_controller
-    if flat:
-        cfg.hierarchy = False
+        cfg.meta_controller = check_meta_controller(meta_controller)
     rule = stored_rule(info["config"]) if rule is None else rule
-    if meta_mode(cfg) != "learned":  # a rule for the Q network's choices only
+    if cfg.meta_controller != "learned":  # a rule for the Q network's choices only
         rule = rule.replace(no_return=False)
     factory = CheckpointPolicyFactory(
         str(resolve_checkpoint(checkpoint).resolve()),

@@ -174,7 +174,7 @@ def collect_rollouts(
     teacher's or else `PolicyMarks`', which the learner gets as ``obs["priority"]`` (and
     ``obs["intent"]``). `dead_end_swaps` = k > 0: every episode's map gets k planted dead-end swaps
     (`swap_instance`). `mix` (items ``{family, map_size, num_agents}``): episode number e draws its
-    instance from item e % len(mix) and its seed (`mix_instance`); with `flat` (``hierarchy=false``)
+    instance from item e % len(mix) and its seed (`mix_instance`); with `flat` (``meta_controller=goal``)
     each such map is one region. Empty: the env's own recipe.
     The stats add ``teacher_failed_share`` (states without a plan) and ``teacher_failed_episodes``.
     """

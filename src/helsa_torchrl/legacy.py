@@ -21,14 +21,17 @@ COMM_SWITCHES = {(False, False): "none", (True, False): "mean", (True, True): "a
 
 def migrate_config(data: Mapping[str, Any]) -> dict[str, Any]:
     """`data` in today's keys: the decision rule's root keys moved into ``decision``, removed env
-    options dropped, the model's comm/attention switches made one ``comm`` mode; a config in today's
-    keys comes back equal."""
+    options dropped, the model's comm/attention switches made one ``comm`` mode, ``hierarchy: false``
+    made ``meta_controller: goal``; a config in today's keys comes back equal."""
     out = dict(data)
     legacy = {new: out.pop(old) for old, new in DECISION_KEYS.items() if old in out}
     if legacy:
         out["decision"] = {**legacy, **dict(out.get("decision") or {})}
     if isinstance(out.get("env"), Mapping) and any(key in out["env"] for key in REMOVED_ENV_KEYS):
         out["env"] = {k: v for k, v in out["env"].items() if k not in REMOVED_ENV_KEYS}
+    if "hierarchy" in out:  # the flat switch of before the one meta_controller field
+        if not out.pop("hierarchy"):
+            out["meta_controller"] = "goal"
     model = out.get("model")
     if isinstance(model, Mapping) and isinstance(model.get("comm"), bool):
         model = dict(model)

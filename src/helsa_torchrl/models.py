@@ -46,7 +46,7 @@ from mapf_regions_env.planners import (
 )
 
 from .checkpoint import checkpoint_info, load_checkpoint
-from .config import config_from_dict
+from .config import check_meta_controller, config_from_dict
 from .decision import DecisionRule, stored_rule
 from .modules.policy import (
     GROUP,
@@ -71,7 +71,6 @@ __all__ = [
     "decoding_logits",
     "load_helsa_policy",
     "masked_argmax",
-    "meta_mode",
     "q_values",
     "set_torch_threads",
 ]
@@ -101,14 +100,6 @@ def set_torch_threads(processes: int = 1) -> int:
     except RuntimeError:  # only allowed before the first parallel op in this process
         pass
     return threads
-
-
-def meta_mode(cfg: Any) -> str:
-    """How the upper level decides: ``learned`` (IQL Q network), ``shortest_route`` (the env's region
-    route) or ``goal`` (``hierarchy=false``: one region, every subgoal is the goal vertex)."""
-    if not cfg.hierarchy:
-        return "goal"
-    return "learned" if cfg.meta_controller == "learned" else "shortest_route"
 
 
 @dataclass
@@ -566,8 +557,9 @@ def load_helsa_policy(
     """Rebuild the networks from the config stored in a training checkpoint (a path, or a shipped
     one's name: ``load_helsa_policy("pretrained")``) and load their weights. `rule` decides (None: the
     checkpoint's own, the `DecisionRule` it was evaluated with after training); `meta_controller`
-    (``learned`` / ``shortest_route``) replaces the checkpoint's upper level (a flat checkpoint then
-    runs under the hierarchy), and a ``no_return`` rule applies under a learned upper level only."""
+    (``learned`` / ``shortest_route`` / ``goal``) replaces the checkpoint's upper level (a flat
+    checkpoint then runs under regions; ``goal``: flat), and a ``no_return`` rule applies under a
+    learned upper level only."""
     info = checkpoint_info(checkpoint_path)
     if info["config"] is None:
         raise ValueError(f"checkpoint {checkpoint_path} stores no config: cannot rebuild its networks")
@@ -584,9 +576,9 @@ def load_helsa_policy(
     for module in models.modules().values():
         module.eval()
     if meta_controller is not None:
-        cfg.hierarchy, cfg.meta_controller = True, meta_controller
+        cfg.meta_controller = check_meta_controller(meta_controller)
     rule = stored_rule(info["config"]) if rule is None else rule
-    mode = meta_mode(cfg)
+    mode = cfg.meta_controller
     if mode != "learned":  # a rule for the Q network's choices only
         rule = rule.replace(no_return=False)
     return HELSAPolicy(

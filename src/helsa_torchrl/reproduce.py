@@ -59,7 +59,7 @@ from mapf_regions_env import evaluate as harness
 
 from . import cli
 from .checkpoints import resolve_checkpoint
-from .config import META_CONTROLLERS, conf_dir
+from .config import HIERARCHICAL, check_meta_controller, conf_dir
 from .decision import SHIELDS, DecisionRule
 from .evaluate import check_scales, checkpoint_policy, checkpoint_rule, model_name, option_groups
 
@@ -152,11 +152,8 @@ def _check(cfg: DictConfig) -> None:
         DecisionRule().replace(**cfg.decision)
     except ValueError as err:
         raise ValueError(f"decision.{err}") from None
-    meta = cfg.table3_meta_controller
-    if meta is not None and meta not in META_CONTROLLERS:
-        raise ValueError(
-            f"table3_meta_controller must be null or one of {list(META_CONTROLLERS)}, got {meta!r}"
-        )
+    if cfg.table3_meta_controller is not None:
+        check_meta_controller(cfg.table3_meta_controller, HIERARCHICAL, "table3_meta_controller")
     if cfg.instances is None:
         check_scales(list(cfg.scales), "scales")
     if cfg.shield is not None and cfg.shield not in SHIELDS:
@@ -182,10 +179,10 @@ def _check(cfg: DictConfig) -> None:
 
 
 def _learned_jobs(
-    cfg: DictConfig, path: str, label: str, *, flat: bool = False, overrides=None, meta=None, **place
+    cfg: DictConfig, path: str, label: str, *, overrides=None, meta=None, **place
 ) -> tuple[DictConfig, list[Job]]:
     """The checkpoint's job, and its shielded twin with ``shield=pibt``; `meta` runs it under that
-    upper level (a flat checkpoint with the hierarchy)."""
+    upper level (``goal``: flat; a flat checkpoint over regions)."""
     jobs = []
     model_cfg = None
     rule = checkpoint_rule(path, **cfg.decision)  # the checkpoint's own, where the config leaves it null
@@ -193,12 +190,13 @@ def _learned_jobs(
     for shield in shields + ([cfg.shield] if cfg.shield else []):
         model_cfg, factory = checkpoint_policy(
             path, env_overrides=overrides, rule=rule.replace(shield=shield) if shield else rule,
-            workers=int(cfg.workers), flat=flat, meta_controller=meta,
+            workers=int(cfg.workers), meta_controller=meta,
         )  # fmt: skip
         name = label + factory.rule.label()
         factory = replace(factory, name=name)
         groups = option_groups(model_cfg, _cases(cfg))
-        jobs.append(Job(name, factory, groups, learned=True, meta_controller=meta, **place))
+        other = None if meta == "goal" else meta  # the rows' note names upper levels not their own
+        jobs.append(Job(name, factory, groups, learned=True, meta_controller=other, **place))
     return model_cfg, jobs
 
 
@@ -228,13 +226,12 @@ def plan(cfg: DictConfig) -> list[Job]:
                 setting = "no" if flat else "yes"
                 label = f"{VARIANTS[key]}:{'flat' if flat else 'hierarchy'}"
                 model_cfg, learned = _learned_jobs(
-                    cfg, path, label, flat=flat, meta=None if flat else meta, group=VARIANTS[key],
-                    setting=setting,
-                )  # fmt: skip
+                    cfg, path, label, meta="goal" if flat else meta, group=VARIANTS[key], setting=setting
+                )
                 jobs += learned
         for flat in (False, True):
             base = model_cfg.copy()
-            base.hierarchy = not flat
+            base.meta_controller = "goal" if flat else "shortest_route"  # the baselines' env
             jobs += _baseline_jobs(
                 cfg,
                 base,
@@ -273,7 +270,8 @@ def _upper_level(path: str, wanted: str | None = None) -> str | None:
     `wanted` where that differs from the one it was trained with, else the env's shortest region
     route for a checkpoint trained flat (a flat controller needs one to follow regions)."""
     stored = _stored_config(path)
-    own = stored.get("meta_controller", "learned") if stored.get("hierarchy", False) else None
+    own = stored.get("meta_controller", "learned")
+    own = None if own == "goal" else own
     if wanted is not None and wanted != own:
         return wanted
     return None if own is not None else "shortest_route"

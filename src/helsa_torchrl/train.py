@@ -21,11 +21,11 @@ source's git commit (`checkpoint_info`).
     route) the learned one (`LearnedMetaController`: epsilon-greedy over the masked upper Q values,
     the same epsilon as (b); over ``num_envs`` > 1 it draws from its own rng, reseeded every
     iteration), so the controller learns on the subgoals the upper level actually sets; with
-    ``hierarchy=false`` the whole map is one region and every subgoal is the goal vertex; with
+    ``meta_controller=goal`` the whole map is one region and every subgoal is the goal vertex; with
     ``meta_controller=shortest_route`` the env's own region route sets them. The batch then gives
     ``num_epochs`` passes of `COMALoss` updates (minibatches are time slices), RMSProp (lr 1e-3, alpha
     0.99) on actor and critic, and the target critic follows by `HardUpdate` / `SoftUpdate`.
-(b) **Upper level, IQL** (III-A; hierarchy with ``meta_controller=learned`` only).
+(b) **Upper level, IQL** (III-A; ``meta_controller=learned`` only).
     ``episodes_per_iteration`` whole episodes of the *options* env, whose ``low_level`` is the current
     actor (sampling, as in (a)), with epsilon-greedy dueling-Q subgoals. Each rollout is compacted
     into one row per decision (`decision_transitions`), the PER buffer's `SMDPMultiStepTransform`
@@ -348,7 +348,7 @@ class Run:
 
     @property
     def learn_upper(self) -> bool:
-        return bool(self.cfg.hierarchy) and self.cfg.meta_controller == "learned"
+        return self.cfg.meta_controller == "learned"
 
     @property
     def modules(self) -> dict[str, nn.Module]:
@@ -504,7 +504,7 @@ def build_upper(cfg: DictConfig, models: Models, device: torch.device, epsilon: 
     opt = make_optimizer(up.optimizer, models.qnet.parameters(), up.lr, up.rmsprop_alpha)
     rb = make_replay_buffer(up.buffer_size, up.batch_size, up.per_alpha, up.per_beta, up.n_steps, up.gamma)
     env = policy = egreedy = None
-    if bool(cfg.hierarchy) and cfg.meta_controller == "learned":
+    if cfg.meta_controller == "learned":
         env = make_upper_env(cfg, models, device)
         egreedy = make_egreedy(env.full_action_spec, epsilon=epsilon, action_mask_key=(GROUP, "action_mask"))
         policy = TensorDictSequential(upper_qvalue_actor(env.full_action_spec, models.qnet), egreedy)
@@ -583,7 +583,7 @@ def imitation_phase(run: Run, progress: bool = True, deadline: float | None = No
                 priority_marks=marks,
                 dead_end_swaps=int(imi.dead_end_swaps),
                 mix=mix,
-                flat=not cfg.hierarchy,
+                flat=cfg.meta_controller == "goal",
             )
         episodes += count
         for part in rows.values():

@@ -54,12 +54,12 @@ def test_paper_collects_whole_episodes_on_one_batched_env_in_process(experiment,
     b, steps = int(cfg.num_envs), int(cfg.env.max_episode_steps)
     assert b > 1 and cfg.num_workers == 0 and cfg.collector.backend == "local"
     assert collector_frames(cfg) == cfg.algorithm.lower.frames_per_batch == b * steps
-    assert learned_subgoals(cfg) == bool(cfg.hierarchy)
+    assert learned_subgoals(cfg) == (cfg.meta_controller == "learned")
     run = build_run(cfg, tmp_path)
     try:
         assert isinstance(run.lower.env, BatchedMAPFEnv) and tuple(run.lower.env.batch_size) == (b,)
         assert (run.lower.env.core.meta_controller is run.lower.meta) and (
-            (run.lower.meta is None) != bool(cfg.hierarchy)
+            (run.lower.meta is None) != (cfg.meta_controller == "learned")
         )
     finally:
         run.close()

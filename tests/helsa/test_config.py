@@ -82,7 +82,7 @@ def test_default_is_the_paper_training_setting(base):
     assert (low.optimizer, low.lr, low.critic_lr, low.rmsprop_alpha) == ("rmsprop", 1e-3, 1e-3, 0.99)
     assert (up.batch_size, up.n_steps, up.gamma) == (32, 2, 0.99)
     assert (base.model.encoder_channels, base.model.encoder_blocks) == (16, 2)
-    assert base.hierarchy is True and base.logger == "csv"
+    assert base.meta_controller == "learned" and base.logger == "csv"
 
 
 def test_paper_and_ablation_flags():
@@ -90,13 +90,13 @@ def test_paper_and_ablation_flags():
     assert paper.eval_cases == 100 and list(paper.eval_scales) == [40, 80, 160, 240, 320, 400]
     expected = {"coma": "none", "coma_comm": "mean", "coma_comm_attention": "attention"}
     for name, comm in expected.items():
-        for suffix, hierarchy in (("", True), ("_flat", False)):
+        for suffix, upper in (("", "learned"), ("_flat", "goal")):
             cfg = load_config([f"+experiment={name}{suffix}"])
-            assert (cfg.model.comm, cfg.hierarchy) == (comm, hierarchy)
+            assert (cfg.model.comm, cfg.meta_controller) == (comm, upper)
             assert cfg.algorithm == paper.algorithm and cfg.env == paper.env
     # the documented override gives the same config as the _flat file, name aside
     flat = load_config(["+experiment=coma_comm_flat"])
-    override = load_config(["+experiment=coma_comm", "hierarchy=false"])
+    override = load_config(["+experiment=coma_comm", "meta_controller=goal"])
     assert config_to_dict(override) == dict(config_to_dict(flat), name="coma_comm")
 
 
@@ -128,7 +128,7 @@ def test_region_sweep_declares_its_sweep():
         ("loger=csv", ["loger"]),
         ("env.fov=eleven", ["eleven", "env.fov", "Integer"]),
         ("env.fov=1.5", ["1.5", "env.fov"]),
-        ("hierarchy=maybe", ["maybe", "hierarchy"]),
+        ("hierarchy=false", ["hierarchy"]),  # the flat switch before meta_controller=goal
         ("eval_scales=[40,big]", ["big", "eval_scales"]),
     ],
 )
@@ -215,7 +215,7 @@ def test_validate_cross_field_rules(base):
     for field_name, cfg in cases.items():
         with pytest.raises(ValueError, match=field_name.replace(".", r"\.")):
             validate(cfg)
-    validate(with_(base, **{"env.region_size": 40, "hierarchy": False}))  # fine without the hierarchy
+    validate(with_(base, **{"env.region_size": 40, "meta_controller": "goal"}))  # fine without the hierarchy
 
 
 def test_validate_lists_every_problem_at_once(base):
@@ -268,7 +268,7 @@ def test_env_kwargs_build_both_levels():
     scale = env_kwargs(cfg, map_size=80)  # an evaluation scale: Table I agents and steps
     assert (scale["map_size"], scale["num_agents"], scale["max_episode_steps"]) == (80, None, None)
     assert EnvConfig(**scale).resolve(None).num_agents == 32
-    flat = env_kwargs(with_(cfg, hierarchy=False), map_size=80)
+    flat = env_kwargs(with_(cfg, meta_controller="goal"), map_size=80)
     assert flat["region_size"] == 80  # one region: the goal vertex is every agent's subgoal
     with pytest.raises(ValueError, match="level"):
         env_kwargs(cfg, level="meta")
@@ -277,7 +277,7 @@ def test_env_kwargs_build_both_levels():
 def test_flat_env_resets():
     import mapf_regions_env
 
-    cfg = with_(load_config(["+experiment=smoke"]), hierarchy=False)
+    cfg = with_(load_config(["+experiment=smoke"]), meta_controller="goal")
     env = mapf_regions_env.parallel_env(**env_kwargs(cfg))
     _, infos = env.reset(seed=0)
     assert {info["subgoal_direction"] for info in infos.values()} == {0}

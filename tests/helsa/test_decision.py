@@ -104,3 +104,24 @@ def test_the_comm_switches_of_before_become_one_mode(comm, attention, mode):
         load_config(["model.attention=false"])
     with pytest.raises(ValueError, match="model.comm"):
         validate(load_config(["model.comm=gossip"]))
+
+
+@pytest.mark.parametrize(
+    ("hierarchy", "meta", "mode"),
+    [(False, "learned", "goal"), (True, "learned", "learned"), (True, "shortest_route", "shortest_route")],
+)
+def test_the_flat_switch_of_before_becomes_the_goal_upper_level(hierarchy, meta, mode):
+    """A stored config with ``hierarchy`` (before 0.2.0) reads as one ``meta_controller``: false is
+    ``goal`` (flat), true keeps its upper level; ``hierarchy`` is no longer a key."""
+    old = config_to_dict(load_config(["+experiment=smoke"]))
+    old.update(hierarchy=hierarchy, meta_controller=meta)
+    moved = migrate_config(old)
+    assert moved["meta_controller"] == mode and "hierarchy" not in moved
+    assert config_from_dict(old).meta_controller == mode
+    with pytest.raises(ValueError, match="hierarchy"):
+        load_config(["hierarchy=false"])
+    with pytest.raises(
+        ValueError,
+        match=r"meta_controller = 'flat' \(must be one of \['learned', 'shortest_route', 'goal'\]\)",
+    ):
+        validate(load_config(["meta_controller=flat"]))

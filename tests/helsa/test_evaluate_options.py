@@ -143,7 +143,7 @@ def test_meta_controller_runs_a_flat_checkpoint_under_the_hierarchy(tmp_path):
     from helsa_torchrl.models import build_models
     from mapf_regions_env.evaluate import table_i_cases
 
-    flat = load_config(["+experiment=smoke", "hierarchy=false"])
+    flat = load_config(["+experiment=smoke", "meta_controller=goal"])
     torch.manual_seed(0)
     path = save_checkpoint(
         tmp_path / "flat.pt", modules=build_models(flat).modules(), optimizers={}, counters={}, config=flat

@@ -21,7 +21,6 @@ from helsa_torchrl.models import (
     decoding_logits,
     load_helsa_policy,
     masked_argmax,
-    meta_mode,
     q_values,
 )
 from helsa_torchrl.modules import MeanComm, TwoStageAttention, upper_qvalue_actor
@@ -61,9 +60,9 @@ def test_build_models_honours_the_table_iii_modes(smoke):
 
 
 def test_meta_mode(smoke):
-    assert meta_mode(smoke) == "learned"
-    assert meta_mode(OmegaConf.merge(smoke, {"meta_controller": "shortest_route"})) == "shortest_route"
-    assert meta_mode(OmegaConf.merge(smoke, {"hierarchy": False})) == "goal"
+    assert smoke.meta_controller == "learned"
+    for mode in ("shortest_route", "goal"):
+        assert OmegaConf.merge(smoke, {"meta_controller": mode}).meta_controller == mode
 
 
 def test_masked_argmax():

@@ -25,17 +25,17 @@ from helsa_torchrl.checkpoints import DIR, RENAMED, SHIPPED, resolve_checkpoint,
 from helsa_torchrl.config import config_to_dict, load_config, validate
 from helsa_torchrl.decision import DecisionRule
 from helsa_torchrl.evaluate import checkpoint_rule
-from helsa_torchrl.models import HELSAPolicy, build_models, load_helsa_policy, meta_mode
+from helsa_torchrl.models import HELSAPolicy, build_models, load_helsa_policy
 
 REPO = Path(__file__).resolve().parents[2]
 EXPERIMENT = REPO / "conf" / "experiment" / "{}.yaml"
 RECIPE = "python -m helsa_torchrl.train +experiment={}"
-# name -> (model.comm, trained with the hierarchy)
+# name -> (model.comm, the upper level it was trained under)
 SHIPPED_MODULES = {
-    "pretrained": ("attention", True),
-    "pretrained_flat": ("attention", False),
-    "variant_coma": ("none", True),
-    "variant_coma_comm": ("mean", True),
+    "pretrained": ("attention", "learned"),
+    "pretrained_flat": ("attention", "goal"),
+    "variant_coma": ("none", "shortest_route"),
+    "variant_coma_comm": ("mean", "shortest_route"),
 }
 # the run name each file records (its command is history: the experiment's name when it was made)
 RECORDED = {
@@ -138,9 +138,9 @@ def test_each_is_a_small_policy_file_made_as_recorded_and_its_recipe_composes_it
     experiment = recipe_experiment(name)
     assert experiment == name  # each recipe is named by what it makes
     composed = load_config([f"+experiment={experiment}"])
-    assert (composed.model.comm, composed.hierarchy) == SHIPPED_MODULES[name]
+    assert (composed.model.comm, composed.meta_controller) == SHIPPED_MODULES[name]
     stored = info["config"]  # in today's keys (`legacy.migrate_config`)
-    assert (stored["model"]["comm"], stored["hierarchy"]) == SHIPPED_MODULES[name]
+    assert (stored["model"]["comm"], stored["meta_controller"]) == SHIPPED_MODULES[name]
     history = {"name"} | ({"lower_checkpoint"} if name == "pretrained" else set())
     wanted = config_to_dict(composed)
     wrong = {key: (at(stored, key), at(wanted, key)) for key in experiment_keys(experiment) - history}
@@ -158,14 +158,14 @@ def test_checkpoint_pretrained_is_the_model_with_both_levels_learned():
     resolves in every entry point's config check, and it solves fixed 40x40/8 cases so."""
     info = checkpoint_info("pretrained")
     cfg = info["config"]
-    assert (cfg["hierarchy"], cfg["meta_controller"]) == (True, "learned")
+    assert cfg["meta_controller"] == "learned" and "hierarchy" not in cfg  # read in today's keys
     assert cfg["lower_checkpoint"] == "pretrained_route"  # recorded: its own controller, shipped before 0.2.0
     assert info["counters"]["upper_updates"] > 0 and info["counters"]["lower_updates"] == 0
     assert {"actor", "qnet"} <= set(info["modules"])
     rule = checkpoint_rule("pretrained")
     assert rule == DecisionRule(greedy=False, temperature=1.0, occupied_penalty=6.0, no_return=True)
     policy = load_helsa_policy("pretrained")  # its own rule
-    assert policy.meta_mode == "learned" == meta_mode(load_config(["+experiment=pretrained"]))
+    assert policy.meta_mode == "learned" == load_config(["+experiment=pretrained"]).meta_controller
     assert policy.rule == rule
     for key in ("checkpoint", "lower_checkpoint"):
         validate(load_config([f"{key}=pretrained", "+experiment=pretrained"]))

@@ -40,13 +40,13 @@ def tiny(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def flat_checkpoint(tmp_path_factory):
-    """An untrained smoke checkpoint trained flat (hierarchy=false), like the shipped ones."""
+    """An untrained smoke checkpoint trained flat (meta_controller=goal), like the shipped ones."""
     import torch
 
     from helsa_torchrl.checkpoint import save_checkpoint
     from helsa_torchrl.models import build_models
 
-    smoke = load_config(["+experiment=smoke", "hierarchy=false", "name=smoke_flat", "env.region_size=4"])
+    smoke = load_config(["+experiment=smoke", "meta_controller=goal", "name=smoke_flat", "env.region_size=4"])
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("flat") / "untrained_flat.pt"
     return save_checkpoint(
@@ -139,7 +139,7 @@ def test_a_flat_checkpoint_runs_its_hierarchy_rows_under_the_shortest_route(tmp_
     jobs = {job.label: job for job in plan(config(*args))}
     hier, flat = jobs["COMA:hierarchy"], jobs["COMA:flat"]
     assert (hier.meta_controller, flat.meta_controller) == ("shortest_route", None)
-    assert hier.policy.meta_controller == "shortest_route" and flat.policy.meta_controller is None
+    assert hier.policy.meta_controller == "shortest_route" and flat.policy.meta_controller == "goal"
     assert [opts["region_size"] for _, opts in hier.groups] == [4]  # the checkpoint's regions
     assert [opts["region_size"] for _, opts in flat.groups] == [8]  # the whole 8x8 map
     assert jobs["greedy:hierarchy"].meta_controller is None  # baselines follow the env's route anyway
@@ -233,7 +233,7 @@ def test_each_checkpoint_is_decided_by_its_own_rule_unless_given(tmp_path):
             r"decision.occupied_penalty = -1.0 \(must be a finite number >= 0\)",
         ),
         (["scales=[41]"], r"scales = \[41\] must be a non-empty list of Table I scales \(e.g. scales=\[40,"),
-        (["table3_meta_controller=rule"], "table3_meta_controller must be null or one of"),
+        (["table3_meta_controller=rule"], "table3_meta_controller must be one of .*got 'rule'"),
     ],
 )
 def test_bad_settings_fail_before_any_work(tmp_path, overrides, message):

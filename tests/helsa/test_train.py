@@ -285,7 +285,7 @@ def test_train_reports_its_time_per_phase(smoke_run):
 @pytest.mark.parametrize(
     "overrides",
     [
-        ["hierarchy=false"],  # Table III w/o hierarchy: one region, no upper level
+        ["meta_controller=goal"],  # Table III w/o hierarchy: one region, no upper level
         ["meta_controller=shortest_route", "model.comm=none"],  # COMA
         ["model.comm=mean"],  # COMA+Comm
     ],
@@ -293,10 +293,10 @@ def test_train_reports_its_time_per_phase(smoke_run):
 def test_other_settings_train_and_evaluate(tmp_path, overrides):
     cfg = load_config(["+experiment=smoke", "total_frames=64", "checkpoint_interval=0", *overrides])
     result = train(cfg, out_dir=tmp_path, progress=False)
-    learned = cfg.hierarchy and cfg.meta_controller == "learned"
+    learned = cfg.meta_controller == "learned"
     assert (result["counters"]["decisions"] > 0) == learned
     assert len(result["rows"]) == cfg.eval_cases
-    if not cfg.hierarchy:  # evaluated flat as well: every agent heads for its goal vertex
+    if cfg.meta_controller == "goal":  # evaluated flat as well: every agent heads for its goal vertex
         rows, _ = evaluate_checkpoint(tmp_path / "last.pt", [40], 1, progress=False)
         assert rows[0]["policy"] == "helsa:smoke"
 

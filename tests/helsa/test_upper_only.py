@@ -91,7 +91,7 @@ def test_upper_phase_plays_num_envs_episodes_at_once(controller, tmp_path, one_t
     "overrides, words",
     [
         (["lower_checkpoint=/nonexistent/controller.pt"], ["lower_checkpoint", "/nonexistent/controller.pt"]),
-        (["hierarchy=false"], ["lower_checkpoint", "hierarchy=true"]),
+        (["meta_controller=goal"], ["lower_checkpoint", "needs meta_controller=learned"]),
         (["total_frames=64"], ["total_frames = 64", "must be 0 with lower_checkpoint"]),
         (["algorithm.upper.total_episodes=0", "max_train_time_s=null"], ["algorithm.upper.total_episodes"]),
         (["model.encoder_channels=4"], ["lower_checkpoint", "does not fit", "actor"]),
