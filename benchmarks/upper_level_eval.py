@@ -32,7 +32,8 @@ import numpy as np
 import torch
 
 from helsa_torchrl.evaluate import checkpoint_policy, checkpoint_rule, eval_env_options
-from helsa_torchrl.models import load_helsa_policy, set_torch_threads
+from helsa_torchrl.models import set_torch_threads
+from helsa_torchrl.policies import load_helsa_policy
 from machine import cpu_model, git_state
 from mapf_regions_env.controllers import CongestionAwarePolicy, ShortestRoutePolicy
 from mapf_regions_env.evaluate import Policy, evaluate, table_i_cases

@@ -262,8 +262,8 @@ class BatchedMAPFEnv(_BatchedLevelEnv):
 
     `env_options`: `mapf_regions_env.parallel_env` keywords (``map_size``, ``num_agents``, ``fov``,
     ``max_cycles``, ...; no ``instance``). `meta_controller`: None (the env's region route) or one
-    for every sub-env (`BatchedCore`'s, e.g. `helsa_torchrl.models.LearnedMetaController` with its own
-    ``rng``, or drawing from each instance's generator); sub-env i plays the episodes of
+    for every sub-env (`BatchedCore`'s, e.g. `helsa_torchrl.meta_controller.LearnedMetaController`
+    with its own ``rng``, or drawing from each instance's generator); sub-env i plays the episodes of
     ``parallel_env(meta_controller=...)`` seeded s + i. `metrics` / `position`: see the module doc.
     """
 
@@ -312,7 +312,7 @@ class BatchedOptionsEnv(_BatchedLevelEnv):
     Each step gives the deciding agents of every sub-env their subgoals, then that sub-env's low level
     drives it until one of its options ends (the primitive steps of all sub-envs still running are one
     vectorised call). `low_level`: a batched low level ((B, M, ...) primitive observations,
-    ``position`` and ``active`` -> (B, M) moves, e.g. `helsa_torchrl.models.BatchedLowLevel`); None is
+    ``position`` and ``active`` -> (B, M) moves, e.g. `helsa_torchrl.policies.BatchedLowLevel`); None is
     one seeded `GreedyController` per sub-env. Sub-env i of ``set_seed(s)`` starts the episode of
     ``parallel_env(level="options", ...).reset(seed=s + i)``. Done sub-envs, and those a partial step
     (``"_step"``, as `rollout(break_when_all_done=True)` sends) leaves out, rest until reset.

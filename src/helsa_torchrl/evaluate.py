@@ -154,7 +154,7 @@ def checkpoint_policy(
     ``shortest_route``: over regions, a flat checkpoint too). Reads only the checkpoint's config; the
     networks load in the factory."""
     from .checkpoint import checkpoint_info
-    from .models import CheckpointPolicyFactory
+    from .policies import CheckpointPolicyFactory
 
     if rule is not None and not isinstance(rule, DecisionRule):
         raise ValueError(f"rule must be a DecisionRule, got {rule!r}")

@@ -38,7 +38,7 @@ from mapf_regions_env.instances import Instance, family_instance, generate_insta
 from mapf_regions_env.planners import PriorityTracker, distance_preferences, rank_moves
 from mapf_regions_env.planners import priority_marks as mark
 
-from .modules.policy import GROUP, PRIMITIVE_OBS
+from .modules.factories import GROUP, PRIMITIVE_OBS
 
 __all__ = [
     "AgentCountBuffers",

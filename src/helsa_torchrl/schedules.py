@@ -5,7 +5,7 @@ Algorithm 1 starts epsilon at 1 and anneals it. Here it falls linearly from ``st
 (``algorithm.upper.eps_start`` / ``eps_end`` / ``eps_anneal_steps``). The trainer evaluates it from
 its decision counter and hands the value to both explorers through ``set_epsilon``: the options env's
 epsilon-greedy module (`helsa_torchrl.objectives.make_egreedy`, whose own annealing is off) and the
-primitive env's `helsa_torchrl.models.LearnedMetaController` (also in worker processes), so both
+primitive env's `helsa_torchrl.meta_controller.LearnedMetaController` (also in worker processes), so both
 explore with the same epsilon and a resumed run continues the schedule from its counter.
 """
 

@@ -101,15 +101,9 @@ from .decision import DecisionRule
 from .envs import GROUP, BatchedOptionsEnv
 from .imitation import AgentCountBuffers, collect_rollouts, fit, make_expert
 from .malloc import retain_freed_memory
-from .models import (
-    BatchedLowLevel,
-    HELSAPolicy,
-    LearnedMetaController,
-    Models,
-    build_models,
-    set_torch_threads,
-)
-from .modules.policy import upper_qvalue_actor
+from .meta_controller import LearnedMetaController
+from .models import Models, build_models, set_torch_threads
+from .modules.factories import upper_qvalue_actor
 from .objectives import (
     BCLoss,
     COMALoss,
@@ -119,6 +113,7 @@ from .objectives import (
     make_target_updater,
     policy_kl,
 )
+from .policies import BatchedLowLevel, HELSAPolicy
 from .schedules import epsilon_at
 
 __all__ = [

@@ -192,7 +192,7 @@ def options_joint(
     policy = None
     if checkpoint is not None:
         from helsa_torchrl.decision import DecisionRule
-        from helsa_torchrl.models import load_helsa_policy
+        from helsa_torchrl.policies import load_helsa_policy
 
         policy = load_helsa_policy(checkpoint, seed=seed, rule=DecisionRule())  # the argmax, as recorded
         low = policy.low_level

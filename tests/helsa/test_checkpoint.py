@@ -22,7 +22,7 @@ from helsa_torchrl.checkpoint import checkpoint_info, export_policy, load_checkp
 from helsa_torchrl.checkpoints import DIR as CHECKPOINTS_DIR  # noqa: E402
 from helsa_torchrl.checkpoints import resolve_checkpoint, shipped_checkpoints  # noqa: E402
 from helsa_torchrl.config import config_from_dict, load_config, validate  # noqa: E402
-from helsa_torchrl.models import load_helsa_policy  # noqa: E402
+from helsa_torchrl.policies import load_helsa_policy  # noqa: E402
 
 
 def make_net(hidden: int = 8, seed: int = 0) -> nn.Module:

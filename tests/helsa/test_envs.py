@@ -20,7 +20,9 @@ import mapf_regions_env
 from helsa_torchrl.config import env_kwargs, load_config
 from helsa_torchrl.decision import DecisionRule
 from helsa_torchrl.envs import GROUP, BatchedMAPFEnv, BatchedOptionsEnv, MaskedRandomPolicy
-from helsa_torchrl.models import BatchedLowLevel, HELSAPolicy, LearnedMetaController, build_models
+from helsa_torchrl.meta_controller import LearnedMetaController
+from helsa_torchrl.models import build_models
+from helsa_torchrl.policies import BatchedLowLevel, HELSAPolicy
 from helsa_torchrl.train import decision_transitions, first_episode
 from mapf_regions_env.routing import shortest_route
 

@@ -27,8 +27,9 @@ from helsa_torchrl.imitation import (
     mix_instance,
     swap_instance,
 )
-from helsa_torchrl.models import HELSAPolicy, build_models, load_helsa_policy
+from helsa_torchrl.models import build_models
 from helsa_torchrl.objectives import BCLoss, policy_kl
+from helsa_torchrl.policies import HELSAPolicy, load_helsa_policy
 from helsa_torchrl.train import sampling_low_level, train
 from mapf_regions_env.config import EnvConfig
 from mapf_regions_env.controllers import GreedyController

@@ -1,4 +1,5 @@
-"""`helsa_torchrl.models` and the compaction of options rollouts into IQL decision rows."""
+"""`helsa_torchrl.models`, `policies` and `meta_controller`, and the compaction of options rollouts
+into IQL decision rows."""
 
 from __future__ import annotations
 
@@ -13,19 +14,12 @@ from helsa_torchrl.checkpoint import save_checkpoint
 from helsa_torchrl.config import env_kwargs, load_config
 from helsa_torchrl.decision import DecisionRule
 from helsa_torchrl.envs import GROUP, BatchedOptionsEnv, MaskedRandomPolicy
-from helsa_torchrl.models import (
-    CheckpointPolicyFactory,
-    HELSAPolicy,
-    LearnedMetaController,
-    build_models,
-    decoding_logits,
-    load_helsa_policy,
-    masked_argmax,
-    q_values,
-)
+from helsa_torchrl.meta_controller import LearnedMetaController, masked_argmax, q_values
+from helsa_torchrl.models import build_models
 from helsa_torchrl.modules import MeanComm, TwoStageAttention, upper_qvalue_actor
-from helsa_torchrl.modules.policy import PRIMITIVE_OBS
+from helsa_torchrl.modules.factories import PRIMITIVE_OBS
 from helsa_torchrl.objectives import IQLLoss, make_replay_buffer
+from helsa_torchrl.policies import CheckpointPolicyFactory, HELSAPolicy, decoding_logits, load_helsa_policy
 from helsa_torchrl.train import decision_spec, decision_transitions, epsilon_at
 from mapf_regions_env.envs.options import OptionsJointEnv
 from mapf_regions_env.instances import generate_instance
@@ -286,7 +280,7 @@ def test_the_shield_keeps_uncontested_moves_and_checks_its_name(smoke, models):
 def test_occupied_penalty_lowers_exactly_the_moves_into_seen_agents(models):
     """Agent 0 sees agents above and to its right: those two logits drop by the penalty, so the move
     probabilities are the softmax of the lowered logits; agent 1 sees nobody and keeps its own."""
-    from helsa_torchrl.modules.policy import occupied_move_logits
+    from helsa_torchrl.modules.factories import occupied_move_logits
 
     agents = torch.zeros(2, 11, 11, dtype=torch.uint8)
     agents[0, 4, 5] = agents[0, 5, 6] = 1  # up and right of the centre (5, 5)

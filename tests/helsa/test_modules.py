@@ -555,7 +555,7 @@ def test_actor_comm_modes(mode):
 
 
 def test_own_cell_skip_features_and_switch():
-    from helsa_torchrl.modules.policy import own_cell_features
+    from helsa_torchrl.modules.factories import own_cell_features
 
     obs = primitive_obs(B, N)
     feats = own_cell_features(obs["agents"], obs["obstacles"], obs["heuristic"])

@@ -25,7 +25,8 @@ from helsa_torchrl.checkpoints import DIR, RENAMED, SHIPPED, resolve_checkpoint,
 from helsa_torchrl.config import config_to_dict, load_config, validate
 from helsa_torchrl.decision import DecisionRule
 from helsa_torchrl.evaluate import checkpoint_rule
-from helsa_torchrl.models import HELSAPolicy, build_models, load_helsa_policy
+from helsa_torchrl.models import build_models
+from helsa_torchrl.policies import HELSAPolicy, load_helsa_policy
 
 REPO = Path(__file__).resolve().parents[2]
 EXPERIMENT = REPO / "conf" / "experiment" / "{}.yaml"

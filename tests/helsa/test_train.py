@@ -26,7 +26,8 @@ from helsa_torchrl.config import env_kwargs, load_config
 from helsa_torchrl.decision import DecisionRule
 from helsa_torchrl.evaluate import evaluate_checkpoint, subgoal_success_rate
 from helsa_torchrl.export import main as export_main
-from helsa_torchrl.models import HELSAPolicy, build_models, load_helsa_policy
+from helsa_torchrl.models import build_models
+from helsa_torchrl.policies import HELSAPolicy, load_helsa_policy
 from helsa_torchrl.train import train
 
 REPO = Path(__file__).resolve().parents[2]

@@ -4,7 +4,7 @@ from .comm import MeanComm, PairBiLSTM, TwoStageAttention, gather_neighbors, nei
 from .critic import CentralCritic
 from .dueling import DuelingQNet
 from .encoder import ResidualBlock, ResidualEncoder, stack_options_obs, stack_primitive_obs
-from .policy import (
+from .factories import (
     COMM_MODES,
     GROUP,
     MaskedLogitsHead,

@@ -1,8 +1,8 @@
-"""TensorDict wrappers of the networks, keyed like TorchRL's `PettingZooWrapper` names the "agents" group.
+"""The factories that wrap the networks as TensorDict modules of both levels, keyed as the TorchRL
+bridge (`helsa_torchrl.envs`) names the "agents" group.
 
 Read keys: (group, "observation", <obs key>), (group, "action_mask") (bool), (group, "mask") (active
-agents, written with `use_mask=True`; optional) and (group, "position") (int (n, 2) cells, e.g. from
-`env.positions()`; PettingZoo does not provide it, the env adapter has to write it). Written keys:
+agents; optional) and (group, "position") (int (n, 2) cells; the bridge writes it). Written keys:
 (group, "embedding"), (group, "neighbors"), (group, "comm_embedding"), (group, "logits"), the COMA
 critic's (group, "state_action_value") and the upper level's (group, "action_value").
 """
