@@ -91,7 +91,7 @@ fi
 
 "$PY" - "$RUN/run" "$DEVICE" <<'EOF'
 import sys
-from helsa_torchrl.checkpoint import checkpoint_info
+from helsa_torchrl.checkpoints import checkpoint_info
 from helsa_torchrl.plot import read_scalars
 
 run, device = sys.argv[1], sys.argv[2]

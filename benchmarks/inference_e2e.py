@@ -117,7 +117,7 @@ def measure(args) -> dict:
 def hierarchical_checkpoint(checkpoint: str, folder: str) -> str:
     """`checkpoint`'s networks under ``meta_controller=learned``, saved into `folder`."""
     sys.path.insert(0, os.path.join(ROOT, "src"))
-    from helsa_torchrl.checkpoint import checkpoint_info, load_checkpoint, save_checkpoint
+    from helsa_torchrl.checkpoints import checkpoint_info, load_checkpoint, save_checkpoint
     from helsa_torchrl.config import config_from_dict
     from helsa_torchrl.models import build_models
 

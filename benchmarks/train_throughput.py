@@ -61,7 +61,7 @@ def row_overrides(preset: str, num_envs: str, overrides: list[str]) -> list[str]
 
 def run_row(preset: str, num_envs: str, seconds: float, overrides: list[str]) -> dict:
     """One training run of the user-facing command in a subprocess; its checkpoint counters as rates."""
-    from helsa_torchrl.checkpoint import checkpoint_info
+    from helsa_torchrl.checkpoints import checkpoint_info
 
     settings = row_overrides(preset, num_envs, overrides)
     with tempfile.TemporaryDirectory() as tmp:

@@ -86,7 +86,7 @@ def checkpoint(tmp_path_factory):
     """An untrained smoke-experiment checkpoint (its moves' values do not matter, its shape does)."""
     import torch
 
-    from helsa_torchrl.checkpoint import save_checkpoint
+    from helsa_torchrl.checkpoints import save_checkpoint
     from helsa_torchrl.config import load_config
     from helsa_torchrl.models import build_models
 

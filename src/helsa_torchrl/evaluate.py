@@ -153,7 +153,7 @@ def checkpoint_policy(
     (``goal``: flat, the whole map one region, Table III's w/o hierarchy; ``learned`` /
     ``shortest_route``: over regions, a flat checkpoint too). Reads only the checkpoint's config; the
     networks load in the factory."""
-    from .checkpoint import checkpoint_info
+    from .checkpoints import checkpoint_info
     from .policies import CheckpointPolicyFactory
 
     if rule is not None and not isinstance(rule, DecisionRule):
@@ -199,7 +199,7 @@ def policy_label(name: str, rule: DecisionRule | None = None) -> str:
 def checkpoint_rule(checkpoint: str | os.PathLike, **given: Any) -> DecisionRule:
     """The `DecisionRule` `checkpoint` was evaluated with after training, each field of `given` that
     is not None in its place."""
-    from .checkpoint import checkpoint_info
+    from .checkpoints import checkpoint_info
 
     return stored_rule(checkpoint_info(checkpoint)["config"]).replace(**given)
 

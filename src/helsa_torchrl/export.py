@@ -11,7 +11,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from .checkpoint import checkpoint_info, export_policy
+from .checkpoints import checkpoint_info, export_policy
 
 __all__ = ["main"]
 

@@ -34,7 +34,7 @@ from mapf_regions_env.planners import (
     rank_moves,
 )
 
-from .checkpoint import checkpoint_info, load_checkpoint
+from .checkpoints import checkpoint_info, load_checkpoint
 from .config import check_meta_controller, config_from_dict
 from .decision import DecisionRule, stored_rule
 from .meta_controller import masked_argmax, q_values

@@ -253,7 +253,7 @@ def plan(cfg: DictConfig) -> list[Job]:
 
 def _stored_config(path: str) -> dict[str, Any]:
     """The checkpoint's stored training config (ValueError without one: no networks to rebuild)."""
-    from .checkpoint import checkpoint_info
+    from .checkpoints import checkpoint_info
 
     info = checkpoint_info(path)
     if info["config"] is None:

@@ -94,7 +94,7 @@ from tqdm import tqdm
 from mapf_regions_env.controllers import route_option_mask
 
 from . import cli
-from .checkpoint import command_line, export_policy, load_checkpoint, save_checkpoint, source_commit
+from .checkpoints import command_line, export_policy, load_checkpoint, save_checkpoint, source_commit
 from .collection import learned_subgoals, make_collector
 from .config import conf_dir, config_to_dict, env_kwargs, resolve_device, resolve_out_dir, validate
 from .decision import DecisionRule

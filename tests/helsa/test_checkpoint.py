@@ -1,4 +1,4 @@
-"""`helsa_torchrl.checkpoint`: round trips, atomic writes, and refusing files that do not fit."""
+"""`helsa_torchrl.checkpoints`: round trips, atomic writes, and refusing files that do not fit."""
 
 from __future__ import annotations
 
@@ -18,9 +18,15 @@ pytest.importorskip("torchrl")
 from torchrl.data import LazyTensorStorage, TensorDictPrioritizedReplayBuffer  # noqa: E402
 from torchrl.data import ReplayBuffer as PlainReplayBuffer  # noqa: E402
 
-from helsa_torchrl.checkpoint import checkpoint_info, export_policy, load_checkpoint, save_checkpoint  # noqa: E402
 from helsa_torchrl.checkpoints import DIR as CHECKPOINTS_DIR  # noqa: E402
-from helsa_torchrl.checkpoints import resolve_checkpoint, shipped_checkpoints  # noqa: E402
+from helsa_torchrl.checkpoints import (  # noqa: E402  # noqa: E402
+    checkpoint_info,
+    export_policy,
+    load_checkpoint,
+    resolve_checkpoint,
+    save_checkpoint,
+    shipped_checkpoints,
+)
 from helsa_torchrl.config import config_from_dict, load_config, validate  # noqa: E402
 from helsa_torchrl.policies import load_helsa_policy  # noqa: E402
 

@@ -138,7 +138,7 @@ def test_meta_controller_runs_a_flat_checkpoint_under_the_hierarchy(tmp_path):
     the region route, its regions of the checkpoint's region size; a bad name fails with it."""
     import torch
 
-    from helsa_torchrl.checkpoint import save_checkpoint
+    from helsa_torchrl.checkpoints import save_checkpoint
     from helsa_torchrl.evaluate import checkpoint_policy, option_groups
     from helsa_torchrl.models import build_models
     from mapf_regions_env.evaluate import table_i_cases
@@ -165,7 +165,7 @@ def test_the_checkpoints_own_decision_rule_unless_the_command_line_sets_one(tmp_
     import torch
 
     from helsa_torchrl import evaluate as ev
-    from helsa_torchrl.checkpoint import save_checkpoint
+    from helsa_torchrl.checkpoints import save_checkpoint
     from helsa_torchrl.models import build_models
 
     rule = ["decision.greedy=false", "decision.temperature=1.5", "decision.occupied_penalty=6"]

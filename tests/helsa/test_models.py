@@ -10,7 +10,7 @@ from omegaconf import OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import mapf_regions_env
-from helsa_torchrl.checkpoint import save_checkpoint
+from helsa_torchrl.checkpoints import save_checkpoint
 from helsa_torchrl.config import env_kwargs, load_config
 from helsa_torchrl.decision import DecisionRule
 from helsa_torchrl.envs import GROUP, BatchedOptionsEnv, MaskedRandomPolicy

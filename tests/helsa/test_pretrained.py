@@ -20,8 +20,14 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from helsa_torchrl.checkpoint import checkpoint_info
-from helsa_torchrl.checkpoints import DIR, RENAMED, SHIPPED, resolve_checkpoint, shipped_checkpoints
+from helsa_torchrl.checkpoints import (
+    DIR,
+    RENAMED,
+    SHIPPED,
+    checkpoint_info,
+    resolve_checkpoint,
+    shipped_checkpoints,
+)
 from helsa_torchrl.config import config_to_dict, load_config, validate
 from helsa_torchrl.decision import DecisionRule
 from helsa_torchrl.evaluate import checkpoint_rule

@@ -43,7 +43,7 @@ def flat_checkpoint(tmp_path_factory):
     """An untrained smoke checkpoint trained flat (meta_controller=goal), like the shipped ones."""
     import torch
 
-    from helsa_torchrl.checkpoint import save_checkpoint
+    from helsa_torchrl.checkpoints import save_checkpoint
     from helsa_torchrl.models import build_models
 
     smoke = load_config(["+experiment=smoke", "meta_controller=goal", "name=smoke_flat", "env.region_size=4"])
@@ -201,7 +201,7 @@ def test_each_checkpoint_is_decided_by_its_own_rule_unless_given(tmp_path):
     its rows so (and says so in the label); decision.* fields on the command line win."""
     import torch
 
-    from helsa_torchrl.checkpoint import save_checkpoint
+    from helsa_torchrl.checkpoints import save_checkpoint
     from helsa_torchrl.models import build_models
 
     rule = ["decision.greedy=false", "decision.temperature=1.5", "decision.occupied_penalty=6"]

@@ -21,7 +21,7 @@ import pytest
 import torch
 
 import mapf_regions_env
-from helsa_torchrl.checkpoint import checkpoint_info, load_checkpoint, source_commit
+from helsa_torchrl.checkpoints import checkpoint_info, load_checkpoint, source_commit
 from helsa_torchrl.config import env_kwargs, load_config
 from helsa_torchrl.decision import DecisionRule
 from helsa_torchrl.evaluate import evaluate_checkpoint, subgoal_success_rate

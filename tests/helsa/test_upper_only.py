@@ -13,7 +13,7 @@ import time
 import pytest
 import torch
 
-from helsa_torchrl.checkpoint import save_checkpoint
+from helsa_torchrl.checkpoints import save_checkpoint
 from helsa_torchrl.config import load_config
 from helsa_torchrl.models import build_models
 from helsa_torchrl.train import build_run, train, upper_only_phase

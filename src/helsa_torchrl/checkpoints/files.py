@@ -9,7 +9,7 @@ optimizer parameter groups, replay-buffer kind and capacity) before it changes a
 is missing, corrupt or does not fit raises `ValueError` naming it, and the modules, optimizers and
 buffers are left as they were.
 
-Reading accepts a shipped checkpoint's name (``"pretrained"``) for a path (`checkpoints.resolve_checkpoint`).
+Reading accepts a shipped checkpoint's name (``"pretrained"``) for a path (`shipped.resolve_checkpoint`).
 
 The file is read with `torch.load(weights_only=True)`, so loading a checkpoint (e.g. to evaluate one)
 runs no pickled code. Replay buffers are the exception: TorchRL 0.14's `ReplayBuffer.state_dict()`
@@ -56,8 +56,8 @@ from omegaconf import DictConfig, OmegaConf
 from torch import nn
 from torch.optim import Optimizer
 
-from .checkpoints import resolve_checkpoint
-from .legacy import migrate_config
+from ..legacy import migrate_config
+from .shipped import resolve_checkpoint
 
 FORMAT = "helsa-checkpoint"
 VERSION = 1
@@ -174,7 +174,7 @@ def _hydra_run_command(run_dir: Path) -> str | None:
 
 def source_commit() -> str | None:
     """The git commit of this package's source checkout (None when it is not one, or git is missing)."""
-    package = Path(__file__).resolve().parent
+    package = Path(__file__).resolve().parents[1]  # helsa_torchrl
     try:
         top = subprocess.run(
             ["git", "-C", str(package), "rev-parse", "--show-toplevel", "HEAD"],
