@@ -8,8 +8,8 @@ Each row is one subprocess running the command a user types, at the preset's own
 agents for both presets), with only these overrides: ``max_train_time_s=--seconds``, no evaluation, no
 periodic checkpoints, a temporary ``out_dir``; and, for a row B (an int), ``num_envs=B num_workers=0``
 with ``algorithm.lower.frames_per_batch = B x env.max_episode_steps`` (every batch is one whole episode
-of each of the B instances, a minibatch larger than that cut to it). B = 1 is the PettingZoo-based
-env; B > 1 one `BatchedMAPFEnv`. ``default`` runs the preset exactly as shipped.
+of each of the B instances, a minibatch larger than that cut to it), one `BatchedMAPFEnv` of B.
+``default`` runs the preset exactly as shipped.
 
 The figures come from the run's own checkpoint counters (``last.pt``): ``agent_steps_per_s`` = frames x
 agents / ``train_ms`` (every phase included: collection, COMA updates, the options-env episodes and
