@@ -604,28 +604,44 @@ def imitation_phase(run: Run, progress: bool = True, deadline: float | None = No
         run.counters["imitation_updates"] += updates
         run.stats.timing["imitation_update_s"] += time.perf_counter() - tick
         name = "expert" if driver is None else f"dagger{k}"
-        driven = behaviour_scalars(_agent_steps(rows))  # the driver's moves: stays off the subgoal, conflicts
-        run.stats.imitation = {
-            "imitation/round": float(k),
-            "imitation/driver_success": stats["success"],  # the teacher's (round 0) or the actor's SR
-            "imitation/driver_stay_share": driven["lower/stay_share"],
-            "imitation/driver_conflict_rate": driven["lower/conflict_rate"],
-            "imitation/teacher_failed_share": stats["teacher_failed_share"],  # states left out of BC
-            "imitation/buffer": float(len(rb)),
-            **{f"imitation/{key}": value for key, value in fitted.items()},
-        }
-        run.log(run.counters["imitation_updates"], run.stats.imitation)
-        if progress:
-            print(
-                f"imitation {name}: {count} episodes (driver SR {stats['success']:.2f}, no teacher plan "
-                f"{stats['teacher_failed_share']:.3f} of the states), buffer {len(rb)}, "
-                f"{updates} updates: BC loss {fitted['loss_bc']:.3f} accuracy {fitted['accuracy']:.3f}",
-                file=sys.stderr,
-            )
+        _report_round(run, k, name, count, stats, rows, len(rb), updates, fitted, progress)
     if run.lower.reference is not None:
         run.lower.reference.load_state_dict(models.actor_logits.state_dict())
     run.counters["imitation_done"] = 1
     run.save(run.out / IMITATION_CHECKPOINT_NAME)
+
+
+def _report_round(
+    run: Run,
+    k: int,
+    name: str,
+    count: int,
+    stats: dict[str, float],
+    rows: dict[int, TensorDict],
+    buffered: int,
+    updates: int,
+    fitted: dict[str, float],
+    progress: bool,
+) -> None:
+    """Imitation round `k`'s scalars (logged, and kept as `run.stats.imitation`) and its progress line."""
+    driven = behaviour_scalars(_agent_steps(rows))  # the driver's moves: stays off the subgoal, conflicts
+    run.stats.imitation = {
+        "imitation/round": float(k),
+        "imitation/driver_success": stats["success"],  # the teacher's (round 0) or the actor's SR
+        "imitation/driver_stay_share": driven["lower/stay_share"],
+        "imitation/driver_conflict_rate": driven["lower/conflict_rate"],
+        "imitation/teacher_failed_share": stats["teacher_failed_share"],  # states left out of BC
+        "imitation/buffer": float(buffered),
+        **{f"imitation/{key}": value for key, value in fitted.items()},
+    }
+    run.log(run.counters["imitation_updates"], run.stats.imitation)
+    if progress:
+        print(
+            f"imitation {name}: {count} episodes (driver SR {stats['success']:.2f}, no teacher plan "
+            f"{stats['teacher_failed_share']:.3f} of the states), buffer {buffered}, "
+            f"{updates} updates: BC loss {fitted['loss_bc']:.3f} accuracy {fitted['accuracy']:.3f}",
+            file=sys.stderr,
+        )
 
 
 def _agent_steps(rows: dict[int, TensorDict]) -> TensorDictBase:

@@ -238,40 +238,10 @@ def load_checkpoint(
             problems.append(f"no optimizer {name!r} (has {sorted(data['optimizers'])})")
         else:
             problems += _optimizer_mismatch(name, opt, data["optimizers"][name])
-    buffer_states = {}
-    for name, rb in (replay_buffers or {}).items():
-        saved = data["replay_buffers"].get(name)
-        if saved is None:
-            problems.append(f"no replay buffer {name!r} (has {sorted(data['replay_buffers'])})")
-            continue
-        if saved["class"] != type(rb).__qualname__:
-            problems.append(f"replay buffer {name!r} was a {saved['class']}, not a {type(rb).__qualname__}")
-            continue
-        if saved["capacity"] is not None and _capacity(rb) is not None and saved["capacity"] != _capacity(rb):
-            problems.append(
-                f"replay buffer {name!r} holds {saved['capacity']} items, this one {_capacity(rb)}"
-            )
-            continue
-        try:
-            buffer_states[name] = torch.load(
-                io.BytesIO(saved["state"]), map_location=map_location, weights_only=False
-            )
-        except Exception as err:  # noqa: BLE001 - any unpickling failure means a corrupt blob
-            problems.append(
-                f"replay buffer {name!r} is unreadable ({type(err).__name__}: {_first_line(err)})"
-            )
+    buffer_states = _buffer_states(data, replay_buffers or {}, map_location, problems)
     rng = data["rng"]
-    if restore_rng and rng is None:
-        problems.append("no RNG states (a policy file): load it with restore_rng=False")
-    elif restore_rng and np_generator is not None:
-        saved_gen = rng.get("np_generator")
-        if saved_gen is None:
-            problems.append("no np.random.Generator state (none was passed to save_checkpoint)")
-        elif saved_gen["bit_generator"] != type(np_generator.bit_generator).__name__:
-            problems.append(
-                f"np_generator is a {type(np_generator.bit_generator).__name__}, "
-                f"the checkpoint's a {saved_gen['bit_generator']}"
-            )
+    if restore_rng:
+        problems += _rng_problems(rng, np_generator)
     if problems:
         raise ValueError(f"checkpoint {path} does not fit:\n  " + "\n  ".join(problems))
 
@@ -292,6 +262,53 @@ def load_checkpoint(
         "command": data.get("command"),
         "git_commit": data.get("git_commit"),
     }
+
+
+def _buffer_states(
+    data: dict[str, Any], replay_buffers: Mapping[str, Any], map_location: Any, problems: list[str]
+) -> dict[str, Any]:
+    """The saved state of each of `replay_buffers` that fits its stored kind and capacity; what does
+    not fit, or cannot be unpickled, is appended to `problems`."""
+    states = {}
+    for name, rb in replay_buffers.items():
+        saved = data["replay_buffers"].get(name)
+        if saved is None:
+            problems.append(f"no replay buffer {name!r} (has {sorted(data['replay_buffers'])})")
+            continue
+        if saved["class"] != type(rb).__qualname__:
+            problems.append(f"replay buffer {name!r} was a {saved['class']}, not a {type(rb).__qualname__}")
+            continue
+        if saved["capacity"] is not None and _capacity(rb) is not None and saved["capacity"] != _capacity(rb):
+            problems.append(
+                f"replay buffer {name!r} holds {saved['capacity']} items, this one {_capacity(rb)}"
+            )
+            continue
+        try:
+            states[name] = torch.load(
+                io.BytesIO(saved["state"]), map_location=map_location, weights_only=False
+            )
+        except Exception as err:  # noqa: BLE001 - any unpickling failure means a corrupt blob
+            problems.append(
+                f"replay buffer {name!r} is unreadable ({type(err).__name__}: {_first_line(err)})"
+            )
+    return states
+
+
+def _rng_problems(rng: dict[str, Any] | None, np_generator: np.random.Generator | None) -> list[str]:
+    """Why the stored RNG states cannot be restored (with `np_generator`'s), or nothing."""
+    if rng is None:
+        return ["no RNG states (a policy file): load it with restore_rng=False"]
+    if np_generator is None:
+        return []
+    saved = rng.get("np_generator")
+    if saved is None:
+        return ["no np.random.Generator state (none was passed to save_checkpoint)"]
+    if saved["bit_generator"] != type(np_generator.bit_generator).__name__:
+        return [
+            f"np_generator is a {type(np_generator.bit_generator).__name__}, "
+            f"the checkpoint's a {saved['bit_generator']}"
+        ]
+    return []
 
 
 def checkpoint_info(path: str | os.PathLike) -> dict[str, Any]:
