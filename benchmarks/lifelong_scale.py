@@ -31,9 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mapf_regions_env.controllers import ShortestRoutePolicy
 from mapf_regions_env.envs.options import OptionsJointEnv
-from mapf_regions_env.planners import PIBTController
+from mapf_regions_env.evaluate import BUILTIN_POLICIES
 from mapf_regions_env.simulator import lifelong_metrics
 
 
@@ -54,7 +53,8 @@ def run(
     full_metrics: bool = False,
 ) -> dict:
     """One episode of at most `steps` primitive steps; returns the measured figures."""
-    meta, low = ShortestRoutePolicy(seed), PIBTController(seed)
+    policy = BUILTIN_POLICIES["pibt"](seed)  # the harness's: the shortest region route + PIBT
+    meta, low = policy.meta, policy.low_level
     t0 = time.perf_counter()
     env = OptionsJointEnv(
         low_level=low,

@@ -46,6 +46,6 @@ def machine_facts() -> dict:
         "tensordict": tensordict.__version__,
         "numpy": numpy.__version__,
         "mkldnn": torch.backends.mkldnn.is_available(),
-        "cuda_used": False,
+        "cuda_available": torch.cuda.is_available(),
         "git": git_state(),
     }

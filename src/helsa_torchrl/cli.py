@@ -9,7 +9,6 @@ import logging
 import os
 import re
 import sys
-import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -29,15 +28,6 @@ _OPTION = re.compile(r"[\w./-]+")  # one option of a config group, as Hydra list
 
 def quiet_third_party() -> None:
     """Filter the third-party warnings and logs known to be harmless, each by its message or logger."""
-    # TorchRL 0.14 warns at every PettingZoo env it wraps that it was tested with PettingZoo 1.24.3; the
-    # wrapper runs on the PettingZoo this package requires (>= 1.25), which tests/helsa/test_envs.py
-    # checks through TorchRL's own env checks
-    warnings.filterwarnings(
-        "ignore",
-        message="PettingZoo in TorchRL is tested using version",
-        category=UserWarning,
-        module=r"torchrl\.envs\.libs\.pettingzoo",
-    )
     # TorchRL logs every replay buffer's storage allocation at INFO; RL_LOGGING_LEVEL (TorchRL's own
     # setting, read when torchrl is imported) still overrides this
     level = os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")

@@ -483,7 +483,7 @@ def config_to_dict(cfg: DictConfig | TrainConfig) -> dict[str, Any]:
 
 def config_from_dict(data: dict[str, Any] | DictConfig) -> DictConfig:
     """The inverse of `config_to_dict`, type-checked against `TrainConfig` (unknown keys raise); an
-    older file's decision-rule keys move into ``decision`` (`decision.migrate_config`)."""
+    older file's decision-rule keys move into ``decision`` (`legacy.migrate_config`)."""
     if isinstance(data, DictConfig):
         data = OmegaConf.to_container(data, resolve=True)  # type: ignore[assignment]
     return OmegaConf.merge(OmegaConf.structured(TrainConfig), migrate_config(data))  # type: ignore[return-value]
@@ -669,8 +669,9 @@ def check_meta_controller(
     value: Any, choices: Sequence[str] = META_CONTROLLERS, key: str = "meta_controller"
 ) -> str:
     """`value` if it is one of `choices`, else a ValueError naming `key` and the choices."""
-    if value not in choices:
-        raise ValueError(f"{key} must be one of {list(choices)}, got {value!r}")
+    problem = one_of(choices)(value)
+    if problem:
+        raise ValueError(f"{key} {problem}, got {value!r}")
     return str(value)
 
 

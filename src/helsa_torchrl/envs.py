@@ -115,7 +115,6 @@ class _BatchedLevelEnv(EnvBase):
         self.metrics = metrics
         self.position = position
         self._make_specs()
-        self._seed: int | None = None
         self.core.reset()
         if seed is not None:
             self.set_seed(seed)
@@ -128,10 +127,6 @@ class _BatchedLevelEnv(EnvBase):
     def _observation_spec(self) -> Composite:
         """The (B, M) spec of ``(GROUP, "observation")``."""
         raise NotImplementedError
-
-    def _observe(self) -> dict[str, np.ndarray]:
-        """The core's (B, M, ...) observations, ``action_mask`` among them."""
-        return self.core.observe()
 
     # ------------------------------------------------------------------ specs
     def _make_specs(self) -> None:
@@ -194,7 +189,6 @@ class _BatchedLevelEnv(EnvBase):
 
     # ---------------------------------------------------------------- TorchRL
     def _set_seed(self, seed: int | None) -> None:
-        self._seed = seed
         self.reset(seed=seed)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
@@ -216,7 +210,7 @@ class _BatchedLevelEnv(EnvBase):
     def _output(self, term: np.ndarray, trunc: np.ndarray, rewards: np.ndarray | None) -> TensorDictBase:
         core, dev = self.core, self.device
         b, m = core.num_envs, core.num_agents
-        obs = self._observe()
+        obs = self.core.observe()  # (B, M, ...), action_mask among them
         mask = torch.from_numpy(np.asarray(obs["action_mask"])).to(dev, torch.bool)
         info = {key: torch.from_numpy(value).to(dev) for key, value in core.agent_info().items()}
         if self.metrics:
@@ -379,7 +373,7 @@ class MaskedRandomPolicy:
 
     Any batch shape (single or batched env, collector batches). For random exploration and baselines;
     ``Collector(env, policy=None)`` is no substitute, since its `RandomPolicy` clones the action spec
-    once and so never sees the masks that the env's `ActionMask` sets later.
+    once and so never sees the masks the env sets on its spec later.
     """
 
     def __init__(self, group: str = GROUP, seed: int | None = None):

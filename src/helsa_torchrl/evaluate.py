@@ -37,7 +37,7 @@ stand apart.
 
 A checkpoint trained with `meta_controller=goal` is evaluated flat as well: the whole map is one region at
 every scale, so its cases run scale by scale with `region_size` = the map side. `meta_controller=...`
-on the command line runs any checkpoint under the hierarchy with that upper level (a flat one with
+on the command line runs any checkpoint under that upper level (`goal`: flat; a flat one with
 `meta_controller=shortest_route`: its controller follows the region route's subgoals, regions of the
 checkpoint's `env.region_size`; the policy column then ends in `:shortest_route`).
 `decision.greedy=false decision.temperature=1.5` samples from the logits divided by 1.5;
@@ -108,8 +108,8 @@ def evaluate_checkpoint(
 
     `rule` decides (None: the checkpoint's own `DecisionRule`); sampled moves are seeded with each
     case's seed, so the rows do not depend on `workers`. `meta_controller`
-    (``"shortest_route"`` / ``"learned"``) runs the checkpoint under the hierarchy with that upper
-    level, also a flat one (its controller then follows the region route's subgoals). `instances` (a
+    (``"shortest_route"`` / ``"learned"`` / ``"goal"``) runs the checkpoint under that upper level
+    (``goal``: flat; a flat checkpoint under a route follows the region route's subgoals). `instances` (a
     MovingAI folder) replaces `scales` / `cases` by one case per ``.scen`` with its first
     `instances_agents` agents (all with None); case k is seeded `seed` + k. `suite` (``"dense"``)
     replaces them by `cases` cases per row of that harness suite.

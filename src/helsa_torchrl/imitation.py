@@ -7,7 +7,7 @@ cloning of the COMA actor with the COMA critic learning the same rollouts (not i
   the stacked arrays (the primitive triad, ``action_mask`` and ``position``); one with a ``bind``
   method is bound to each episode's instance first.
 * :func:`collect_rollouts` plays episodes of the primitive env's core directly on its arrays (no
-  PettingZoo/TorchRL per-agent conversion): the teacher drives, or, for DAgger, the actor drives
+  TorchRL env in between): the teacher drives, or, for DAgger, the actor drives
   (sampling) while the teacher labels every state it visits. Rows use the collector's keys (group
   ``"agents"``), one row per step with every agent, plus ``("agents", "expert_action")``,
   ``("agents", "expert_valid")`` (False where the teacher found no plan: BC skips those) and an

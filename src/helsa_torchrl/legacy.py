@@ -15,8 +15,6 @@ DECISION_KEYS = {
     "shield": "shield",
 }
 REMOVED_ENV_KEYS = ("heuristic_margin",)  # env options that had no effect
-# the model's (comm, attention) switches before the one `model.comm` mode
-COMM_SWITCHES = {(False, False): "none", (True, False): "mean", (True, True): "attention"}
 
 
 def migrate_config(data: Mapping[str, Any]) -> dict[str, Any]:
@@ -35,6 +33,6 @@ def migrate_config(data: Mapping[str, Any]) -> dict[str, Any]:
     model = out.get("model")
     if isinstance(model, Mapping) and isinstance(model.get("comm"), bool):
         model = dict(model)
-        switches = (model.pop("comm"), bool(model.pop("attention", True)))
-        out["model"] = {**model, "comm": COMM_SWITCHES[switches if switches[0] else (False, False)]}
+        comm, attention = model.pop("comm"), model.pop("attention", True)  # the switches of before
+        out["model"] = {**model, "comm": "attention" if comm and attention else "mean" if comm else "none"}
     return out

@@ -72,7 +72,6 @@ class Models:
     actor_logits: TensorDictSequential
     critic: TensorDictSequential
     qnet: TensorDictModule
-    region_view: int = 5
 
     def modules(self) -> dict[str, nn.Module]:
         """The networks by checkpoint name."""
@@ -108,4 +107,4 @@ def build_models(cfg: DictConfig | Any) -> Models:
         blocks=m.upper_encoder_blocks,
         stream_hidden=m.dueling_hidden,
     )
-    return Models(lower_actor(logits), logits, critic, qnet, region_view=int(env.region_view))
+    return Models(lower_actor(logits), logits, critic, qnet)

@@ -110,8 +110,7 @@ class HELSAPolicy:
         self.rule = rule = rule or DecisionRule()
         if not isinstance(rule, DecisionRule):
             raise ValueError(f"rule must be a DecisionRule, got {rule!r}")
-        if meta_mode not in ("learned", "shortest_route", "goal"):
-            raise ValueError(f"meta_mode must be 'learned', 'shortest_route' or 'goal', got {meta_mode!r}")
+        check_meta_controller(meta_mode, key="meta_mode")
         if meta_mode == "learned" and qnet is None:
             raise ValueError("meta_mode='learned' needs the upper-level qnet")
         self.actor = actor

@@ -131,7 +131,7 @@ class Job:
     group: str = ""
     setting: str = ""
     learned: bool = False
-    meta_controller: str | None = None  # the upper level replacing a flat checkpoint's (None: its own)
+    meta_controller: str | None = None  # an upper level replacing the checkpoint's own (None: its own)
 
 
 # ------------------------------------------------------------------------------------------ planning

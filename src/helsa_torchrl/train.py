@@ -45,8 +45,8 @@ the option) and its duration N, and it asks for a decision in the goal region to
 primitive env silently heads for the goal vertex, so the option that actually earns F is not a learned
 decision there); rebuilding F and N from primitive rollouts would duplicate the env's bookkeeping,
 and recorded decisions would stay in the worker processes of a multi-process collector. The price is
-a second rollout per iteration, cheap next to (a): it runs the actor directly on the env's arrays,
-without the PettingZoo/TorchRL per-agent conversion.
+a second rollout per iteration, cheap next to (a): the actor moves the options env's B x M agents in
+one batch.
 
 Determinism and resuming: every iteration reseeds the envs (``seed``, iteration) and the collector
 resets them at the start of each batch (``reset_at_each_iter``), so an iteration depends only on the
@@ -532,9 +532,8 @@ def sampling_policy(
 
 
 def make_upper_env(cfg: DictConfig, models: Models, device: torch.device) -> EnvBase:
-    """The options env of the upper phase, the actor below sampling as evaluated: one env, or with
-    ``algorithm.upper.num_envs`` = B > 1 one `BatchedOptionsEnv` (the actor moves its B x M agents in
-    one batch)."""
+    """The options env of the upper phase, the actor below sampling as evaluated: one `BatchedOptionsEnv`
+    of ``algorithm.upper.num_envs`` = B instances (the actor moves its B x M agents in one batch)."""
     b, options, seed = int(cfg.algorithm.upper.num_envs), env_kwargs(cfg, "options"), int(cfg.seed)
     policy = sampling_policy(cfg, models, device, eval_rule=True)  # moves as evaluated
     return BatchedOptionsEnv(b, options, low_level=BatchedLowLevel(policy, b, seed), seed=seed)

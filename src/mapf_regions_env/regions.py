@@ -73,7 +73,6 @@ class Regions:
         self.part_region = self.cell_region_flat[first].astype(np.int64)
         self.part_component = components.ravel()[first].astype(np.int64)
         order = np.argsort(self.part_region, kind="stable")
-        self.region_parts = order  # parts grouped by region
         self.region_parts_ptr = np.searchsorted(self.part_region[order], np.arange(self.num_regions + 1))
         # region_members[r]: r's parts in ascending order, padded with the sentinel part num_parts
         counts = np.diff(self.region_parts_ptr)
@@ -194,7 +193,6 @@ class RegionRoutes:
         self.row_part = np.zeros(0, dtype=np.int64)
         self.num_rows = 0
         self._dist_ext = np.zeros((0, regions.num_parts + 1), dtype=np.int32)
-        self.row = np.zeros(self.goal_cell.size, dtype=np.int64)
         self._add_goal_parts(np.unique(self.goal_part))
         self.row = self.part_row[self.goal_part]
 

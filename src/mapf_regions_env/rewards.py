@@ -32,8 +32,7 @@ class IntrinsicReward:
             self.paid_region = np.zeros((num_agents, num_regions), dtype=bool)
             self.paid_goal = np.zeros(num_agents, dtype=bool)
         else:
-            self.paid_region[agents] = False
-            self.paid_goal[agents] = False
+            self.forget(agents)
 
     def forget(self, agents: np.ndarray) -> None:
         """Nothing paid yet for `agents`, which got new goals (lifelong): new targets, new payments."""

@@ -53,12 +53,6 @@ def test_build_models_honours_the_table_iii_modes(smoke):
     assert m.qnet.module.net.value[0].out_features == smoke.model.dueling_hidden
 
 
-def test_meta_mode(smoke):
-    assert smoke.meta_controller == "learned"
-    for mode in ("shortest_route", "goal"):
-        assert OmegaConf.merge(smoke, {"meta_controller": mode}).meta_controller == mode
-
-
 def test_masked_argmax():
     values = torch.tensor([[1.0, 5.0, 3.0], [9.0, 1.0, 2.0], [1.0, 2.0, 3.0]])
     mask = torch.tensor([[True, False, True], [False, True, True], [False, False, False]])

@@ -168,6 +168,8 @@ def test_table3_runs_every_variant_under_one_upper_level_unless_null(tmp_path, c
         "shortest_route",
         None,
     )
+    assert jobs["COMA:flat"].policy.meta_controller == "goal"
+    assert [opts["region_size"] for _, opts in jobs["COMA:flat"].groups] == [8]  # the whole 8x8 map
     jobs = {job.label: job for job in plan(config(*args, "baselines=[]", "table3_meta_controller=null"))}
     assert (jobs["COMA:hierarchy"].meta_controller, jobs["COMA:flat"].meta_controller) == (None, None)
 

@@ -86,7 +86,7 @@ def save_checkpoint(
     (stored resolved, as plain containers). extra: anything `torch.load(weights_only=True)` reads back
     (None, bool, int, float, str, bytes, tensors, and lists/tuples/sets/dicts of them), e.g. an LR
     scheduler's `state_dict()`; anything else raises `TypeError` here rather than at load time.
-    command / git_commit: the run's provenance (e.g. `hydra_command`, `source_commit`).
+    command / git_commit: the run's provenance (e.g. `train.run_command`, `source_commit`).
     """
     path = Path(path)
     _check_mapping("modules", modules, nn.Module)
@@ -334,7 +334,7 @@ def checkpoint_info(path: str | os.PathLike) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------------------ reading
 def _config(data: dict[str, Any]) -> dict[str, Any] | None:
-    """The stored training config, an older file's keys renamed (`decision.migrate_config`)."""
+    """The stored training config, an older file's keys renamed (`legacy.migrate_config`)."""
     return None if data["config"] is None else migrate_config(data["config"])
 
 

@@ -134,12 +134,10 @@ def after_moves(
         core.region = region
         moved_on = np.flatnonzero(changed)
         core.part[moved_on] = cell_part[state.pos[moved_on]]
-        if renewed is None:
-            core.new_subgoals(moved_on, frozen)
     if renewed is not None:  # a new goal is a new region route at once
         changed = changed | renewed
-        if np.count_nonzero(changed):
-            core.new_subgoals(np.flatnonzero(changed), frozen)
+    if any_changed or renewed is not None and renewed.any():
+        core.new_subgoals(np.flatnonzero(changed), frozen)
     if not core.auto_subgoals and events:
         core.needs_subgoal |= changed | (ev.arrived & (core.sub_dir == 0))
     return rewards
